@@ -1,0 +1,59 @@
+"""One registry for every environment the trainer can run.
+
+`make(name)` returns a gymnax environment and its default params, with the
+episode caps the paper uses. Environments are gymnax `Environment`s: pure
+`reset_env` / `step_env` over pytree states, so they jit, vmap and scan.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import gymnax
+from gymnax.environments.environment import Environment, EnvParams
+
+EnvFactory = Callable[[], tuple[Environment, EnvParams]]
+
+_REGISTRY: dict[str, EnvFactory] = {}
+
+
+def register(name: str, factory: EnvFactory) -> None:
+    """Registers `factory` (no arguments -> `(env, params)`) under `name`."""
+    if name in _REGISTRY:
+        raise ValueError(f"environment {name!r} is already registered")
+    _REGISTRY[name] = factory
+
+
+def names() -> tuple[str, ...]:
+    """The registered environment names, sorted."""
+    return tuple(sorted(_REGISTRY))
+
+
+def make(name: str) -> tuple[Environment, EnvParams]:
+    """Returns `(env, params)` for a registered environment name.
+
+    Raises:
+      KeyError: if `name` is not registered; the message lists the valid names.
+    """
+    try:
+        factory = _REGISTRY[name]
+    except KeyError:
+        raise KeyError(
+            f"unknown environment {name!r}; valid names are: {', '.join(names())}"
+        ) from None
+    return factory()
+
+
+def _cartpole() -> tuple[Environment, EnvParams]:
+    env, params = gymnax.make("CartPole-v1")
+    # The paper caps CartPole-v1 episodes at 1000 steps (threshold Δ, Section 3.1),
+    # not gymnasium's 500.
+    return env, params.replace(max_steps_in_episode=1000)
+
+
+def _mountain_car() -> tuple[Environment, EnvParams]:
+    return gymnax.make("MountainCar-v0")  # 200-step cap, as gymnasium's registration
+
+
+register("CartPole-v1", _cartpole)
+register("MountainCar-v0", _mountain_car)
