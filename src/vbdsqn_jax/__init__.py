@@ -1,3 +1,43 @@
-"""vbdsqn-jax: VBDSQN, DQN and Deep Sarsa as one vmapped, jit-compiled JAX program."""
+"""vbdsqn-jax: VBDSQN, DQN and Deep Sarsa as one vmapped, jit-compiled JAX program.
+
+Loss functions (rlax style, one transition each; batch with `jax.vmap`):
+`q_learning`, `double_q_learning`, `sarsa`, `value_difference_beta`, `vbdsqn`,
+`mixed_td_error`, and the batched `mixed_td_errors` / `mse_loss`.
+
+Training: `Config` → `run_experiment(config)` → `Results` (arrays and DataFrames).
+"""
+
+from vbdsqn_jax.config import ALGORITHMS, Config, ConfigError
+from vbdsqn_jax.losses import (
+    double_q_learning,
+    mixed_td_error,
+    mixed_td_errors,
+    mse_loss,
+    q_learning,
+    sarsa,
+    value_difference_beta,
+    vbdsqn,
+)
+from vbdsqn_jax.results import Results
+from vbdsqn_jax.run import Runner, run_experiment
+from vbdsqn_jax.train import Experiment
 
 __version__ = "0.1.0"
+
+__all__ = [
+    "ALGORITHMS",
+    "Config",
+    "ConfigError",
+    "Experiment",
+    "Results",
+    "Runner",
+    "double_q_learning",
+    "mixed_td_error",
+    "mixed_td_errors",
+    "mse_loss",
+    "q_learning",
+    "run_experiment",
+    "sarsa",
+    "value_difference_beta",
+    "vbdsqn",
+]

@@ -1,0 +1,304 @@
+"""Experiment configuration: one frozen dataclass, loaded from YAML and validated.
+
+Defaults follow the paper (Section 3) where it speaks and `DESIGN.md` where it is
+silent. Every user mistake raises `ConfigError` with one sentence that names the
+source, the key and what is allowed; the command-line tools print it and exit 2.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+import types
+import typing
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import yaml
+
+from vbdsqn_jax import envs
+
+
+class ConfigError(ValueError):
+    """A configuration a user wrote is invalid; the message is one sentence."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Algorithm:
+    """How one algorithm sets the shared mixed target (DESIGN.md's table).
+
+    `y_off = max_weight · y_max + (1 − max_weight) · y_double`;
+    `β = beta_dynamic · β_value_difference + (1 − beta_dynamic) · beta_constant`.
+    `beta_constant=None` means "the config's `fixed_beta`".
+    """
+
+    name: str
+    label: str
+    max_weight: float
+    beta_dynamic: float
+    beta_constant: float | None
+    description: str
+
+    @property
+    def uses_tau(self) -> bool:
+        return self.beta_dynamic > 0
+
+
+ALGORITHMS: dict[str, Algorithm] = {
+    a.name: a
+    for a in (
+        Algorithm("dqn", "DQN", 1.0, 0.0, 0.0, "max target, no Sarsa (Eq. 4)"),
+        Algorithm("dsn", "DSN", 0.0, 0.0, 1.0, "Deep Sarsa target only (β = 1)"),
+        Algorithm("vbdsqn", "VBDSQN", 0.0, 1.0, 0.0, "double target mixed with Sarsa by value-difference β (Table 1)"),
+        Algorithm("ddqn", "DDQN", 0.0, 0.0, 0.0, "double-estimator target, no Sarsa"),
+        Algorithm("mix", "Fixed-β mix", 0.0, 0.0, None, "double target mixed with Sarsa by the constant `fixed_beta`"),
+    )
+}
+
+MATMUL_DTYPES = ("float32", "bfloat16")
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """Everything that defines an experiment. Frozen: derive, never mutate.
+
+    The runs of an experiment are `algorithms × τ values × seeds`; τ values only
+    multiply algorithms that use τ (VBDSQN), whose τ values are `tau` followed by
+    `tau_sweep`.
+    """
+
+    name: str = "experiment"
+    env: str = "CartPole-v1"
+    algorithms: tuple[str, ...] = ("dqn", "dsn", "vbdsqn")
+    seeds: int = 10
+    seed: int = 0
+    total_steps: int = 100_000
+    # Agent (paper, Section 3).
+    hidden: tuple[int, ...] = (100, 100)
+    lr: float = 1e-4
+    adam_b1: float = 0.95
+    adam_b2: float = 0.999
+    adam_eps: float = 1e-8
+    max_grad_norm: float = 10.0
+    gamma: float = 0.99
+    tau: float = 5.0
+    tau_sweep: tuple[float, ...] = ()
+    fixed_beta: float = 0.5
+    eps_start: float = 0.5
+    eps_end: float = 0.01
+    eps_decay_steps: int | None = None
+    buffer_size: int = 10_000
+    batch_size: int = 32
+    learning_starts: int = 1_000
+    target_period: int = 300
+    # Evaluation (greedy unless eval_epsilon > 0).
+    eval_every_episodes: int = 100
+    eval_episodes: int = 10
+    eval_every_steps: int = 0
+    eval_final: bool = True
+    eval_epsilon: float = 0.0
+    # Execution: what sets shapes and loop lengths of the compiled chunk.
+    chunk_steps: int = 10_000
+    eval_slots: int = 4
+    episode_slots: int = 256
+    matmul_dtype: str = "float32"
+
+    def __post_init__(self) -> None:
+        validate(self)
+
+    @property
+    def decay_steps(self) -> int:
+        """Steps over which ε decays linearly: the paper's N, total training steps."""
+        return self.total_steps if self.eps_decay_steps is None else self.eps_decay_steps
+
+    @property
+    def taus(self) -> tuple[float, ...]:
+        """τ values of τ-using algorithms: `tau` first, then the sweep, without repeats."""
+        return tuple(dict.fromkeys((float(self.tau), *map(float, self.tau_sweep))))
+
+    def replace(self, **changes: Any) -> "Config":
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain-Python values (lists, not tuples) suitable for YAML / JSON."""
+        out = dataclasses.asdict(self)
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in out.items()}
+
+
+FIELDS: dict[str, dataclasses.Field] = {f.name: f for f in dataclasses.fields(Config)}
+_HINTS = typing.get_type_hints(Config)
+
+
+def _fail(source: str, message: str) -> typing.NoReturn:
+    raise ConfigError(f"{source}: {message}")
+
+
+def validate(config: Config, source: str = "config") -> None:
+    """Raises ConfigError naming the first key whose value is out of range."""
+    c = config
+
+    def need(ok: bool, key: str, allowed: str) -> None:
+        if not ok:
+            _fail(source, f"`{key}` is {getattr(c, key)!r}, but it must be {allowed}.")
+
+    if c.env not in envs.names():
+        _fail(source, f"unknown env {c.env!r}; valid envs are: {', '.join(envs.names())}.")
+    need(len(c.algorithms) > 0, "algorithms", "a non-empty list")
+    for name in c.algorithms:
+        if name not in ALGORITHMS:
+            _fail(source, f"unknown algorithm {name!r} in `algorithms`; valid algorithms are: {', '.join(ALGORITHMS)}.")
+    need(len(set(c.algorithms)) == len(c.algorithms), "algorithms", "a list without repeats")
+    need(c.seeds >= 1, "seeds", "at least 1")
+    need(c.seed >= 0, "seed", "a non-negative integer")
+    need(c.total_steps >= 1, "total_steps", "at least 1")
+    need(all(h >= 1 for h in c.hidden), "hidden", "a list of positive layer widths")
+    need(c.lr > 0 and math.isfinite(c.lr), "lr", "a positive number")
+    need(0 <= c.adam_b1 < 1, "adam_b1", "in [0, 1)")
+    need(0 <= c.adam_b2 < 1, "adam_b2", "in [0, 1)")
+    need(c.adam_eps > 0, "adam_eps", "positive")
+    need(c.max_grad_norm > 0, "max_grad_norm", "positive")
+    need(0 <= c.gamma <= 1, "gamma", "in [0, 1]")
+    need(c.tau > 0 and math.isfinite(c.tau), "tau", "a positive number (τ > 0)")
+    need(all(t > 0 and math.isfinite(t) for t in c.tau_sweep), "tau_sweep", "a list of positive numbers (τ > 0)")
+    need(0 <= c.fixed_beta <= 1, "fixed_beta", "in [0, 1]")
+    need(0 <= c.eps_start <= 1, "eps_start", "in [0, 1]")
+    need(0 <= c.eps_end <= 1, "eps_end", "in [0, 1]")
+    need(c.eps_decay_steps is None or c.eps_decay_steps >= 1, "eps_decay_steps", "at least 1, or null for total_steps")
+    need(0 <= c.eval_epsilon <= 1, "eval_epsilon", "in [0, 1]")
+    need(c.buffer_size >= 1, "buffer_size", "at least 1")
+    need(c.batch_size >= 1, "batch_size", "at least 1")
+    if c.batch_size > c.buffer_size:
+        _fail(source, f"`batch_size` is {c.batch_size}, larger than `buffer_size` {c.buffer_size}; it must be at most the buffer size.")
+    need(c.learning_starts >= 0, "learning_starts", "non-negative")
+    need(c.target_period >= 1, "target_period", "at least 1")
+    need(c.eval_every_episodes >= 0, "eval_every_episodes", "non-negative (0 turns episode-based evaluation off)")
+    need(c.eval_episodes >= 1, "eval_episodes", "at least 1")
+    need(c.eval_every_steps >= 0, "eval_every_steps", "non-negative (0 turns step-based evaluation off)")
+    need(c.chunk_steps >= 1, "chunk_steps", "at least 1")
+    need(c.eval_slots >= 2, "eval_slots", "at least 2")
+    need(c.episode_slots >= 2, "episode_slots", "at least 2")
+    need(c.matmul_dtype in MATMUL_DTYPES, "matmul_dtype", f"one of {', '.join(MATMUL_DTYPES)}")
+
+
+# ---------------------------------------------------------------------------------
+# Loading: dict / YAML / `key=value` overrides -> Config, with one-sentence errors.
+
+
+def _is_number_string(value: str) -> bool:
+    try:
+        float(value)
+    except ValueError:
+        return False
+    return True
+
+
+def _coerce(key: str, value: Any, hint: Any, source: str) -> Any:
+    """Converts a YAML value to the field's type, or raises ConfigError.
+
+    PyYAML reads `1e-4` and `1e6` (no dot) as strings, so numeric strings are
+    accepted for numbers; an integer field accepts a float only if it is integral.
+    """
+    origin = typing.get_origin(hint)
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(hint)
+        if value is None and type(None) in args:
+            return None
+        (inner,) = [a for a in args if a is not type(None)]
+        return _coerce(key, value, inner, source)
+    if origin is tuple:
+        (item, _) = typing.get_args(hint)
+        if isinstance(value, (str, int, float)) and not isinstance(value, bool) and item is not str:
+            value = [value]
+        if isinstance(value, str) and item is str:
+            value = [value]
+        if not isinstance(value, (list, tuple)):
+            _fail(source, f"`{key}` must be a list of {item.__name__}, not {value!r}.")
+        return tuple(_coerce(f"{key}[{i}]", v, item, source) for i, v in enumerate(value))
+    if hint is bool:
+        if isinstance(value, bool):
+            return value
+        _fail(source, f"`{key}` must be true or false, not {value!r}.")
+    if hint is int:
+        if isinstance(value, str) and _is_number_string(value):
+            value = float(value)
+        if isinstance(value, float) and value.is_integer():
+            value = int(value)
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        _fail(source, f"`{key}` must be an integer, not {value!r}.")
+    if hint is float:
+        if isinstance(value, str) and _is_number_string(value):
+            value = float(value)
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        _fail(source, f"`{key}` must be a number, not {value!r}.")
+    if hint is str:
+        if isinstance(value, str):
+            return value
+        _fail(source, f"`{key}` must be a string, not {value!r}.")
+    raise TypeError(f"unsupported field type {hint!r} for {key}")
+
+
+def _check_key(key: str, source: str) -> None:
+    if key not in FIELDS:
+        close = difflib.get_close_matches(key, FIELDS, n=1, cutoff=0.5)
+        hint = f"; did you mean `{close[0]}`?" if close else f"; valid keys are: {', '.join(FIELDS)}."
+        _fail(source, f"unknown key `{key}`{hint}")
+
+
+def from_dict(values: Mapping[str, Any], source: str = "config", base: Config | None = None) -> Config:
+    """Builds a validated Config from plain values (as YAML gives them) over `base`."""
+    if not isinstance(values, Mapping):
+        _fail(source, f"the top level must be a mapping of keys to values, not {type(values).__name__}.")
+    changes = {}
+    for key, value in values.items():
+        key = str(key)
+        _check_key(key, source)
+        changes[key] = _coerce(key, value, _HINTS[key], source)
+    base = base or Config()
+    try:
+        return dataclasses.replace(base, **changes)
+    except ConfigError as err:
+        # Re-attribute range errors raised in __post_init__ to this source.
+        message = str(err).split(": ", 1)[1]
+        raise ConfigError(f"{source}: {message}") from None
+
+
+def parse_overrides(pairs: Sequence[str]) -> dict[str, Any]:
+    """Parses `key=value` strings; values are YAML (`seeds=4`, `algorithms=[dqn,vbdsqn]`)."""
+    out: dict[str, Any] = {}
+    for pair in pairs:
+        if "=" not in pair:
+            _fail("--set", f"`{pair}` is not of the form key=value.")
+        key, text = pair.split("=", 1)
+        key = key.strip()
+        try:
+            out[key] = yaml.safe_load(text) if text.strip() else None
+        except yaml.YAMLError:
+            _fail("--set", f"the value of `{key}` is not valid YAML: {text!r}.")
+    return out
+
+
+def load(path: str | Path, overrides: Sequence[str] = ()) -> Config:
+    """Reads a YAML config file, applies `key=value` overrides, validates.
+
+    A config's `name` defaults to the file's stem.
+    """
+    path = Path(path)
+    source = str(path)
+    if not path.is_file():
+        _fail(source, "no such config file.")
+    try:
+        values = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as err:
+        mark = getattr(err, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        problem = getattr(err, "problem", None) or "cannot be parsed"
+        _fail(source, f"malformed YAML{where}: {problem}.")
+    if isinstance(values, Mapping) and "name" not in values:
+        values = {"name": path.stem, **values}
+    config = from_dict(values, source)
+    if overrides:
+        config = from_dict(parse_overrides(overrides), "--set", base=config)
+    return config

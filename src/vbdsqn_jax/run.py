@@ -1,0 +1,114 @@
+"""Running an experiment from the host: the chunk loop, progress, results.
+
+    >>> from vbdsqn_jax import Config, run_experiment
+    >>> results = run_experiment(Config(env="CartPole-v1", seeds=4, total_steps=50_000))
+    >>> results.evaluations()          # tidy DataFrame, one row per run × evaluation
+    >>> results.eval_mean()            # [run, point] array
+
+The host calls the same compiled chunk again and again; between chunks it gathers
+metrics, updates the progress bar and (in `vbdsqn_jax.sweep`) writes checkpoints.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Callable
+
+import jax
+import numpy as np
+from tqdm.auto import tqdm
+
+from vbdsqn_jax.config import ALGORITHMS, Config
+from vbdsqn_jax.results import Records, Results
+from vbdsqn_jax.train import ChunkMetrics, Experiment, TrainState
+
+
+class Runner:
+    """An experiment in progress: the compiled Experiment, its state and its records."""
+
+    def __init__(self, config: Config, state: TrainState | None = None, records: Records | None = None):
+        self.experiment = Experiment(config)
+        self.config = config
+        self.state = self.experiment.init() if state is None else state
+        self.records = Records() if records is None else records
+        self.compile_seconds: float | None = None
+
+    @property
+    def env_step(self) -> int:
+        return int(self.state.step[0])
+
+    @property
+    def done(self) -> bool:
+        return self.env_step >= self.config.total_steps
+
+    def run_chunk(self) -> ChunkMetrics:
+        """Runs one compiled chunk and records its metrics."""
+        first = self.compile_seconds is None
+        start = time.perf_counter()
+        self.state, metrics = self.experiment.run_chunk(self.state)
+        metrics = jax.device_get(metrics)
+        if first:
+            self.compile_seconds = time.perf_counter() - start
+        self.records.add_chunk(metrics, self.env_step)
+        return metrics
+
+    def results(self) -> Results:
+        return Results(self.config, self.experiment.runs, self.records)
+
+    def latest_scores(self) -> dict[str, float]:
+        """Mean of each algorithm's runs' latest evaluation return (for progress bars)."""
+        r = self.records
+        if not r.eval_run:
+            return {}
+        latest: dict[int, float] = {}
+        for run, returns in zip(r.eval_run, r.eval_returns):
+            latest[run] = float(np.mean(returns))
+        by_algo: dict[str, list[float]] = {}
+        for run, score in latest.items():
+            by_algo.setdefault(ALGORITHMS[self.experiment.runs[run].algorithm].label, []).append(score)
+        return {k: float(np.mean(v)) for k, v in by_algo.items()}
+
+
+def run_experiment(
+    config: Config,
+    *,
+    progress: bool = True,
+    on_chunk: Callable[[Runner], None] | None = None,
+    runner: Runner | None = None,
+) -> Results:
+    """Trains every run of `config` to `total_steps` and returns the Results.
+
+    Args:
+      config: the experiment.
+      progress: show a progress bar (env steps per run, steps/s summed over runs,
+        ETA, latest mean evaluation return per algorithm).
+      on_chunk: called with the Runner after every chunk (checkpointing, logging);
+        it may raise to stop.
+      runner: continue this Runner (e.g. restored from a checkpoint) instead of a new one.
+    """
+    runner = runner or Runner(config)
+    total = config.total_steps
+    num_runs = runner.experiment.num_runs
+    bar = tqdm(
+        total=total,
+        initial=runner.env_step,
+        unit="step",
+        desc=f"{config.name} ({num_runs} runs)",
+        disable=not progress,
+        dynamic_ncols=True,
+    )
+    try:
+        while not runner.done:
+            before = runner.env_step
+            runner.run_chunk()
+            bar.update(runner.env_step - before)
+            scores = runner.latest_scores()
+            bar.set_postfix_str(
+                " ".join(f"{k}={v:.1f}" for k, v in scores.items()) + f" | {num_runs} runs",
+                refresh=False,
+            )
+            if on_chunk is not None:
+                on_chunk(runner)
+    finally:
+        bar.close()
+    return runner.results()

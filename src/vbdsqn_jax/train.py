@@ -1,0 +1,528 @@
+"""The trainer: every run of an experiment in one jit-compiled, vmapped program.
+
+Shape of the program (DESIGN.md):
+
+  Config ─► static part (shapes, loop lengths, env id: closed over)
+         └► HParams (traced leaves, leading [run] axis: algorithm coefficients, τ, seed, …)
+
+  run_chunk(state[run], hparams[run]) = jit(
+      while_loop(vmap(env_step)) until `chunk_steps` steps, the step budget, or a
+      per-run log is full; then vmap(evaluate snapshots) )
+
+The host only calls `Experiment.run_chunk` again and again; it never steps an
+environment or an agent itself. Algorithms differ only by traced scalars
+(`losses.mixed_td_errors`), so DQN, DSN and VBDSQN runs share every instruction.
+
+Evaluation: a run's greedy policy is evaluated every `eval_every_episodes` of its own
+training episodes (and/or every `eval_every_steps` env steps, and at the end). Runs
+cross those boundaries at different steps, so the step copies the parameters into a
+per-run snapshot slot when it crosses one, and the snapshots are evaluated, vmapped,
+at the end of the chunk. A chunk ends early when any run's snapshot slots or episode
+log would overflow, so nothing is ever dropped.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable, NamedTuple
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+
+from vbdsqn_jax import buffer as replay
+from vbdsqn_jax import envs, losses
+from vbdsqn_jax.config import ALGORITHMS, Config
+from vbdsqn_jax.networks import QNetwork
+
+# Bits of `EvalSlots.flags`: why a snapshot was taken.
+EVAL_BY_EPISODE = 1
+EVAL_BY_STEP = 2
+EVAL_FINAL = 4
+
+
+@struct.dataclass
+class HParams:
+    """Per-run numbers, all traced. Every leaf has shape [] per run ([run] stacked)."""
+
+    seed: jax.Array  # int32: run key = fold_in(key(config.seed), seed)
+    lr: jax.Array
+    adam_b1: jax.Array
+    adam_b2: jax.Array
+    adam_eps: jax.Array
+    max_grad_norm: jax.Array
+    gamma: jax.Array
+    tau: jax.Array
+    max_weight: jax.Array  # weight of the DQN max target in y_off
+    beta_dynamic: jax.Array  # 1: β from value difference (VBDSQN)
+    beta_constant: jax.Array  # β when beta_dynamic = 0
+    eps_start: jax.Array
+    eps_end: jax.Array
+    eps_decay_steps: jax.Array
+    learning_starts: jax.Array  # int32
+    target_period: jax.Array  # int32
+    eval_epsilon: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class RunSpec:
+    """What distinguishes one run; `tau` is None for algorithms that do not use τ."""
+
+    index: int
+    algorithm: str
+    tau: float | None
+    seed: int
+
+
+@struct.dataclass
+class EvalSlots:
+    """Parameter snapshots waiting for evaluation. Leaves [slots, ...] per run."""
+
+    params: Any
+    episode: jax.Array  # int32 [slots]: training episodes completed at the snapshot
+    env_step: jax.Array  # int32 [slots]: env steps done at the snapshot
+    flags: jax.Array  # int32 [slots]: EVAL_* bits
+    count: jax.Array  # int32 []: slots in use
+
+
+@struct.dataclass
+class EpisodeLog:
+    """Training episodes completed during the current chunk. Leaves [slots] per run."""
+
+    returns: jax.Array
+    lengths: jax.Array  # int32
+    end_step: jax.Array  # int32: env step at which the episode ended
+    count: jax.Array  # int32 []
+
+
+@struct.dataclass
+class Diagnostics:
+    """Sums over the gradient updates of the current chunk (per run, shape [])."""
+
+    updates: jax.Array
+    loss: jax.Array
+    beta: jax.Array
+    q_taken: jax.Array  # mean Q(s_j, a_j) of the minibatch: watches over-estimation
+
+
+@struct.dataclass
+class TrainState:
+    """Everything that changes during training, for one run ([run, ...] stacked)."""
+
+    params: Any
+    target_params: Any
+    opt_state: Any
+    buffer: replay.ReplayBuffer
+    env_state: Any
+    obs: jax.Array
+    key: jax.Array
+    step: jax.Array  # int32: env steps done
+    episodes: jax.Array  # int32: training episodes completed
+    episode_return: jax.Array
+    episode_length: jax.Array  # int32
+    eval_slots: EvalSlots
+    episode_log: EpisodeLog
+    diagnostics: Diagnostics
+
+
+class ChunkMetrics(NamedTuple):
+    """What one chunk returns to the host. Leading axes: [run, ...].
+
+    eval_returns [run, eval_slots, eval_episodes]; eval_episode, eval_env_step,
+    eval_flags [run, eval_slots]; eval_count [run] (slots valid, first ones).
+    episode_returns, episode_lengths, episode_end_step [run, episode_slots];
+    episode_count [run]. updates, loss_sum, beta_sum, q_sum [run].
+    """
+
+    eval_returns: jax.Array
+    eval_episode: jax.Array
+    eval_env_step: jax.Array
+    eval_flags: jax.Array
+    eval_count: jax.Array
+    episode_returns: jax.Array
+    episode_lengths: jax.Array
+    episode_end_step: jax.Array
+    episode_count: jax.Array
+    updates: jax.Array
+    loss_sum: jax.Array
+    beta_sum: jax.Array
+    q_sum: jax.Array
+
+
+def run_specs(config: Config) -> tuple[RunSpec, ...]:
+    """The runs axis: algorithms × τ values (τ-using algorithms only) × seeds."""
+    specs = []
+    for name in config.algorithms:
+        taus = config.taus if ALGORITHMS[name].uses_tau else (None,)
+        for tau in taus:
+            for seed in range(config.seeds):
+                specs.append(RunSpec(len(specs), name, tau, seed))
+    return tuple(specs)
+
+
+def make_hparams(config: Config, runs: tuple[RunSpec, ...]) -> HParams:
+    """Stacks the traced numbers of every run: leaves of shape [run]."""
+    rows = []
+    for run in runs:
+        algo = ALGORITHMS[run.algorithm]
+        beta_constant = config.fixed_beta if algo.beta_constant is None else algo.beta_constant
+        rows.append(
+            dict(
+                seed=run.seed,
+                lr=config.lr,
+                adam_b1=config.adam_b1,
+                adam_b2=config.adam_b2,
+                adam_eps=config.adam_eps,
+                max_grad_norm=config.max_grad_norm,
+                gamma=config.gamma,
+                # τ-free algorithms still get a finite τ: their β term is multiplied by 0.
+                tau=config.tau if run.tau is None else run.tau,
+                max_weight=algo.max_weight,
+                beta_dynamic=algo.beta_dynamic,
+                beta_constant=beta_constant,
+                eps_start=config.eps_start,
+                eps_end=config.eps_end,
+                eps_decay_steps=config.decay_steps,
+                learning_starts=config.learning_starts,
+                target_period=config.target_period,
+                eval_epsilon=config.eval_epsilon,
+            )
+        )
+    int_fields = {"seed", "learning_starts", "target_period"}
+    columns = {
+        f.name: jnp.asarray(
+            np.array([r[f.name] for r in rows]), jnp.int32 if f.name in int_fields else jnp.float32
+        )
+        for f in dataclasses.fields(HParams)
+    }
+    return HParams(**columns)
+
+
+def epsilon(hp: HParams, step: jax.Array) -> jax.Array:
+    """Linear ε from eps_start to eps_end over eps_decay_steps, then constant (Section 3)."""
+    frac = jnp.clip(step.astype(jnp.float32) / hp.eps_decay_steps, 0.0, 1.0)
+    return hp.eps_start + frac * (hp.eps_end - hp.eps_start)
+
+
+def epsilon_greedy(key: jax.Array, q: jax.Array, eps: jax.Array) -> jax.Array:
+    """ε-greedy actions for Q-values [..., A] -> int32 [...] (Table 1, steps 5 and 11)."""
+    k_explore, k_action = jax.random.split(key)
+    shape = q.shape[:-1]
+    random_action = jax.random.randint(k_action, shape, 0, q.shape[-1])
+    explore = jax.random.uniform(k_explore, shape) < eps
+    return jnp.where(explore, random_action, jnp.argmax(q, axis=-1)).astype(jnp.int32)
+
+
+def make_optimizer(hp: HParams) -> optax.GradientTransformation:
+    """Adam after global-norm clipping (Section 3), built from traced numbers.
+
+    `optax.adam(lr)` with the learning rate folded into the chain, so lr, β1, β2 and
+    the clip norm can differ per run inside one vmapped program; the optimizer state
+    does not depend on them.
+    """
+    return optax.chain(
+        optax.clip_by_global_norm(hp.max_grad_norm),
+        optax.scale_by_adam(b1=hp.adam_b1, b2=hp.adam_b2, eps=hp.adam_eps),
+        optax.scale_by_learning_rate(hp.lr),
+    )
+
+
+def _select(pred: jax.Array, on_true: Any, on_false: Any) -> Any:
+    return jax.tree.map(lambda a, b: jnp.where(pred, a, b), on_true, on_false)
+
+
+def _write_slot(store: Any, index: jax.Array, value: Any, pred: jax.Array) -> Any:
+    """store[index] = value where pred, for every leaf of a pytree of [slots, ...]."""
+    return jax.tree.map(
+        lambda s, v: s.at[index].set(jnp.where(pred, v, s[index])), store, value
+    )
+
+
+class Experiment:
+    """A compiled experiment: the runs, their hyper-parameters and the chunk function.
+
+    Attributes:
+      config: the Config.
+      runs: one RunSpec per run, in the order of the [run] axis.
+      hparams: HParams with leaves [run].
+      env, env_params: the gymnax environment.
+      network: the QNetwork.
+    """
+
+    def __init__(self, config: Config):
+        self.config = config
+        self.runs = run_specs(config)
+        self.hparams = make_hparams(config, self.runs)
+        self.env, self.env_params = envs.make(config.env)
+        self.num_actions = self.env.action_space(self.env_params).n
+        obs_shape = self.env.observation_space(self.env_params).shape
+        self.obs_shape = tuple(obs_shape)
+        self.network = QNetwork(
+            num_actions=self.num_actions,
+            hidden=tuple(config.hidden),
+            matmul_dtype=jnp.dtype(config.matmul_dtype),
+        )
+        self.max_episode_steps = int(self.env_params.max_steps_in_episode)
+        self._init = jax.jit(jax.vmap(self._init_run))
+        self._chunk = jax.jit(self._run_chunk, donate_argnums=(0,))
+
+    @property
+    def num_runs(self) -> int:
+        return len(self.runs)
+
+    # -- public API -------------------------------------------------------------
+
+    def init(self) -> TrainState:
+        """The initial TrainState of every run (leaves [run, ...])."""
+        return self._init(self.hparams)
+
+    def run_chunk(self, state: TrainState) -> tuple[TrainState, ChunkMetrics]:
+        """Advances every run by up to `chunk_steps` env steps, then evaluates.
+
+        The input state is donated (its buffers are reused): do not use it again.
+        """
+        return self._chunk(state, self.hparams)
+
+    def done(self, state: TrainState) -> bool:
+        return int(state.step[0]) >= self.config.total_steps
+
+    # -- one run ------------------------------------------------------------------
+
+    def _init_run(self, hp: HParams) -> TrainState:
+        c = self.config
+        key = jax.random.fold_in(jax.random.key(c.seed), hp.seed)
+        key, k_net, k_env = jax.random.split(key, 3)
+        params = self.network.init(k_net, jnp.zeros(self.obs_shape, jnp.float32))
+        obs, env_state = self.env.reset(k_env, self.env_params)
+        slots = EvalSlots(
+            params=jax.tree.map(lambda p: jnp.zeros((c.eval_slots, *p.shape), p.dtype), params),
+            episode=jnp.zeros((c.eval_slots,), jnp.int32),
+            env_step=jnp.zeros((c.eval_slots,), jnp.int32),
+            flags=jnp.zeros((c.eval_slots,), jnp.int32),
+            count=jnp.int32(0),
+        )
+        # The untrained policy is evaluation point 0 of both schedules.
+        first_flags = (EVAL_BY_EPISODE if c.eval_every_episodes > 0 else 0) | (
+            EVAL_BY_STEP if c.eval_every_steps > 0 else 0
+        )
+        slots = self._snapshot(slots, params, jnp.int32(0), jnp.int32(0), jnp.int32(first_flags))
+        return TrainState(
+            params=params,
+            target_params=params,
+            opt_state=make_optimizer(hp).init(params),
+            buffer=replay.init(c.buffer_size, self.obs_shape),
+            env_state=env_state,
+            obs=obs.astype(jnp.float32),
+            key=key,
+            step=jnp.int32(0),
+            episodes=jnp.int32(0),
+            episode_return=jnp.float32(0.0),
+            episode_length=jnp.int32(0),
+            eval_slots=slots,
+            episode_log=self._empty_log(),
+            diagnostics=Diagnostics(*(jnp.float32(0.0) for _ in range(4))),
+        )
+
+    def _empty_log(self) -> EpisodeLog:
+        n = self.config.episode_slots
+        return EpisodeLog(
+            returns=jnp.zeros((n,), jnp.float32),
+            lengths=jnp.zeros((n,), jnp.int32),
+            end_step=jnp.zeros((n,), jnp.int32),
+            count=jnp.int32(0),
+        )
+
+    @staticmethod
+    def _snapshot(slots: EvalSlots, params, episode, env_step, flags) -> EvalSlots:
+        take = flags != 0
+        i = jnp.minimum(slots.count, slots.episode.shape[0] - 1)
+        return EvalSlots(
+            params=_write_slot(slots.params, i, params, take),
+            episode=_write_slot(slots.episode, i, episode, take),
+            env_step=_write_slot(slots.env_step, i, env_step, take),
+            flags=_write_slot(slots.flags, i, flags, take),
+            count=slots.count + take.astype(jnp.int32),
+        )
+
+    def _loss(self, params, target_params, batch: replay.Transition, key, hp: HParams, eps):
+        """MSE of the mixed TD error on a minibatch (Table 1, steps 9–15). Returns (loss, aux)."""
+        q_tm1 = self.network.apply(params, batch.obs)  # [B, A]
+        q_t_selector = jax.lax.stop_gradient(self.network.apply(params, batch.next_obs))
+        q_t_value = self.network.apply(target_params, batch.next_obs)
+        a_t = epsilon_greedy(key, q_t_selector, eps)  # step 11: redrawn at update time
+        discount_t = hp.gamma * (1.0 - batch.terminated.astype(jnp.float32))
+        td, beta = losses.mixed_td_errors(
+            q_tm1, batch.action, batch.reward, discount_t, q_t_value, q_t_selector, a_t,
+            hp.tau, hp.beta_dynamic, hp.beta_constant, hp.max_weight,
+        )
+        q_taken = jnp.take_along_axis(q_tm1, batch.action[:, None], axis=1)
+        return losses.mse_loss(td), (jnp.mean(beta), jnp.mean(q_taken))
+
+    def _env_step(self, state: TrainState, hp: HParams) -> TrainState:
+        """One iteration of Table 1's inner loop for one run (steps 5–16)."""
+        c = self.config
+        key, k_act, k_env, k_sample, k_next = jax.random.split(state.key, 5)
+        eps = epsilon(hp, state.step)
+
+        # Steps 5–8: act ε-greedily, step the env (auto-reset), store the transition.
+        q = self.network.apply(state.params, state.obs)
+        action = epsilon_greedy(k_act, q, eps)
+        obs, env_state, reward, terminated, truncated, info = self.env.step(
+            k_env, state.env_state, action, self.env_params
+        )
+        reward = reward.astype(jnp.float32)
+        row = replay.Transition(
+            obs=state.obs,
+            action=action,
+            reward=reward,
+            # On truncation `obs` is already the next episode's first observation; the
+            # bootstrap must use the pre-reset one.
+            next_obs=info["final_observation"].astype(jnp.float32),
+            terminated=terminated,
+        )
+        buffer = replay.add(state.buffer, row)
+        step = state.step + 1
+
+        # Steps 9–15: one Adam step on the mixed-target MSE, once learning has started.
+        batch = replay.sample(buffer, k_sample, c.batch_size)
+        (loss, (beta, q_taken)), grads = jax.value_and_grad(self._loss, has_aux=True)(
+            state.params, state.target_params, batch, k_next, hp, eps
+        )
+        updates, opt_state = make_optimizer(hp).update(grads, state.opt_state, state.params)
+        new_params = optax.apply_updates(state.params, updates)
+        learn = step >= jnp.maximum(hp.learning_starts, 1)
+        params = _select(learn, new_params, state.params)
+        opt_state = _select(learn, opt_state, state.opt_state)
+        learned = learn.astype(jnp.float32)
+        d = state.diagnostics
+        diagnostics = Diagnostics(
+            updates=d.updates + learned,
+            loss=d.loss + learned * loss,
+            beta=d.beta + learned * beta,
+            q_taken=d.q_taken + learned * q_taken,
+        )
+
+        # Step 16: hard target copy every C steps.
+        target_params = _select(step % hp.target_period == 0, params, state.target_params)
+
+        # Episode bookkeeping and the evaluation schedule.
+        done = jnp.logical_or(terminated, truncated)
+        episode_return = state.episode_return + reward
+        episode_length = state.episode_length + 1
+        log = state.episode_log
+        log = EpisodeLog(
+            returns=_write_slot(log.returns, log.count, episode_return, done),
+            lengths=_write_slot(log.lengths, log.count, episode_length, done),
+            end_step=_write_slot(log.end_step, log.count, step, done),
+            count=log.count + done.astype(jnp.int32),
+        )
+        episodes = state.episodes + done.astype(jnp.int32)
+        flags = jnp.int32(0)
+        if c.eval_every_episodes > 0:
+            by_episode = done & (episodes % c.eval_every_episodes == 0)
+            flags |= jnp.where(by_episode, EVAL_BY_EPISODE, 0)
+        if c.eval_every_steps > 0:
+            flags |= jnp.where(step % c.eval_every_steps == 0, EVAL_BY_STEP, 0)
+        if c.eval_final:
+            flags |= jnp.where(step == c.total_steps, EVAL_FINAL, 0)
+        slots = self._snapshot(state.eval_slots, params, episodes, step, flags)
+
+        return TrainState(
+            params=params,
+            target_params=target_params,
+            opt_state=opt_state,
+            buffer=buffer,
+            env_state=env_state,
+            obs=obs.astype(jnp.float32),
+            key=key,
+            step=step,
+            episodes=episodes,
+            episode_return=jnp.where(done, 0.0, episode_return),
+            episode_length=jnp.where(done, 0, episode_length),
+            eval_slots=slots,
+            episode_log=log,
+            diagnostics=diagnostics,
+        )
+
+    def _evaluate(self, slots: EvalSlots, key: jax.Array, hp: HParams) -> jax.Array:
+        """Returns of `eval_episodes` episodes per snapshot slot: [slots, eval_episodes].
+
+        Unused slots (index >= count) start finished and score 0; every episode ends
+        by the env's time limit, so the loop is bounded.
+        """
+        c = self.config
+        n_slots, n_eps = c.eval_slots, c.eval_episodes
+        keys = jax.random.split(key, (n_slots, n_eps))
+        reset_keys, step_keys = jax.vmap(jax.vmap(jax.random.split, out_axes=1), out_axes=1)(keys)
+        obs, env_state = jax.vmap(jax.vmap(self.env.reset, in_axes=(0, None)), in_axes=(0, None))(
+            reset_keys, self.env_params
+        )
+        used = jnp.arange(n_slots) < slots.count
+        alive = jnp.broadcast_to(used[:, None], (n_slots, n_eps))
+        returns = jnp.zeros((n_slots, n_eps), jnp.float32)
+        policy = jax.vmap(self.network.apply)  # per slot: [n_eps, obs] -> [n_eps, A]
+        per_episode = lambda f: jax.vmap(jax.vmap(f, in_axes=(0, 0, 0, None)), in_axes=(0, 0, 0, None))
+        env_step = per_episode(self.env.step)
+        act = jax.vmap(jax.vmap(epsilon_greedy, in_axes=(0, 0, None)), in_axes=(0, 0, None))
+
+        def body(carry):
+            obs, env_state, keys, alive, returns = carry
+            keys, k_act, k_env = jnp.moveaxis(jax.vmap(jax.vmap(lambda k: jax.random.split(k, 3)))(keys), 2, 0)
+            q = policy(slots.params, obs.astype(jnp.float32))
+            action = act(k_act, q, hp.eval_epsilon)
+            obs, env_state, reward, terminated, truncated, _ = env_step(
+                k_env, env_state, action, self.env_params
+            )
+            returns = returns + jnp.where(alive, reward, 0.0)
+            alive = alive & ~(terminated | truncated)
+            return obs, env_state, keys, alive, returns
+
+        carry = (obs, env_state, step_keys, alive, returns)
+        carry = jax.lax.while_loop(lambda carry: jnp.any(carry[3]), body, carry)
+        return carry[4]
+
+    # -- the compiled chunk ---------------------------------------------------------
+
+    def _run_chunk(self, state: TrainState, hparams: HParams) -> tuple[TrainState, ChunkMetrics]:
+        c = self.config
+        start = state.step[0]
+        state = state.replace(
+            episode_log=jax.vmap(lambda _: self._empty_log())(state.step),
+            diagnostics=jax.tree.map(jnp.zeros_like, state.diagnostics),
+        )
+        step_all = jax.vmap(self._env_step)
+
+        def keep_going(carry):
+            s = carry
+            room = jnp.all(s.eval_slots.count < c.eval_slots) & jnp.all(
+                s.episode_log.count < c.episode_slots
+            )
+            return (s.step[0] - start < c.chunk_steps) & (s.step[0] < c.total_steps) & room
+
+        state = jax.lax.while_loop(keep_going, lambda s: step_all(s, hparams), state)
+
+        keys = jax.vmap(jax.random.split)(state.key)
+        state = state.replace(key=keys[:, 0])
+        slots = state.eval_slots
+        eval_returns = jax.vmap(self._evaluate)(slots, keys[:, 1], hparams)
+        log, diag = state.episode_log, state.diagnostics
+        metrics = ChunkMetrics(
+            eval_returns=eval_returns,
+            eval_episode=slots.episode,
+            eval_env_step=slots.env_step,
+            eval_flags=slots.flags,
+            eval_count=slots.count,
+            episode_returns=log.returns,
+            episode_lengths=log.lengths,
+            episode_end_step=log.end_step,
+            episode_count=log.count,
+            updates=diag.updates,
+            loss_sum=diag.loss,
+            beta_sum=diag.beta,
+            q_sum=diag.q_taken,
+        )
+        state = state.replace(eval_slots=slots.replace(count=jnp.zeros_like(slots.count)))
+        return state, metrics
