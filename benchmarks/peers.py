@@ -47,6 +47,9 @@ sys.path.insert(0, str(HERE))
 import roofline  # noqa: E402
 
 ALL_SYSTEMS = ("rejax", "rejax+uniform", "sb3", "sb3x2", "vbdsqn-dqn", "vbdsqn-vbdsqn")
+# Also accepted: "REF:vbdsqn-ALG", our trainer as committed at git ref REF (e.g.
+# "main:vbdsqn-vbdsqn"), exported with `git archive` and put first on PYTHONPATH, so
+# a change can be compared with its baseline in the same invocation.
 
 
 # ----------------------------------------------------------------------------- venvs
@@ -76,9 +79,23 @@ def _parse(out: str) -> list[dict]:
     return [json.loads(line[len("@@RESULT "):]) for line in out.splitlines() if line.startswith("@@RESULT ")]
 
 
-def run_worker(python: Path, script: str, args: dict, timeout: float = 1800) -> list[dict]:
+def source_at(ref: str) -> Path:
+    """src/ of this repository at git `ref`, exported under benchmarks/.venvs/ (ignored by git)."""
+    sha = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", ref], check=True, capture_output=True,
+                         text=True).stdout.strip()
+    dest = VENVS / f"src-{sha}"
+    if not (dest / "src" / "vbdsqn_jax").exists():
+        dest.mkdir(parents=True, exist_ok=True)
+        archive = subprocess.run(["git", "-C", str(ROOT), "archive", sha, "src"], check=True, capture_output=True).stdout
+        subprocess.run(["tar", "-x", "-C", str(dest)], input=archive, check=True)
+    return dest / "src"
+
+
+def run_worker(python: Path, script: str, args: dict, timeout: float = 1800, pythonpath: Path | None = None) -> list[dict]:
     cmd = [str(python), str(HERE / script), json.dumps(args)]
     env = {**os.environ, "PYTHONWARNINGS": "ignore"}
+    if pythonpath is not None:
+        env["PYTHONPATH"] = f"{pythonpath}{os.pathsep}{env.get('PYTHONPATH', '')}"
     t0 = time.perf_counter()
     p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env, cwd=HERE)
     recs = _parse(p.stdout)
@@ -183,12 +200,17 @@ def run_all(a) -> dict:
                 res["records"].append(r)
             else:
                 res["records"].extend(recs)
-        elif sysname.startswith("vbdsqn-"):
-            alg = sysname.split("-", 1)[1]
+        elif sysname.split(":")[-1].startswith("vbdsqn-"):
+            ref, _, name = sysname.rpartition(":")
+            alg = name.split("-", 1)[1]
             for runs in runs_list:
                 args = {**c, "runs": runs, "chunk": chunk_for(runs, a.work, a.min_chunk), "algorithm": alg,
                         "matmul_dtype": a.matmul_dtype}
-                for r in run_worker(Path(sys.executable), "_peer_vbdsqn.py", args):
+                recs = run_worker(Path(sys.executable), "_peer_vbdsqn.py", args,
+                                  pythonpath=source_at(ref) if ref else None)
+                for r in recs:
+                    if ref and "error" not in r:
+                        r["system"] += f"@{ref}"
                     log(r)
                     res["records"].append(r)
         else:
@@ -199,10 +221,15 @@ def run_all(a) -> dict:
         for sysname in a.scaling_systems.split(","):
             for runs in [int(x) for x in a.scaling.split(",")]:
                 chunk = chunk_for(runs, a.work, a.min_chunk)
-                if sysname.startswith("vbdsqn-"):
-                    args = {**c, "runs": runs, "chunk": chunk, "algorithm": sysname.split("-", 1)[1],
+                if sysname.split(":")[-1].startswith("vbdsqn-"):
+                    ref, _, name = sysname.rpartition(":")
+                    args = {**c, "runs": runs, "chunk": chunk, "algorithm": name.split("-", 1)[1],
                             "matmul_dtype": a.matmul_dtype}
-                    recs = run_worker(Path(sys.executable), "_peer_vbdsqn.py", args)
+                    recs = run_worker(Path(sys.executable), "_peer_vbdsqn.py", args,
+                                      pythonpath=source_at(ref) if ref else None)
+                    for r in recs:
+                        if ref and "error" not in r:
+                            r["system"] += f"@{ref}"
                 else:
                     args = {**c, "runs": runs, "chunk": chunk,
                             "sampler": "stock" if sysname == "rejax" else "uniform"}
@@ -340,6 +367,8 @@ def plot(res: dict, path: Path) -> None:
 
 
 def _color(system: str) -> str:
+    if "@" in system:
+        return "tab:cyan"
     return {"rejax": "tab:orange", "rejax+uniform": "tab:red", "sb3 (1 thread)": "tab:gray",
             "sb3 (2 threads)": "tab:gray", "sb3 x2 procs": "silver"}.get(system, "tab:blue")
 

@@ -1,0 +1,87 @@
+"""vbdsqn_jax's trainer, run by peers.py in a subprocess (our own venv).
+
+One Experiment of `runs` seeds of one algorithm (DQN or VBDSQN), evaluation off.
+The compiled chunk (`Experiment.run_chunk`, a while_loop over vmapped env steps) is
+lowered and compiled apart (compile time), called once to warm up (it fills the
+buffer past learning starts), then `repeats` times. Env steps are counted from the
+state's step counters, so a chunk that ended early (full episode log) is still
+counted right; episode_slots is sized so that it does not.
+"""
+
+from __future__ import annotations
+
+import time
+
+import _timing
+
+A = _timing.args()
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
+from vbdsqn_jax import train  # noqa: E402
+from vbdsqn_jax.config import Config  # noqa: E402
+
+
+def main():
+    runs, chunk = A["runs"], A["chunk"]
+    cfg = Config(
+        env="CartPole-v1",
+        algorithms=(A["algorithm"],),
+        seeds=runs,
+        total_steps=chunk * (A["repeats"] + 3),
+        batch_size=A["batch"],
+        buffer_size=A["buffer_size"],
+        target_period=A["target_period"],
+        lr=A["lr"],
+        learning_starts=A["learning_starts"],
+        hidden=tuple(A["hidden"]),
+        chunk_steps=chunk,
+        eval_every_episodes=0,
+        eval_final=False,
+        # CartPole episodes are >= 8 steps, so this many slots never fill in a chunk.
+        episode_slots=chunk // 8 + 2,
+        matmul_dtype=A.get("matmul_dtype", "float32"),
+    )
+    make = getattr(train, "make_experiment", train.Experiment)
+    exp = make(cfg)
+    state = exp.init()
+    jax.block_until_ready(state)
+    t0 = time.perf_counter()
+    compiled = exp._chunk.lower(state, exp.hparams).compile()
+    compile_s = time.perf_counter() - t0
+    box = {"s": state}
+
+    def call():
+        s, m = compiled(box["s"], exp.hparams)
+        jax.block_until_ready(m)
+        box["s"] = s
+
+    load0 = _timing.loadavg()
+    warm = _timing.timed(call, 1)
+    steps_before = np.asarray(box["s"].step).sum()
+    times = []
+    done = []
+    for _ in range(A["repeats"]):
+        s0 = int(np.asarray(box["s"].step).sum())
+        times += _timing.timed(call, 1)
+        done.append(int(np.asarray(box["s"].step).sum()) - s0)
+    assert len(set(done)) == 1 and done[0] == runs * chunk, (done, runs * chunk)
+    steps = done[0]
+    rec = {
+        "system": "vbdsqn_jax" + ("" if cfg.matmul_dtype == "float32" else f" ({cfg.matmul_dtype})"),
+        "algorithm": A["algorithm"],
+        "runs": runs,
+        "batch": A["batch"],
+        "chunk": chunk,
+        "compile_s": compile_s,
+        "warmup_s": warm[0],
+        "loadavg": [load0, _timing.loadavg()],
+        "jax": jax.__version__,
+        "global_step": int(steps_before) + steps * A["repeats"],
+        **_timing.summarize(times, steps, steps),
+    }
+    _timing.emit(rec)
+
+
+main()
