@@ -1,16 +1,17 @@
 """A uniform replay buffer as a pytree of fixed-size arrays.
 
 Hand-written rather than flashbax: the trainer needs exactly a circular write and a
-uniform `randint` sample, both O(batch) and in place under `lax.scan` / `while_loop`
-(`.at[i].set` on a carried array lowers to an in-place dynamic-update-slice), and a
-per-run buffer must vmap with a leading `[run]` axis. That is ~40 lines here;
-flashbax's item buffer would add a dependency and an extra layer of state for the
-same two operations.
+uniform `randint` sample, both O(batch), in place inside the compiled loop, and a
+per-run buffer that vmaps with a leading `[run]` axis. Every run writes one row per
+env step, so the write position and the fill level are functions of the step
+counter (`step % capacity`, `min(step, capacity)`) and are not stored; with the step
+shared by all runs, `jax.vmap(add, in_axes=(0, 0, None))` keeps the write a
+`dynamic_update_slice` (in place) instead of a scatter. flashbax's item buffer would
+add a dependency and per-run position state for the same two operations.
 """
 
 from __future__ import annotations
 
-import chex
 import jax
 import jax.numpy as jnp
 from flax import struct
@@ -31,48 +32,45 @@ class Transition:
     terminated: jax.Array
 
 
-@struct.dataclass
-class ReplayBuffer:
-    """`data` holds `capacity` rows; `position` is the next row written; `size` counts valid rows."""
-
-    data: Transition
-    position: jax.Array
-    size: jax.Array
-
-    @property
-    def capacity(self) -> int:
-        return self.data.action.shape[0]
-
-
-def init(capacity: int, obs_shape: tuple[int, ...], obs_dtype=jnp.float32) -> ReplayBuffer:
-    """An empty buffer of `capacity` rows for observations of shape `obs_shape`."""
-    data = Transition(
+def init(capacity: int, obs_shape: tuple[int, ...], obs_dtype=jnp.float32) -> Transition:
+    """An empty buffer: a Transition whose leaves have a leading [capacity] axis."""
+    return Transition(
         obs=jnp.zeros((capacity, *obs_shape), obs_dtype),
         action=jnp.zeros((capacity,), jnp.int32),
         reward=jnp.zeros((capacity,), jnp.float32),
         next_obs=jnp.zeros((capacity, *obs_shape), obs_dtype),
         terminated=jnp.zeros((capacity,), jnp.bool_),
     )
-    return ReplayBuffer(data=data, position=jnp.int32(0), size=jnp.int32(0))
 
 
-def add(buffer: ReplayBuffer, row: Transition) -> ReplayBuffer:
-    """Writes one row (no leading axis) at `position`, overwriting the oldest when full."""
-    chex.assert_rank(row.action, 0)
-    data = jax.tree.map(lambda store, x: store.at[buffer.position].set(x), buffer.data, row)
-    capacity = buffer.capacity
-    return ReplayBuffer(
-        data=data,
-        position=(buffer.position + 1) % capacity,
-        size=jnp.minimum(buffer.size + 1, capacity),
+def capacity(buffer: Transition) -> int:
+    return buffer.action.shape[0]
+
+
+def add(buffer: Transition, row: Transition, step: jax.Array) -> Transition:
+    """Writes `row` (no leading axis) as the `step`-th row ever written (0-based).
+
+    It lands at `step % capacity`, overwriting the oldest row once the buffer is full.
+    """
+    index = step % capacity(buffer)
+    return jax.tree.map(
+        lambda store, x: jax.lax.dynamic_update_index_in_dim(store, x.astype(store.dtype), index, 0),
+        buffer,
+        row,
     )
 
 
-def sample(buffer: ReplayBuffer, key: jax.Array, batch_size: int) -> Transition:
+def size(buffer: Transition, rows_written: jax.Array) -> jax.Array:
+    """Valid rows after `rows_written` calls of `add`."""
+    return jnp.minimum(rows_written, capacity(buffer))
+
+
+def sample(buffer: Transition, key: jax.Array, batch_size: int, rows_written: jax.Array) -> Transition:
     """Draws `batch_size` rows uniformly, with replacement, from the valid rows.
 
-    Returns a `Transition` whose leaves have a leading [batch_size] axis. On an empty
-    buffer it returns row 0 (zeros); the trainer masks updates until learning starts.
+    Returns a Transition with leaves [batch_size, ...]. With nothing written it
+    returns row 0 (zeros); the trainer does not update before learning starts.
     """
-    idx = jax.random.randint(key, (batch_size,), 0, jnp.maximum(buffer.size, 1))
-    return jax.tree.map(lambda store: store[idx], buffer.data)
+    high = jnp.maximum(size(buffer, rows_written), 1)
+    idx = jax.random.randint(key, (batch_size,), 0, high)
+    return jax.tree.map(lambda store: store[idx], buffer)

@@ -2,20 +2,25 @@
 
 Shape of the program (DESIGN.md):
 
-  Config ─► static part (shapes, loop lengths, env id: closed over)
-         └► HParams (traced leaves, leading [run] axis: algorithm coefficients, τ, seed, …)
+  Config ─► Static (shapes, loop lengths, env id, Python branches): jit's static arg
+         └► HParams (traced leaves with a leading [run] axis: algorithm coefficients,
+            τ, seeds, learning rate, ε schedule, …)
 
-  run_chunk(state[run], hparams[run]) = jit(
-      while_loop(vmap(env_step)) until `chunk_steps` steps, the step budget, or a
-      per-run log is full; then vmap(evaluate snapshots) )
+  run_chunk(state[run], hparams[run], chunk_steps) = jit(
+      while_loop(step_all) until `chunk_steps` env steps, the step budget, or a
+      per-run log is full;  then vmap(evaluate the parameter snapshots))
+
+  step_all = vmap(act) → store → cond(learning started: vmap(learn))
+             → cond(any run's target is due: copy) → cond(any snapshot due: copy)
 
 The host only calls `Experiment.run_chunk` again and again; it never steps an
 environment or an agent itself. Algorithms differ only by traced scalars
-(`losses.mixed_td_errors`), so DQN, DSN and VBDSQN runs share every instruction.
+(`losses.mixed_td_errors`), so DQN, DSN and VBDSQN runs share every instruction and
+no `lax.cond` ever branches on a per-run value.
 
 Evaluation: a run's greedy policy is evaluated every `eval_every_episodes` of its own
 training episodes (and/or every `eval_every_steps` env steps, and at the end). Runs
-cross those boundaries at different steps, so the step copies the parameters into a
+cross those boundaries at different steps, so a step copies the parameters into a
 per-run snapshot slot when it crosses one, and the snapshots are evaluated, vmapped,
 at the end of the chunk. A chunk ends early when any run's snapshot slots or episode
 log would overflow, so nothing is ever dropped.
@@ -48,7 +53,8 @@ EVAL_FINAL = 4
 class HParams:
     """Per-run numbers, all traced. Every leaf has shape [] per run ([run] stacked)."""
 
-    seed: jax.Array  # int32: run key = fold_in(key(config.seed), seed)
+    root_seed: jax.Array  # int32: config.seed
+    seed: jax.Array  # int32: run key = fold_in(key(root_seed), seed)
     lr: jax.Array
     adam_b1: jax.Array
     adam_b2: jax.Array
@@ -62,8 +68,8 @@ class HParams:
     eps_start: jax.Array
     eps_end: jax.Array
     eps_decay_steps: jax.Array
-    learning_starts: jax.Array  # int32
     target_period: jax.Array  # int32
+    total_steps: jax.Array  # int32: the same for every run (the loop's budget)
     eval_epsilon: jax.Array
 
 
@@ -115,7 +121,7 @@ class TrainState:
     params: Any
     target_params: Any
     opt_state: Any
-    buffer: replay.ReplayBuffer
+    buffer: replay.Transition  # leaves [buffer_size, ...]; row i = i-th step mod capacity
     env_state: Any
     obs: jax.Array
     key: jax.Array
@@ -171,6 +177,7 @@ def make_hparams(config: Config, runs: tuple[RunSpec, ...]) -> HParams:
         beta_constant = config.fixed_beta if algo.beta_constant is None else algo.beta_constant
         rows.append(
             dict(
+                root_seed=config.seed,
                 seed=run.seed,
                 lr=config.lr,
                 adam_b1=config.adam_b1,
@@ -186,12 +193,12 @@ def make_hparams(config: Config, runs: tuple[RunSpec, ...]) -> HParams:
                 eps_start=config.eps_start,
                 eps_end=config.eps_end,
                 eps_decay_steps=config.decay_steps,
-                learning_starts=config.learning_starts,
                 target_period=config.target_period,
+                total_steps=config.total_steps,
                 eval_epsilon=config.eval_epsilon,
             )
         )
-    int_fields = {"seed", "learning_starts", "target_period"}
+    int_fields = {"root_seed", "seed", "target_period", "total_steps"}
     columns = {
         f.name: jnp.asarray(
             np.array([r[f.name] for r in rows]), jnp.int32 if f.name in int_fields else jnp.float32
@@ -241,59 +248,64 @@ def _write_slot(store: Any, index: jax.Array, value: Any, pred: jax.Array) -> An
     )
 
 
-class Experiment:
-    """A compiled experiment: the runs, their hyper-parameters and the chunk function.
+@dataclasses.dataclass(frozen=True)
+class Static:
+    """What sets shapes, loop lengths and Python branches of the compiled program.
 
-    Attributes:
-      config: the Config.
-      runs: one RunSpec per run, in the order of the [run] axis.
-      hparams: HParams with leaves [run].
-      env, env_params: the gymnax environment.
-      network: the QNetwork.
+    Everything else about a run is a traced leaf of HParams. Two experiments with
+    equal Static share one compilation (jit caches on it), whatever their seeds,
+    algorithms, τ values or learning rates.
     """
 
-    def __init__(self, config: Config):
-        self.config = config
-        self.runs = run_specs(config)
-        self.hparams = make_hparams(config, self.runs)
-        self.env, self.env_params = envs.make(config.env)
+    env: str
+    hidden: tuple[int, ...]
+    matmul_dtype: str
+    buffer_size: int
+    batch_size: int
+    learning_starts: int
+    eval_every_episodes: int
+    eval_every_steps: int
+    eval_final: bool
+    eval_episodes: int
+    eval_slots: int
+    episode_slots: int
+
+    @classmethod
+    def from_config(cls, config: Config) -> "Static":
+        return cls(**{f.name: getattr(config, f.name) for f in dataclasses.fields(cls)})
+
+
+class Program:
+    """The pure functions of one experiment's compiled program, closed over Static.
+
+    Hashable by its Static, so it can be a static argument of `jax.jit`.
+    """
+
+    def __init__(self, static: Static):
+        self.config = static
+        self.env, self.env_params = envs.make(static.env)
         self.num_actions = self.env.action_space(self.env_params).n
-        obs_shape = self.env.observation_space(self.env_params).shape
-        self.obs_shape = tuple(obs_shape)
+        self.obs_shape = tuple(self.env.observation_space(self.env_params).shape)
         self.network = QNetwork(
             num_actions=self.num_actions,
-            hidden=tuple(config.hidden),
-            matmul_dtype=jnp.dtype(config.matmul_dtype),
+            hidden=tuple(static.hidden),
+            matmul_dtype=jnp.dtype(static.matmul_dtype),
         )
-        self.max_episode_steps = int(self.env_params.max_steps_in_episode)
-        self._init = jax.jit(jax.vmap(self._init_run))
-        self._chunk = jax.jit(self._run_chunk, donate_argnums=(0,))
 
-    @property
-    def num_runs(self) -> int:
-        return len(self.runs)
+    def __hash__(self) -> int:
+        return hash(self.config)
 
-    # -- public API -------------------------------------------------------------
+    def __eq__(self, other) -> bool:
+        return isinstance(other, Program) and other.config == self.config
 
-    def init(self) -> TrainState:
-        """The initial TrainState of every run (leaves [run, ...])."""
-        return self._init(self.hparams)
-
-    def run_chunk(self, state: TrainState) -> tuple[TrainState, ChunkMetrics]:
-        """Advances every run by up to `chunk_steps` env steps, then evaluates.
-
-        The input state is donated (its buffers are reused): do not use it again.
-        """
-        return self._chunk(state, self.hparams)
-
-    def done(self, state: TrainState) -> bool:
-        return int(state.step[0]) >= self.config.total_steps
+    def init(self, hparams: HParams) -> TrainState:
+        return jax.vmap(self._init_run)(hparams)
 
     # -- one run ------------------------------------------------------------------
 
     def _init_run(self, hp: HParams) -> TrainState:
         c = self.config
-        key = jax.random.fold_in(jax.random.key(c.seed), hp.seed)
+        key = jax.random.fold_in(jax.random.key(hp.root_seed), hp.seed)
         key, k_net, k_env = jax.random.split(key, 3)
         params = self.network.init(k_net, jnp.zeros(self.obs_shape, jnp.float32))
         obs, env_state = self.env.reset(k_env, self.env_params)
@@ -361,13 +373,16 @@ class Experiment:
         q_taken = jnp.take_along_axis(q_tm1, batch.action[:, None], axis=1)
         return losses.mse_loss(td), (jnp.mean(beta), jnp.mean(q_taken))
 
-    def _env_step(self, state: TrainState, hp: HParams) -> TrainState:
-        """One iteration of Table 1's inner loop for one run (steps 5–16)."""
-        c = self.config
-        key, k_act, k_env, k_sample, k_next = jax.random.split(state.key, 5)
-        eps = epsilon(hp, state.step)
+    def _act(self, state: TrainState, hp: HParams):
+        """Table 1 steps 5–7 for one run: act ε-greedily and step the env (auto-reset).
 
-        # Steps 5–8: act ε-greedily, step the env (auto-reset), store the transition.
+        Returns (state, row, learn_key, eval_flags): the state advanced by one env
+        step with its episode bookkeeping, the transition to store (step 8), a key for
+        the update, and the EVAL_* bits of the snapshots this step calls for.
+        """
+        c = self.config
+        key, k_act, k_env, k_learn = jax.random.split(state.key, 4)
+        eps = epsilon(hp, state.step)
         q = self.network.apply(state.params, state.obs)
         action = epsilon_greedy(k_act, q, eps)
         obs, env_state, reward, terminated, truncated, info = self.env.step(
@@ -379,36 +394,11 @@ class Experiment:
             action=action,
             reward=reward,
             # On truncation `obs` is already the next episode's first observation; the
-            # bootstrap must use the pre-reset one.
+            # bootstrap must use the pre-reset one. Only `terminated` zeroes it.
             next_obs=info["final_observation"].astype(jnp.float32),
             terminated=terminated,
         )
-        buffer = replay.add(state.buffer, row)
         step = state.step + 1
-
-        # Steps 9–15: one Adam step on the mixed-target MSE, once learning has started.
-        batch = replay.sample(buffer, k_sample, c.batch_size)
-        (loss, (beta, q_taken)), grads = jax.value_and_grad(self._loss, has_aux=True)(
-            state.params, state.target_params, batch, k_next, hp, eps
-        )
-        updates, opt_state = make_optimizer(hp).update(grads, state.opt_state, state.params)
-        new_params = optax.apply_updates(state.params, updates)
-        learn = step >= jnp.maximum(hp.learning_starts, 1)
-        params = _select(learn, new_params, state.params)
-        opt_state = _select(learn, opt_state, state.opt_state)
-        learned = learn.astype(jnp.float32)
-        d = state.diagnostics
-        diagnostics = Diagnostics(
-            updates=d.updates + learned,
-            loss=d.loss + learned * loss,
-            beta=d.beta + learned * beta,
-            q_taken=d.q_taken + learned * q_taken,
-        )
-
-        # Step 16: hard target copy every C steps.
-        target_params = _select(step % hp.target_period == 0, params, state.target_params)
-
-        # Episode bookkeeping and the evaluation schedule.
         done = jnp.logical_or(terminated, truncated)
         episode_return = state.episode_return + reward
         episode_length = state.episode_length + 1
@@ -422,19 +412,12 @@ class Experiment:
         episodes = state.episodes + done.astype(jnp.int32)
         flags = jnp.int32(0)
         if c.eval_every_episodes > 0:
-            by_episode = done & (episodes % c.eval_every_episodes == 0)
-            flags |= jnp.where(by_episode, EVAL_BY_EPISODE, 0)
+            flags |= jnp.where(done & (episodes % c.eval_every_episodes == 0), EVAL_BY_EPISODE, 0)
         if c.eval_every_steps > 0:
             flags |= jnp.where(step % c.eval_every_steps == 0, EVAL_BY_STEP, 0)
         if c.eval_final:
-            flags |= jnp.where(step == c.total_steps, EVAL_FINAL, 0)
-        slots = self._snapshot(state.eval_slots, params, episodes, step, flags)
-
-        return TrainState(
-            params=params,
-            target_params=target_params,
-            opt_state=opt_state,
-            buffer=buffer,
+            flags |= jnp.where(step == hp.total_steps, EVAL_FINAL, 0)
+        state = state.replace(
             env_state=env_state,
             obs=obs.astype(jnp.float32),
             key=key,
@@ -442,8 +425,63 @@ class Experiment:
             episodes=episodes,
             episode_return=jnp.where(done, 0.0, episode_return),
             episode_length=jnp.where(done, 0, episode_length),
-            eval_slots=slots,
             episode_log=log,
+        )
+        return state, row, k_learn, flags
+
+    def _learn(self, params, target_params, opt_state, buffer, diagnostics, step, key, hp: HParams):
+        """Table 1 steps 9–15 for one run: sample, mixed target, one clipped Adam step."""
+        k_sample, k_next = jax.random.split(key)
+        batch = replay.sample(buffer, k_sample, self.config.batch_size, step)
+        (loss, (beta, q_taken)), grads = jax.value_and_grad(self._loss, has_aux=True)(
+            params, target_params, batch, k_next, hp, epsilon(hp, step - 1)
+        )
+        updates, opt_state = make_optimizer(hp).update(grads, opt_state, params)
+        params = optax.apply_updates(params, updates)
+        d = diagnostics
+        diagnostics = Diagnostics(
+            updates=d.updates + 1.0, loss=d.loss + loss, beta=d.beta + beta, q_taken=d.q_taken + q_taken
+        )
+        return params, opt_state, diagnostics
+
+    def _step_all(self, s: TrainState, hparams: HParams) -> TrainState:
+        """One env step and (once learning has started) one update, for every run.
+
+        Works on the batched state. What happens rarely or for all runs at once
+        (learning start, target copies, snapshots) sits under a `lax.cond` on an
+        unbatched predicate, so the common step pays nothing for it.
+        """
+        rows_before = s.step[0]  # all runs step in lockstep
+        s, rows, learn_keys, flags = jax.vmap(self._act)(s, hparams)
+        # Step 8: store; the write position is shared, so this stays in place.
+        buffer = jax.vmap(replay.add, in_axes=(0, 0, None))(s.buffer, rows, rows_before)
+        step = rows_before + 1
+
+        learn = jax.vmap(self._learn, in_axes=(0, 0, 0, 0, 0, None, 0, 0))
+        params, opt_state, diagnostics = jax.lax.cond(
+            step >= max(self.config.learning_starts, 1),
+            lambda: learn(s.params, s.target_params, s.opt_state, buffer, s.diagnostics, step, learn_keys, hparams),
+            lambda: (s.params, s.opt_state, s.diagnostics),
+        )
+
+        # Step 16: hard target copy every C steps (C may differ per run).
+        copy = step % hparams.target_period == 0
+        target_params = jax.lax.cond(
+            jnp.any(copy),
+            lambda: jax.vmap(_select)(copy, params, s.target_params),
+            lambda: s.target_params,
+        )
+        slots = jax.lax.cond(
+            jnp.any(flags != 0),
+            lambda: jax.vmap(self._snapshot)(s.eval_slots, params, s.episodes, s.step, flags),
+            lambda: s.eval_slots,
+        )
+        return s.replace(
+            params=params,
+            target_params=target_params,
+            opt_state=opt_state,
+            buffer=buffer,
+            eval_slots=slots,
             diagnostics=diagnostics,
         )
 
@@ -486,23 +524,34 @@ class Experiment:
 
     # -- the compiled chunk ---------------------------------------------------------
 
-    def _run_chunk(self, state: TrainState, hparams: HParams) -> tuple[TrainState, ChunkMetrics]:
+    def run_chunk(
+        self, state: TrainState, hparams: HParams, chunk_steps: jax.Array
+    ) -> tuple[TrainState, ChunkMetrics]:
+        """Up to `chunk_steps` (traced int32) env steps of every run, then evaluation.
+
+        Args:
+          state: TrainState, leaves [run, ...].
+          hparams: HParams, leaves [run].
+          chunk_steps: [] int32.
+
+        Returns:
+          (state, ChunkMetrics with leading [run] axes).
+        """
         c = self.config
         start = state.step[0]
         state = state.replace(
             episode_log=jax.vmap(lambda _: self._empty_log())(state.step),
             diagnostics=jax.tree.map(jnp.zeros_like, state.diagnostics),
         )
-        step_all = jax.vmap(self._env_step)
 
         def keep_going(carry):
             s = carry
             room = jnp.all(s.eval_slots.count < c.eval_slots) & jnp.all(
                 s.episode_log.count < c.episode_slots
             )
-            return (s.step[0] - start < c.chunk_steps) & (s.step[0] < c.total_steps) & room
+            return (s.step[0] - start < chunk_steps) & (s.step[0] < hparams.total_steps[0]) & room
 
-        state = jax.lax.while_loop(keep_going, lambda s: step_all(s, hparams), state)
+        state = jax.lax.while_loop(keep_going, lambda s: self._step_all(s, hparams), state)
 
         keys = jax.vmap(jax.random.split)(state.key)
         state = state.replace(key=keys[:, 0])
@@ -526,3 +575,56 @@ class Experiment:
         )
         state = state.replace(eval_slots=slots.replace(count=jnp.zeros_like(slots.count)))
         return state, metrics
+
+
+_init = jax.jit(Program.init, static_argnums=0)
+_run_chunk = jax.jit(Program.run_chunk, static_argnums=0, donate_argnums=1)
+
+
+class Experiment:
+    """An experiment ready to run: its runs, their hyper-parameters, the program.
+
+    Attributes:
+      config: the Config.
+      runs: one RunSpec per run, in the order of the [run] axis.
+      hparams: HParams with leaves [run].
+      program: the Program (env, network and the pure step functions).
+    """
+
+    def __init__(self, config: Config):
+        self.config = config
+        self.runs = run_specs(config)
+        self.hparams = make_hparams(config, self.runs)
+        self.program = Program(Static.from_config(config))
+
+    @property
+    def num_runs(self) -> int:
+        return len(self.runs)
+
+    @property
+    def env(self):
+        return self.program.env
+
+    @property
+    def env_params(self):
+        return self.program.env_params
+
+    @property
+    def network(self) -> QNetwork:
+        return self.program.network
+
+    def init(self) -> TrainState:
+        """The initial TrainState of every run (leaves [run, ...])."""
+        return _init(self.program, self.hparams)
+
+    def run_chunk(self, state: TrainState) -> tuple[TrainState, ChunkMetrics]:
+        """Advances every run by up to `chunk_steps` env steps, then evaluates.
+
+        A chunk ends early when a run's evaluation snapshots or episode log are full.
+        The input state is donated (its memory is reused): do not use it again.
+        """
+        return _run_chunk(self.program, state, self.hparams, jnp.int32(self.config.chunk_steps))
+
+    def done(self, state: TrainState) -> bool:
+        """Whether every run has reached `total_steps`."""
+        return int(state.step[0]) >= self.config.total_steps

@@ -1,0 +1,246 @@
+"""The training program: shapes, schedules, truncation, determinism, vmapped == alone."""
+
+import chex
+import gymnax
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from vbdsqn_jax import Config, envs, run_experiment
+from vbdsqn_jax import buffer as replay
+from vbdsqn_jax.train import EVAL_BY_EPISODE, EVAL_FINAL, Experiment, epsilon, make_hparams, run_specs
+
+# A CartPole whose episodes are cut by the time limit after 6 steps: from the reset
+# state (|θ| < 0.05) the pole cannot fall that fast, so every episode is truncated.
+TRUNCATED_ENV = "CartPole-truncated-6"
+if TRUNCATED_ENV not in envs.names():
+
+    def _truncated_cartpole():
+        env, params = gymnax.make("CartPole-v1")
+        return env, params.replace(max_steps_in_episode=6)
+
+    envs.register(TRUNCATED_ENV, _truncated_cartpole)
+
+TINY = dict(
+    env="CartPole-v1",
+    seeds=2,
+    total_steps=300,
+    chunk_steps=100,
+    hidden=(16, 16),
+    buffer_size=256,
+    batch_size=8,
+    learning_starts=50,
+    target_period=20,
+    eval_every_episodes=5,
+    eval_episodes=2,
+    eval_slots=4,
+    episode_slots=32,
+)
+
+
+def tiny(**changes) -> Config:
+    return Config(**{**TINY, **changes})
+
+
+def run_all(exp: Experiment):
+    state = exp.init()
+    chunks = []
+    while not exp.done(state):
+        state, metrics = exp.run_chunk(state)
+        chunks.append(jax.device_get(metrics))
+    return state, chunks
+
+
+def tree_equal(a, b) -> bool:
+    leaves_a = jax.tree.leaves(jax.tree.map(lambda x: np.asarray(jax.random.key_data(x)) if jnp.issubdtype(x.dtype, jax.dtypes.prng_key) else np.asarray(x), a))
+    leaves_b = jax.tree.leaves(jax.tree.map(lambda x: np.asarray(jax.random.key_data(x)) if jnp.issubdtype(x.dtype, jax.dtypes.prng_key) else np.asarray(x), b))
+    return all(np.array_equal(x, y) for x, y in zip(leaves_a, leaves_b, strict=True))
+
+
+def test_run_axis_is_algorithms_by_taus_by_seeds():
+    cfg = tiny(algorithms=("dqn", "vbdsqn", "dsn"), tau=5.0, tau_sweep=(0.5, 5.0, 20.0), seeds=3)
+    specs = run_specs(cfg)
+    assert [(s.algorithm, s.tau) for s in specs[::3]] == [
+        ("dqn", None), ("vbdsqn", 5.0), ("vbdsqn", 0.5), ("vbdsqn", 20.0), ("dsn", None)
+    ]
+    assert [s.seed for s in specs] == [0, 1, 2] * 5
+    hp = make_hparams(cfg, specs)
+    chex.assert_shape(jax.tree.leaves(hp), (15,))
+    np.testing.assert_array_equal(hp.max_weight[::3], [1, 0, 0, 0, 0])
+    np.testing.assert_array_equal(hp.beta_dynamic[::3], [0, 1, 1, 1, 0])
+    np.testing.assert_array_equal(hp.beta_constant[::3], [0, 0, 0, 0, 1])
+    np.testing.assert_array_equal(hp.tau[3:12:3], [5.0, 0.5, 20.0])
+
+
+def test_state_and_metric_shapes_and_finiteness():
+    cfg = tiny()
+    exp = Experiment(cfg)
+    state = exp.init()
+    runs, obs_dim = exp.num_runs, 4
+    chex.assert_shape(state.obs, (runs, obs_dim))
+    chex.assert_shape(state.buffer.obs, (runs, cfg.buffer_size, obs_dim))
+    chex.assert_shape(state.buffer.action, (runs, cfg.buffer_size))
+    chex.assert_shape(state.params["params"]["Dense_0"]["kernel"], (runs, obs_dim, 16))
+    chex.assert_shape(state.params["params"]["Dense_2"]["kernel"], (runs, 16, 2))
+    chex.assert_shape(state.eval_slots.params["params"]["Dense_1"]["kernel"], (runs, cfg.eval_slots, 16, 16))
+    state, metrics = exp.run_chunk(state)
+    chex.assert_shape(metrics.eval_returns, (runs, cfg.eval_slots, cfg.eval_episodes))
+    chex.assert_shape([metrics.eval_episode, metrics.eval_env_step, metrics.eval_flags], (runs, cfg.eval_slots))
+    chex.assert_shape([metrics.episode_returns, metrics.episode_lengths], (runs, cfg.episode_slots))
+    chex.assert_shape([metrics.eval_count, metrics.episode_count, metrics.updates], (runs,))
+    chex.assert_tree_all_finite(state.params)
+    chex.assert_tree_all_finite(state.opt_state)
+    assert np.all(np.isfinite(metrics.loss_sum))
+    steps = int(state.step[0])
+    assert 0 < steps <= cfg.chunk_steps
+    np.testing.assert_array_equal(state.step, steps)
+    # updates start at `learning_starts` and then happen once per env step.
+    np.testing.assert_array_equal(metrics.updates, max(0, steps - cfg.learning_starts + 1))
+
+
+def test_target_network_copied_exactly_every_c_steps():
+    period = 7
+    exp = Experiment(tiny(chunk_steps=1, total_steps=40, learning_starts=3, target_period=period, eval_every_episodes=0, eval_final=False))
+    state = exp.init()
+    previous_target = jax.tree.map(np.asarray, state.target_params)
+    copies = 0
+    while not exp.done(state):
+        state, _ = exp.run_chunk(state)
+        step = int(state.step[0])
+        params = jax.tree.map(np.asarray, state.params)
+        target = jax.tree.map(np.asarray, state.target_params)
+        if step % period == 0:
+            assert tree_equal(target, params), step
+            copies += 1
+        else:
+            assert tree_equal(target, previous_target), step
+            if step > 3:
+                assert not tree_equal(target, params), step
+        previous_target = target
+    assert copies == 40 // period
+
+
+def test_epsilon_schedule():
+    cfg = tiny(eps_start=0.5, eps_end=0.01, total_steps=1000)
+    hp = jax.tree.map(lambda x: x[0], make_hparams(cfg, run_specs(cfg)))
+    steps = jnp.array([0, 250, 500, 1000, 5000])
+    np.testing.assert_allclose(jax.vmap(lambda t: epsilon(hp, t))(steps), [0.5, 0.3775, 0.255, 0.01, 0.01], rtol=1e-6)
+    cfg = tiny(eps_decay_steps=100)
+    hp = jax.tree.map(lambda x: x[0], make_hparams(cfg, run_specs(cfg)))
+    np.testing.assert_allclose(epsilon(hp, jnp.int32(50)), 0.255, rtol=1e-6)
+
+
+def test_truncation_bootstraps_and_termination_does_not():
+    """Every episode of TRUNCATED_ENV is cut by the time limit: the stored rows must
+    say `terminated=False` and hold the pre-reset observation as next_obs. A trainer
+    that treated truncation as terminal (or stored the reset observation) fails."""
+    exp = Experiment(tiny(env=TRUNCATED_ENV, algorithms=("vbdsqn",), seeds=1, total_steps=60, chunk_steps=60, eval_every_episodes=0, eval_final=False))
+    state, chunks = run_all(exp)
+    buf = jax.tree.map(lambda x: np.asarray(x[0, :60]), state.buffer)
+    assert not buf.terminated.any()
+    ends = np.arange(5, 60, 6)  # rows 5, 11, ...: the 6th step of each episode
+    # Within an episode next_obs is the following row's obs; at a cut it is not (the
+    # env reset), yet it still continues the physics of the row: x' = x + dt·ẋ.
+    inner = np.setdiff1d(np.arange(59), ends)
+    np.testing.assert_array_equal(buf.next_obs[inner], buf.obs[inner + 1])
+    assert np.all(np.abs(buf.next_obs[ends[:-1]] - buf.obs[ends[:-1] + 1]).max(axis=1) > 1e-3)
+    np.testing.assert_allclose(buf.next_obs[ends, 0], buf.obs[ends, 0] + 0.02 * buf.obs[ends, 1], atol=1e-6)
+    assert int(chunks[0].episode_count[0]) == 10
+    np.testing.assert_array_equal(chunks[0].episode_lengths[0, :10], 6)
+
+    # And CartPole's real terminations are stored as terminal.
+    exp = Experiment(tiny(algorithms=("dqn",), seeds=1, total_steps=200, chunk_steps=200, eval_every_episodes=0, eval_final=False, episode_slots=64))
+    state, chunks = run_all(exp)
+    lengths = chunks[0].episode_lengths[0, : int(chunks[0].episode_count[0])]
+    assert lengths.max() < 1000
+    np.testing.assert_array_equal(np.nonzero(np.asarray(state.buffer.terminated[0, :200]))[0] + 1, np.cumsum(lengths))
+
+
+def test_same_key_gives_bit_identical_results():
+    cfg = tiny()
+    state_a, chunks_a = run_all(Experiment(cfg))
+    state_b, chunks_b = run_all(Experiment(cfg))
+    assert tree_equal(state_a, state_b)
+    assert tree_equal(chunks_a, chunks_b)
+
+
+def test_different_seeds_differ():
+    cfg = tiny(algorithms=("dqn",), seeds=3)
+    exp = Experiment(cfg)
+    state = exp.init()
+    kernels = np.asarray(state.params["params"]["Dense_0"]["kernel"])
+    assert not np.array_equal(kernels[0], kernels[1])
+    assert not np.array_equal(kernels[1], kernels[2])
+    assert not np.array_equal(np.asarray(state.obs[0]), np.asarray(state.obs[1]))
+    state, chunks = run_all(exp)
+    first_returns = [tuple(c.episode_returns[r, :5]) for c in chunks[:1] for r in range(3)]
+    assert len(set(first_returns)) == 3
+    # A different root seed changes seed 0 too.
+    other = Experiment(tiny(algorithms=("dqn",), seeds=1, seed=1)).init()
+    assert not np.array_equal(np.asarray(other.params["params"]["Dense_0"]["kernel"][0]), kernels[0])
+
+
+def test_vmapped_runs_equal_runs_trained_alone():
+    together = tiny(algorithms=("dqn", "dsn", "vbdsqn", "ddqn", "mix"), tau_sweep=(1.0,), seeds=2)
+    state_all, chunks_all = run_all(Experiment(together))
+    specs = run_specs(together)
+    for name, tau_sweep in [("dqn", ()), ("dsn", ()), ("vbdsqn", (1.0,)), ("mix", ())]:
+        alone_cfg = tiny(algorithms=(name,), seeds=2, tau_sweep=tau_sweep)
+        state_one, chunks_one = run_all(Experiment(alone_cfg))
+        for j, spec in enumerate(run_specs(alone_cfg)):
+            i = next(s.index for s in specs if (s.algorithm, s.tau, s.seed) == (spec.algorithm, spec.tau, spec.seed))
+            pick = lambda tree, k: jax.tree.map(lambda x: x[k], tree)
+            assert tree_equal(pick(state_all.params, i), pick(state_one.params, j)), (name, spec)
+            for ca, co in zip(chunks_all, chunks_one, strict=True):
+                np.testing.assert_array_equal(ca.eval_returns[i], co.eval_returns[j])
+                np.testing.assert_array_equal(ca.episode_returns[i], co.episode_returns[j])
+
+
+def test_algorithms_actually_differ():
+    state, _ = run_all(Experiment(tiny(algorithms=("dqn", "dsn", "vbdsqn"), seeds=1)))
+    kernels = np.asarray(state.params["params"]["Dense_2"]["kernel"])
+    assert not np.array_equal(kernels[0], kernels[1])
+    assert not np.array_equal(kernels[1], kernels[2])
+    assert not np.array_equal(kernels[0], kernels[2])
+
+
+def test_evaluation_schedule_never_drops_points():
+    # Two slots and an evaluation every 2 episodes: chunks must end early, not drop.
+    cfg = tiny(eval_every_episodes=2, eval_slots=2, total_steps=400, chunk_steps=400)
+    results = run_experiment(cfg, progress=False)
+    table = results.evaluations()
+    episodes = results.episodes()
+    for run, group in table[table.schedule == "episode"].groupby("run"):
+        completed = int(episodes[episodes.run == run].episode.max())
+        np.testing.assert_array_equal(group.episode.to_numpy(), np.arange(0, completed + 1, 2))
+        # each point's env_step is the step at which that episode ended
+        ends = episodes[episodes.run == run].set_index("episode").end_step
+        for ep, step in zip(group.episode.to_numpy()[1:], group.env_step.to_numpy()[1:]):
+            assert ends[ep] == step
+    final = table[table.schedule == "final"]
+    assert len(final) == results.config.seeds * 3
+    np.testing.assert_array_equal(final.env_step, cfg.total_steps)
+    returns = results.eval_returns()
+    assert returns.shape[0] == 6 and returns.shape[2] == cfg.eval_episodes
+
+
+def test_step_based_evaluation():
+    cfg = tiny(eval_every_episodes=0, eval_every_steps=100, eval_final=False)
+    table = run_experiment(cfg, progress=False).evaluations()
+    assert set(table.schedule) == {"step"}
+    for _, group in table.groupby("run"):
+        np.testing.assert_array_equal(group.env_step, [0, 100, 200, 300])
+
+
+def test_smoke_two_seeds_three_algorithms():
+    """The CI smoke run: a few hundred steps, 2 seeds × 3 algorithms, through the API."""
+    results = run_experiment(tiny(), progress=False)
+    table = results.evaluations()
+    assert set(table.algorithm) == {"dqn", "dsn", "vbdsqn"}
+    assert table.groupby("algorithm").seed.nunique().eq(2).all()
+    assert np.isfinite(table.eval_return).all()
+    assert {"algorithm", "tau", "seed", "episode", "env_step", "eval_return"} <= set(table.columns)
+    diag = results.diagnostics()
+    beta = diag.groupby("algorithm").beta.mean()
+    assert beta["dqn"] == 0 and beta["dsn"] == 1 and 0 < beta["vbdsqn"] < 1
