@@ -26,8 +26,14 @@ from vbdsqn_jax.train import ChunkMetrics, Experiment, TrainState
 class Runner:
     """An experiment in progress: the compiled Experiment, its state and its records."""
 
-    def __init__(self, config: Config, state: TrainState | None = None, records: Records | None = None):
-        self.experiment = Experiment(config)
+    def __init__(
+        self,
+        config: Config,
+        state: TrainState | None = None,
+        records: Records | None = None,
+        experiment: Experiment | None = None,
+    ):
+        self.experiment = experiment or Experiment(config)
         self.config = config
         self.state = self.experiment.init() if state is None else state
         self.records = Records() if records is None else records
@@ -69,6 +75,36 @@ class Runner:
         return {k: float(np.mean(v)) for k, v in by_algo.items()}
 
 
+class Progress:
+    """A tqdm bar over env steps summed over runs (so its rate is the program's
+    throughput), with the latest mean evaluation return per algorithm."""
+
+    def __init__(self, runner: Runner, enabled: bool = True):
+        self.runner = runner
+        n = runner.experiment.num_runs
+        self.bar = tqdm(
+            total=runner.config.total_steps * n,
+            initial=runner.env_step * n,
+            unit="step",
+            unit_scale=True,
+            desc=f"{runner.config.name} [{n} runs]",
+            disable=not enabled,
+            dynamic_ncols=True,
+            smoothing=0.1,
+        )
+        self._last = runner.env_step
+
+    def update(self) -> None:
+        n = self.runner.experiment.num_runs
+        self.bar.update((self.runner.env_step - self._last) * n)
+        self._last = self.runner.env_step
+        scores = self.runner.latest_scores()
+        self.bar.set_postfix_str(" ".join(f"{k} {v:.1f}" for k, v in scores.items()), refresh=True)
+
+    def close(self) -> None:
+        self.bar.close()
+
+
 def run_experiment(
     config: Config,
     *,
@@ -80,33 +116,18 @@ def run_experiment(
 
     Args:
       config: the experiment.
-      progress: show a progress bar (env steps per run, steps/s summed over runs,
-        ETA, latest mean evaluation return per algorithm).
+      progress: show a progress bar (env steps summed over runs, steps/s, ETA, the
+        latest mean evaluation return per algorithm).
       on_chunk: called with the Runner after every chunk (checkpointing, logging);
         it may raise to stop.
       runner: continue this Runner (e.g. restored from a checkpoint) instead of a new one.
     """
     runner = runner or Runner(config)
-    total = config.total_steps
-    num_runs = runner.experiment.num_runs
-    bar = tqdm(
-        total=total,
-        initial=runner.env_step,
-        unit="step",
-        desc=f"{config.name} ({num_runs} runs)",
-        disable=not progress,
-        dynamic_ncols=True,
-    )
+    bar = Progress(runner, enabled=progress)
     try:
         while not runner.done:
-            before = runner.env_step
             runner.run_chunk()
-            bar.update(runner.env_step - before)
-            scores = runner.latest_scores()
-            bar.set_postfix_str(
-                " ".join(f"{k}={v:.1f}" for k, v in scores.items()) + f" | {num_runs} runs",
-                refresh=False,
-            )
+            bar.update()
             if on_chunk is not None:
                 on_chunk(runner)
     finally:

@@ -1,0 +1,195 @@
+"""`python -m vbdsqn_jax.sweep CONFIG.yaml`: one experiment, end to end.
+
+Trains algorithms × τ values × seeds as one compiled program in chunks, with a
+progress bar; after every chunk the full state is checkpointed atomically into the
+run directory; at the end the metrics tables and `report.md` (figures, Table 2,
+Table 3) are written there.
+
+    python -m vbdsqn_jax.sweep configs/cartpole.yaml
+    python -m vbdsqn_jax.sweep configs/lunar.yaml --set seeds=4 total_steps=200000
+    python -m vbdsqn_jax.sweep --resume runs/lunar-20261215-101500
+
+Ctrl-C finishes the chunk in flight, saves a checkpoint and exits (code 130); a
+second Ctrl-C stops at once (the previous checkpoint is intact). `--resume`
+continues bit-identically to an uninterrupted run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import signal
+import sys
+import time
+from pathlib import Path
+from typing import Sequence
+
+import jax
+import yaml
+
+from vbdsqn_jax import checkpoint
+from vbdsqn_jax.config import Config, ConfigError, load
+from vbdsqn_jax.run import Progress, Runner
+
+CONFIG_FILE = "config.yaml"
+CHECKPOINT_FILE = "checkpoint.npz"
+STATUS_FILE = "status.json"
+EXIT_USAGE = 2
+EXIT_INTERRUPTED = 130
+
+
+class UsageError(Exception):
+    """A mistake on the command line; the message is one sentence."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # one line, exit 2, no usage dump
+        raise UsageError(f"{message} (see --help)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(
+        prog="python -m vbdsqn_jax.sweep",
+        description="Train DQN / DSN / VBDSQN × τ × seeds as one compiled JAX program and write a report.",
+    )
+    p.add_argument("config", nargs="?", help="YAML config (e.g. configs/cartpole.yaml)")
+    p.add_argument("--set", dest="overrides", nargs="+", action="extend", default=[], metavar="KEY=VALUE",
+                   help="override config keys, e.g. --set seeds=4 total_steps=50000")
+    p.add_argument("--out", help="run directory (default: runs/<config name>-<timestamp>)")
+    p.add_argument("--resume", metavar="RUN_DIR", help="continue the run in RUN_DIR from its last checkpoint")
+    p.add_argument("--force", action="store_true", help="overwrite an existing run directory")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--no-report", action="store_true", help="write the tables but not report.md and figures")
+    # For tests: behave as if Ctrl-C arrived after this many chunks.
+    p.add_argument("--stop-after-chunks", type=int, default=None, help=argparse.SUPPRESS)
+    return p
+
+
+def _write_status(run_dir: Path, runner: Runner, chunks: int, elapsed: float, complete: bool) -> None:
+    n = runner.experiment.num_runs
+    status = {
+        "complete": complete,
+        "env_step": runner.env_step,
+        "total_steps": runner.config.total_steps,
+        "runs": n,
+        "chunks": chunks,
+        "elapsed_s": round(elapsed, 3),
+        "compile_s": None if runner.compile_seconds is None else round(runner.compile_seconds, 3),
+    }
+    tmp = run_dir / f".{STATUS_FILE}.tmp"
+    tmp.write_text(json.dumps(status, indent=2) + "\n")
+    tmp.replace(run_dir / STATUS_FILE)
+
+
+def _read_status(run_dir: Path) -> dict:
+    try:
+        return json.loads((run_dir / STATUS_FILE).read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+def _prepare(args) -> tuple[Config, Path, Runner | None]:
+    """Resolves the config and run directory; restores the runner when resuming."""
+    if args.resume:
+        if args.config or args.overrides or args.out or args.force:
+            raise UsageError("--resume takes only the run directory: a resumed run keeps its saved config")
+        run_dir = Path(args.resume)
+        if not (run_dir / CONFIG_FILE).is_file():
+            raise UsageError(f"{run_dir} is not a run directory (it has no {CONFIG_FILE})")
+        config = load(run_dir / CONFIG_FILE)
+        if (run_dir / CHECKPOINT_FILE).is_file():
+            return config, run_dir, checkpoint.restore(run_dir / CHECKPOINT_FILE, config)
+        return config, run_dir, None  # interrupted before the first checkpoint: start over
+    if not args.config:
+        raise UsageError("give a config file (e.g. configs/cartpole.yaml) or --resume RUN_DIR")
+    config = load(args.config, args.overrides)
+    run_dir = Path(args.out) if args.out else Path("runs") / f"{config.name}-{time.strftime('%Y%m%d-%H%M%S')}"
+    if run_dir.exists() and any(run_dir.iterdir()):
+        if not args.force:
+            raise UsageError(f"run directory {run_dir} already exists; use --resume {run_dir} to continue it or --force to overwrite it")
+        shutil.rmtree(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / CONFIG_FILE).write_text(yaml.safe_dump(config.to_dict(), sort_keys=False))
+    return config, run_dir, None
+
+
+def _finish(run_dir: Path, runner: Runner, write_report: bool) -> None:
+    from vbdsqn_jax import report
+
+    report.save_tables(runner.results(), run_dir)
+    if write_report:
+        report.write_report(run_dir)
+
+
+def _enable_compilation_cache() -> None:
+    """Keep compiled programs on disk, so a resumed or repeated run skips compiling.
+
+    JAX's own JAX_COMPILATION_CACHE_DIR wins; otherwise ~/.cache/vbdsqn_jax/xla.
+    """
+    if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        return
+    root = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    jax.config.update("jax_compilation_cache_dir", str(root / "vbdsqn_jax" / "xla"))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
+def run(args) -> int:
+    config, run_dir, runner = _prepare(args)
+    _enable_compilation_cache()
+    runner = runner or Runner(config)
+    print(f"run directory: {run_dir}  ({runner.experiment.num_runs} runs: "
+          f"{', '.join(config.algorithms)} × τ {list(config.taus)} × {config.seeds} seeds)", file=sys.stderr)
+
+    stop = {"requested": False}
+
+    def on_sigint(signum, frame):
+        if stop["requested"]:
+            raise KeyboardInterrupt  # second Ctrl-C: stop now; the last checkpoint is intact
+        stop["requested"] = True
+        print("\ninterrupt: finishing the current chunk, then saving a checkpoint "
+              "(Ctrl-C again to stop at once)", file=sys.stderr)
+
+    previous = signal.signal(signal.SIGINT, on_sigint)
+    bar = Progress(runner, enabled=not args.no_progress)
+    chunks = int(_read_status(run_dir).get("chunks", 0))
+    elapsed0 = float(_read_status(run_dir).get("elapsed_s", 0.0))
+    start = time.perf_counter()
+    try:
+        while not runner.done:
+            runner.run_chunk()
+            chunks += 1
+            checkpoint.save(run_dir / CHECKPOINT_FILE, runner)
+            _write_status(run_dir, runner, chunks, elapsed0 + time.perf_counter() - start, complete=runner.done)
+            bar.update()
+            if args.stop_after_chunks is not None and chunks >= args.stop_after_chunks and not runner.done:
+                stop["requested"] = True
+            if stop["requested"] and not runner.done:
+                bar.close()
+                print(f"stopped at env step {runner.env_step} of {config.total_steps}; "
+                      f"continue with: python -m vbdsqn_jax.sweep --resume {run_dir}", file=sys.stderr)
+                return EXIT_INTERRUPTED
+    finally:
+        bar.close()
+        signal.signal(signal.SIGINT, previous)
+    _write_status(run_dir, runner, chunks, elapsed0 + time.perf_counter() - start, complete=True)
+    _finish(run_dir, runner, write_report=not args.no_report)
+    print(f"done: {run_dir / 'report.md' if not args.no_report else run_dir}", file=sys.stderr)
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    try:
+        args = build_parser().parse_args(argv)
+        return run(args)
+    except (UsageError, ConfigError, checkpoint.CheckpointError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("\nstopped; the last checkpoint is intact", file=sys.stderr)
+        return EXIT_INTERRUPTED
+
+
+if __name__ == "__main__":
+    sys.exit(main())
