@@ -3,7 +3,7 @@ PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 
-.PHONY: install test train clean
+.PHONY: install test train paper clean
 
 $(BIN)/activate: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -15,6 +15,16 @@ install: $(BIN)/activate
 
 test: install
 	$(BIN)/python -m pytest
+
+# A real training job: DQN, DSN, VBDSQN × 4 seeds on CartPole-v1, with a report.
+train: install
+	$(BIN)/python -m vbdsqn_jax.sweep configs/quickstart.yaml --out runs/quickstart --force
+
+# The paper's experiments (hours on a 2-core CPU; see the configs for the budgets).
+paper: install
+	$(BIN)/python -m vbdsqn_jax.sweep configs/cartpole.yaml
+	$(BIN)/python -m vbdsqn_jax.sweep configs/mountaincar.yaml
+	$(BIN)/python -m vbdsqn_jax.sweep configs/lunar.yaml
 
 clean:
 	rm -rf $(VENV) .pytest_cache

@@ -1,0 +1,170 @@
+"""The sweep CLI end to end: run directory, tables, report, checkpoints and resume."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from vbdsqn_jax import checkpoint
+from vbdsqn_jax.config import load
+from vbdsqn_jax.report import load_tables
+from vbdsqn_jax.sweep import CHECKPOINT_FILE, STATUS_FILE, main
+
+ROOT = Path(__file__).resolve().parents[1]
+SMOKE = ROOT / "configs" / "smoke.yaml"
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+# Many short chunks, so a signal sent after the first checkpoint lands mid-run.
+MANY_CHUNKS = ["total_steps=2400", "chunk_steps=40"]
+
+
+def sweep_process(*args, **kwargs) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "vbdsqn_jax.sweep", *map(str, args), "--no-progress"],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kwargs,
+    )
+
+
+def status(run_dir: Path) -> dict:
+    try:
+        return json.loads((run_dir / STATUS_FILE).read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+def wait_for_chunks(run_dir: Path, proc: subprocess.Popen, chunks: int, timeout: float = 300) -> None:
+    deadline = time.time() + timeout
+    while status(run_dir).get("chunks", 0) < chunks:
+        assert proc.poll() is None, proc.communicate()
+        assert time.time() < deadline, "the run made no progress"
+        time.sleep(0.005)
+
+
+def assert_same_tables(dir_a: Path, dir_b: Path) -> None:
+    a, b = load_tables(dir_a), load_tables(dir_b)
+    assert a.keys() == b.keys()
+    for name in a:
+        pd.testing.assert_frame_equal(a[name], b[name], check_exact=True, obj=name)
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory) -> Path:
+    """The smoke config with MANY_CHUNKS, trained without interruption."""
+    run_dir = tmp_path_factory.mktemp("reference") / "run"
+    assert main([str(SMOKE), "--set", *MANY_CHUNKS, "--out", str(run_dir), "--no-progress", "--no-report"]) == 0
+    return run_dir
+
+
+def test_smoke_end_to_end_through_the_cli(tmp_path):
+    run_dir = tmp_path / "smoke"
+    proc = sweep_process(SMOKE, "--out", run_dir)
+    out, err = proc.communicate(timeout=600)
+    assert proc.returncode == 0, err
+    config = load(run_dir / "config.yaml")
+    assert config == load(SMOKE).replace(name=config.name)
+    tables = load_tables(run_dir)
+    evaluations, episodes = tables["evaluations"], tables["episodes"]
+    runs = 3 * 2 + 2  # dqn, dsn, vbdsqn at τ = 5 × 2 seeds, + vbdsqn at τ = 1 × 2 seeds
+    assert evaluations.run.nunique() == runs
+    assert {"run", "algorithm", "tau", "seed", "schedule", "episode", "env_step", "eval_return"} <= set(evaluations.columns)
+    for run, group in evaluations[evaluations.schedule == "episode"].groupby("run"):
+        done = episodes[episodes.run == run].episode.max()
+        np.testing.assert_array_equal(group.episode, np.arange(0, done + 1, config.eval_every_episodes))
+    final = evaluations[evaluations.schedule == "final"]
+    assert len(final) == runs and (final.env_step == config.total_steps).all()
+    assert sorted(evaluations[evaluations.algorithm == "vbdsqn"].tau.unique()) == [1.0, 5.0]
+    assert evaluations[evaluations.algorithm != "vbdsqn"].tau.isna().all()
+    assert (episodes.groupby("run").length.sum() <= config.total_steps).all()
+    report = (run_dir / "report.md").read_text()
+    figures = sorted((run_dir / "figures").glob("*.png"))
+    assert figures
+    for figure in figures:
+        data = figure.read_bytes()
+        assert data[:8] == PNG_SIGNATURE and len(data) > 5_000, figure
+        assert f"figures/{figure.name}" in report
+    assert status(run_dir)["complete"] is True
+
+
+def test_same_seed_and_config_give_identical_results(tmp_path, reference):
+    again = tmp_path / "again"
+    assert main([str(SMOKE), "--set", *MANY_CHUNKS, "--out", str(again), "--no-progress", "--no-report"]) == 0
+    assert_same_tables(reference, again)
+
+
+def test_stop_then_resume_is_bit_identical(tmp_path, reference):
+    run_dir = tmp_path / "stopped"
+    args = [str(SMOKE), "--set", *MANY_CHUNKS, "--out", str(run_dir), "--no-progress", "--no-report"]
+    assert main([*args, "--stop-after-chunks", "3"]) == 130
+    assert status(run_dir)["complete"] is False and status(run_dir)["chunks"] == 3
+    assert not (run_dir / "evaluations.parquet").exists()
+    assert main(["--resume", str(run_dir), "--no-progress", "--no-report"]) == 0
+    assert_same_tables(reference, run_dir)
+    assert status(run_dir)["chunks"] == status(reference)["chunks"]
+
+
+def test_kill_between_chunks_then_resume_is_bit_identical(tmp_path, reference):
+    run_dir = tmp_path / "killed"
+    proc = sweep_process(SMOKE, "--set", *MANY_CHUNKS, "--out", run_dir, "--no-report")
+    wait_for_chunks(run_dir, proc, 2)
+    proc.send_signal(signal.SIGKILL)
+    proc.communicate(timeout=60)
+    assert status(run_dir)["complete"] is False
+    resumed = sweep_process("--resume", run_dir, "--no-report")
+    _, err = resumed.communicate(timeout=600)
+    assert resumed.returncode == 0, err
+    assert_same_tables(reference, run_dir)
+
+
+def test_ctrl_c_saves_and_exits_cleanly(tmp_path, reference):
+    run_dir = tmp_path / "interrupted"
+    proc = sweep_process(SMOKE, "--set", *MANY_CHUNKS, "--out", run_dir, "--no-report")
+    wait_for_chunks(run_dir, proc, 1)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err
+    assert f"--resume {run_dir}" in err
+    assert status(run_dir)["complete"] is False
+    assert main(["--resume", str(run_dir), "--no-progress", "--no-report"]) == 0
+    assert_same_tables(reference, run_dir)
+
+
+def test_force_overwrites(tmp_path):
+    run_dir = tmp_path / "forced"
+    run_dir.mkdir()
+    (run_dir / "stale.txt").write_text("old")
+    args = [str(SMOKE), "--set", "total_steps=200", "--out", str(run_dir), "--no-progress", "--no-report"]
+    assert main(args) == 2
+    assert main([*args, "--force"]) == 0
+    assert not (run_dir / "stale.txt").exists()
+    assert (run_dir / "evaluations.parquet").exists()
+
+
+def test_checkpoint_write_is_atomic(tmp_path, reference, monkeypatch):
+    config = load(reference / "config.yaml")
+    path = reference / CHECKPOINT_FILE
+    runner = checkpoint.restore(path, config)
+    before = path.read_bytes()
+
+    def crash(file, **arrays):
+        file.write(b"half a checkpoint")
+        raise OSError("disk full")
+
+    monkeypatch.setattr(np, "savez", crash)
+    with pytest.raises(OSError):
+        checkpoint.save(path, runner)
+    assert path.read_bytes() == before
+    monkeypatch.undo()
+    checkpoint.restore(path, config)  # still loads
+
+
+def test_checkpoint_from_another_config_is_refused(reference, tmp_path, capsys):
+    other = load(reference / "config.yaml").replace(hidden=(8,))
+    with pytest.raises(checkpoint.CheckpointError, match="does not match"):
+        checkpoint.restore(reference / CHECKPOINT_FILE, other)
