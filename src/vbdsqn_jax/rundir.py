@@ -1,0 +1,127 @@
+"""The run directory: the one place that knows its file names and formats.
+
+A run directory holds
+
+    config.yaml            the resolved config (`Config.to_dict()`)
+    evaluations.parquet    `Results.evaluations()`; `eval_returns` is a list column
+    episodes.parquet       `Results.episodes()`
+    diagnostics.parquet    `Results.diagnostics()`
+
+and, once `vbdsqn_jax.report` has read it, `report.md`, `figures/`, `tables/` and
+`random_policy.json` (the cached random-policy baseline).
+
+`save_tables` writes each file to a temporary name and renames it, so a crash
+mid-write leaves the previous file intact (the sweep calls it after every chunk).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import yaml
+
+from vbdsqn_jax import config as config_lib
+from vbdsqn_jax.config import Config, ConfigError
+
+CONFIG = "config.yaml"
+EVALUATIONS = "evaluations.parquet"
+EPISODES = "episodes.parquet"
+DIAGNOSTICS = "diagnostics.parquet"
+TABLE_FILES = (EVALUATIONS, EPISODES, DIAGNOSTICS)
+
+RUN_COLUMNS = ["run", "algorithm", "label", "tau", "seed"]
+COLUMNS = {
+    EVALUATIONS: [*RUN_COLUMNS, "schedule", "episode", "env_step", "eval_return", "eval_std", "eval_returns"],
+    EPISODES: [*RUN_COLUMNS, "episode", "return", "length", "end_step"],
+    DIAGNOSTICS: [*RUN_COLUMNS, "env_step", "updates", "loss", "beta", "q"],
+}
+
+
+class RunDirError(ValueError):
+    """A run directory cannot be read; the message is one sentence naming the path."""
+
+
+@dataclasses.dataclass(frozen=True)
+class RunTables:
+    """What a run directory holds: the config and the three tidy tables."""
+
+    run_dir: Path
+    config: Config
+    evaluations: pd.DataFrame
+    episodes: pd.DataFrame
+    diagnostics: pd.DataFrame
+
+
+def _atomic_write(path: Path, write) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    write(tmp)
+    os.replace(tmp, path)
+
+
+def _to_arrow_ready(frame: pd.DataFrame) -> pd.DataFrame:
+    frame = frame.copy()
+    if "eval_returns" in frame:
+        frame["eval_returns"] = [np.asarray(v, dtype=float).tolist() for v in frame["eval_returns"]]
+    return frame
+
+
+def save_tables(results, run_dir: str | Path) -> Path:
+    """Writes `results` (a `vbdsqn_jax.Results`) as a run directory; returns its path.
+
+    Creates the directory if needed and replaces the four files atomically.
+    """
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    text = yaml.safe_dump(results.config.to_dict(), sort_keys=False)
+    _atomic_write(run_dir / CONFIG, lambda p: p.write_text(text))
+    for name, frame in (
+        (EVALUATIONS, results.evaluations()),
+        (EPISODES, results.episodes()),
+        (DIAGNOSTICS, results.diagnostics()),
+    ):
+        frame = _to_arrow_ready(frame)
+        _atomic_write(run_dir / name, lambda p, f=frame: f.to_parquet(p, index=False))
+    return run_dir
+
+
+def load_tables(run_dir: str | Path) -> RunTables:
+    """Reads a run directory written by `save_tables`.
+
+    Raises:
+      RunDirError: the directory is missing, is not a run directory, lacks a file,
+        or a file cannot be read or lacks a column; one sentence naming the path.
+    """
+    run_dir = Path(run_dir)
+    if not run_dir.exists():
+        raise RunDirError(f"{run_dir}: no such directory.")
+    if not run_dir.is_dir():
+        raise RunDirError(f"{run_dir}: not a directory; give a run directory written by the sweep.")
+    expected = ", ".join((CONFIG, *TABLE_FILES))
+    if not (run_dir / CONFIG).is_file():
+        raise RunDirError(f"{run_dir} is not a run directory: it has no {CONFIG} (a run directory holds {expected}).")
+    missing = [name for name in TABLE_FILES if not (run_dir / name).is_file()]
+    if missing:
+        raise RunDirError(f"{run_dir}: missing {', '.join(missing)} (a run directory holds {expected}).")
+    try:
+        config = config_lib.load(run_dir / CONFIG)
+    except ConfigError as err:
+        raise RunDirError(str(err)) from None
+    tables = {}
+    for name in TABLE_FILES:
+        path = run_dir / name
+        try:
+            frame = pd.read_parquet(path)
+        except Exception as err:  # pyarrow raises several types for a damaged file
+            reason = str(err).strip().splitlines()[0].rstrip(".") if str(err).strip() else type(err).__name__
+            raise RunDirError(f"{path} cannot be read as Parquet ({reason}).") from None
+        absent = [c for c in COLUMNS[name] if c not in frame.columns]
+        if absent:
+            raise RunDirError(f"{path} lacks the column(s) {', '.join(absent)}.")
+        tables[name] = frame
+    evaluations = tables[EVALUATIONS]
+    evaluations["eval_returns"] = [np.asarray(v, dtype=float) for v in evaluations["eval_returns"]]
+    return RunTables(run_dir, config, evaluations, tables[EPISODES], tables[DIAGNOSTICS])

@@ -1,0 +1,101 @@
+"""The run directory format: save_tables / load_tables round trip and one-sentence errors."""
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from vbdsqn_jax import Config
+from vbdsqn_jax.rundir import RunDirError, load_tables, save_tables
+
+
+class FakeResults:
+    """What save_tables reads from a `Results`: the config and three tables."""
+
+    def __init__(self, config, evaluations, episodes, diagnostics):
+        self.config = config
+        self._tables = evaluations, episodes, diagnostics
+
+    def evaluations(self):
+        return self._tables[0]
+
+    def episodes(self):
+        return self._tables[1]
+
+    def diagnostics(self):
+        return self._tables[2]
+
+
+def tiny_results():
+    config = Config(env="CartPole-v1", algorithms=("dqn", "vbdsqn"), seeds=1, total_steps=100, tau_sweep=(2.0,))
+    runs = dict(run=[0, 1, 2], algorithm=["dqn", "vbdsqn", "vbdsqn"], label=["DQN", "VBDSQN", "VBDSQN"], tau=[np.nan, 5.0, 2.0], seed=[0, 0, 0])
+    ev = pd.DataFrame({**runs, "schedule": "episode", "episode": [0, 0, 0], "env_step": [0, 0, 0], "eval_return": [1.5, 2.0, 3.0],
+                       "eval_std": [0.5, 0.0, 1.0], "eval_returns": [np.array([1.0, 2.0]), np.array([2.0, 2.0]), np.array([2.0, 4.0])]})
+    ep = pd.DataFrame({**runs, "episode": [1, 1, 1], "return": [9.0, 10.0, 11.0], "length": [9, 10, 11], "end_step": [9, 10, 11]})
+    di = pd.DataFrame({**runs, "env_step": [100] * 3, "updates": [50] * 3, "loss": [0.1] * 3, "beta": [0.0, 0.2, 0.3], "q": [1.0] * 3})
+    return FakeResults(config, ev, ep, di)
+
+
+def test_round_trip_keeps_config_tables_and_the_list_column(tmp_path):
+    results = tiny_results()
+    run_dir = save_tables(results, tmp_path / "run")
+    assert sorted(p.name for p in run_dir.iterdir()) == ["config.yaml", "diagnostics.parquet", "episodes.parquet", "evaluations.parquet"]
+    t = load_tables(run_dir)
+    assert t.config == results.config
+    ev = t.evaluations
+    assert list(ev.columns) == list(results.evaluations().columns)
+    np.testing.assert_array_equal(ev["eval_return"], [1.5, 2.0, 3.0])
+    assert np.isnan(ev["tau"][0]) and ev["tau"][2] == 2.0
+    for got, want in zip(ev["eval_returns"], results.evaluations()["eval_returns"]):
+        assert isinstance(got, np.ndarray)
+        np.testing.assert_array_equal(got, want)
+    pd.testing.assert_frame_equal(t.episodes, results.episodes(), check_dtype=False)
+    pd.testing.assert_frame_equal(t.diagnostics, results.diagnostics(), check_dtype=False)
+    save_tables(results, run_dir)  # rewriting in place (the sweep does, per chunk) leaves no temporaries
+    assert not any(p.name.startswith(".") for p in run_dir.iterdir())
+
+
+def _one_sentence(err: RunDirError, *words: str) -> None:
+    text = str(err)
+    assert "\n" not in text and text.endswith((".", ")."))
+    for w in words:
+        assert w in text
+
+
+def test_missing_or_foreign_directories_raise_one_sentence(tmp_path):
+    with pytest.raises(RunDirError) as e:
+        load_tables(tmp_path / "nope")
+    _one_sentence(e.value, "nope", "no such directory")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(RunDirError) as e:
+        load_tables(tmp_path / "empty")
+    _one_sentence(e.value, "not a run directory", "config.yaml")
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(RunDirError) as e:
+        load_tables(tmp_path / "file")
+    _one_sentence(e.value, "not a directory")
+
+
+def test_missing_damaged_or_incomplete_files_raise_one_sentence(tmp_path):
+    run_dir = save_tables(tiny_results(), tmp_path / "run")
+    (run_dir / "episodes.parquet").unlink()
+    with pytest.raises(RunDirError) as e:
+        load_tables(run_dir)
+    _one_sentence(e.value, "missing episodes.parquet")
+
+    run_dir = save_tables(tiny_results(), tmp_path / "run2")
+    (run_dir / "evaluations.parquet").write_bytes(b"not parquet")
+    with pytest.raises(RunDirError) as e:
+        load_tables(run_dir)
+    _one_sentence(e.value, "evaluations.parquet", "cannot be read as Parquet")
+
+    run_dir = save_tables(tiny_results(), tmp_path / "run3")
+    tiny_results().diagnostics().drop(columns=["beta"]).to_parquet(run_dir / "diagnostics.parquet")
+    with pytest.raises(RunDirError) as e:
+        load_tables(run_dir)
+    _one_sentence(e.value, "diagnostics.parquet", "beta")
+
+    run_dir = save_tables(tiny_results(), tmp_path / "run4")
+    (run_dir / "config.yaml").write_text("tau: -1\n")
+    with pytest.raises(RunDirError) as e:
+        load_tables(run_dir)
+    _one_sentence(e.value, "config.yaml", "tau")
