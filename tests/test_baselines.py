@@ -1,0 +1,19 @@
+"""The random-policy baseline: measured in the registry env, deterministic per seed."""
+
+import numpy as np
+
+from vbdsqn_jax.baselines import random_policy_returns
+
+
+def test_random_cartpole_scores_like_a_random_policy_and_is_seeded():
+    returns = random_policy_returns("CartPole-v1", episodes=64, seed=0)
+    assert returns.shape == (64,) and returns.dtype == np.float64
+    assert np.all(returns >= 1) and np.all(returns == np.round(returns))
+    assert 12 < returns.mean() < 35  # a uniform random policy averages about 22
+    np.testing.assert_array_equal(returns, random_policy_returns("CartPole-v1", episodes=64, seed=0))
+    assert not np.array_equal(returns, random_policy_returns("CartPole-v1", episodes=64, seed=1))
+
+
+def test_random_mountain_car_hits_the_200_step_cap():
+    returns = random_policy_returns("MountainCar-v0", episodes=8, seed=0)
+    np.testing.assert_array_equal(returns, np.full(8, -200.0))
