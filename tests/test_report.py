@@ -1,0 +1,263 @@
+"""The report: a real tiny run end to end, known statistics on synthetic runs, edge cases, CLI."""
+
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pandas as pd
+import pytest
+import scipy.stats
+
+from vbdsqn_jax import Config, report, run_experiment
+from vbdsqn_jax.rundir import save_tables
+
+PNG = b"\x89PNG\r\n\x1a\n"
+ALL_FIGURES = {"learning_curve_episodes.png", "learning_curve_steps.png", "tau_sensitivity.png", "diagnostics.png", "training_returns.png"}
+
+
+def assert_png(path):
+    data = path.read_bytes()
+    assert data[:8] == PNG, path
+    assert len(data) > 10_000, f"{path} is suspiciously small ({len(data)} bytes)"
+
+
+class FakeResults:
+    def __init__(self, config, evaluations, episodes, diagnostics):
+        self.config, self._t = config, (evaluations, episodes, diagnostics)
+
+    def evaluations(self):
+        return self._t[0]
+
+    def episodes(self):
+        return self._t[1]
+
+    def diagnostics(self):
+        return self._t[2]
+
+
+# ---------------------------------------------------------------------------------
+# A real (tiny) run through the trainer.
+
+
+@pytest.fixture(scope="module")
+def real_run(tmp_path_factory):
+    config = Config(
+        name="tiny", env="CartPole-v1", seeds=2, total_steps=600, chunk_steps=200, hidden=(16, 16), buffer_size=256,
+        batch_size=8, learning_starts=50, target_period=20, eval_every_episodes=5, eval_episodes=2, eval_slots=4,
+        episode_slots=64, tau_sweep=(1.0,),
+    )
+    results = run_experiment(config, progress=False)
+    run_dir = save_tables(results, tmp_path_factory.mktemp("real") / "run")
+    path = report.write_report(run_dir, random_episodes=5, reps=200)
+    return results, run_dir, path
+
+
+def test_real_run_writes_report_figures_and_tables(real_run):
+    results, run_dir, path = real_run
+    assert path == run_dir / "report.md"
+    text = path.read_text()
+    for needle in ("# tiny: CartPole-v1", "Table 2", "Table 3", "Interquartile mean", "## Definitions"):
+        assert needle in text
+    assert {p.name for p in (run_dir / "figures").iterdir()} == ALL_FIGURES
+    for name in ALL_FIGURES:
+        assert f"](figures/{name})" in text
+        assert_png(run_dir / "figures" / name)
+    t2 = pd.read_csv(run_dir / "tables" / "table2.csv")
+    assert list(t2["algorithm"]) == ["Random", "DQN", "DSN", "VBDSQN (τ = 5)"]
+    assert list(t2.columns) == ["algorithm", "runs", "episodes", "mean", "std", "paper_mean", "paper_std"]
+    assert list(t2["paper_mean"]) == [9.6, 907.4, 918.9, 992.3]
+    t3 = pd.read_csv(run_dir / "tables" / "table3.csv")
+    assert list(t3["hypothesis"]) == ["VBDSQN > DQN", "VBDSQN > DSN"]
+    assert list(t3["paper_significance"]) == [0.1728, 0.2822]
+    assert len(pd.read_csv(run_dir / "tables" / "tau.csv")) == 2
+    assert len(pd.read_csv(run_dir / "tables" / "scores.csv")) == len(results.runs)
+    for name in ("table2", "table3", "iqm", "tau"):
+        assert (run_dir / "tables" / f"{name}.md").read_text().startswith("|")
+    cached = json.loads((run_dir / "random_policy.json").read_text())
+    assert cached["env"] == "CartPole-v1" and len(cached["returns"]) == 5
+    assert t2["mean"][0] == pytest.approx(np.mean(cached["returns"]))
+
+
+def test_the_random_baseline_is_measured_once_then_read_from_the_cache(real_run, monkeypatch):
+    _, run_dir, _ = real_run
+    import vbdsqn_jax.baselines
+
+    def fail(*args, **kwargs):
+        raise AssertionError("the cached random-policy returns should have been used")
+
+    monkeypatch.setattr(vbdsqn_jax.baselines, "random_policy_returns", fail)
+    report.write_report(run_dir, random_episodes=5, reps=100, ci="bootstrap")
+    assert "95% bootstrap CI" in (run_dir / "report.md").read_text()
+
+
+# ---------------------------------------------------------------------------------
+# Synthetic runs with known after-convergence scores.
+
+GOOD = 0.2  # window
+
+
+def synthetic_run(tmp_path, scores, *, points=10, schedule="episode", taus=(5.0,), random_episodes=4, name="run"):
+    """A run directory whose run (algorithm, tau, seed) has after-convergence score s.
+
+    Each run has `points` evaluations: zeros, then 1e4 just before the window, then
+    s − 1 and s + 1 — so with window 0.2 and 10 points only a correct window gives s.
+    A "final" row of −1e4 must be ignored.
+    """
+    algorithms = tuple(dict.fromkeys(a for a, _ in scores))
+    seeds = max(len(v) for v in scores.values())
+    config = Config(
+        name="synthetic", env="CartPole-v1", algorithms=algorithms, seeds=seeds, total_steps=10_000, tau=taus[0],
+        tau_sweep=tuple(taus[1:]), eval_episodes=2,
+        eval_every_episodes=10 if schedule == "episode" else 0, eval_every_steps=0 if schedule == "episode" else 1000,
+    )
+    ev, ep, di = [], [], []
+    run = 0
+    for (algo, tau), values in scores.items():
+        for seed, s in enumerate(values):
+            ret = np.r_[np.zeros(points - 3), 1e4, s - 1, s + 1]
+            base = dict(run=run, algorithm=algo, label=algo.upper(), tau=np.nan if tau is None else tau, seed=seed)
+            for i, r in enumerate(ret):
+                ev.append({**base, "schedule": schedule, "episode": 10 * i, "env_step": 1000 * i, "eval_return": r,
+                           "eval_std": 0.0, "eval_returns": np.array([r, r])})
+            ev.append({**base, "schedule": "final", "episode": 10 * points, "env_step": 10_000, "eval_return": -1e4,
+                       "eval_std": 0.0, "eval_returns": np.array([-1e4, -1e4])})
+            for i in range(1, 41):
+                ep.append({**base, "episode": i, "return": float(i + seed), "length": i, "end_step": 250 * i})
+            for k in range(1, 6):
+                di.append({**base, "env_step": 2000 * k, "updates": 2000, "loss": 0.1, "beta": 0.1 * k / (tau or 1.0) if algo == "vbdsqn" else float(algo == "dsn"), "q": float(k)})
+            run += 1
+    results = FakeResults(config, pd.DataFrame(ev), pd.DataFrame(ep), pd.DataFrame(di))
+    run_dir = save_tables(results, tmp_path / name)
+    rs = np.arange(random_episodes, dtype=float) + 10.0
+    (run_dir / "random_policy.json").write_text(json.dumps(dict(env="CartPole-v1", episodes=random_episodes, seed=0, mean=rs.mean(), std=rs.std(ddof=1), returns=rs.tolist())))
+    return run_dir
+
+
+V = [250.0, 245.0, 260.0, 240.0, 255.0, 252.0]
+Q = [200.0, 230.0, 190.0, 215.0, 205.0]
+S = [100.0, 300.0, 150.0, 280.0, 120.0, 140.0, 310.0]
+
+
+def test_tables_hold_the_known_scores_tests_and_iqm(tmp_path):
+    run_dir = synthetic_run(tmp_path, {("dqn", None): Q, ("dsn", None): S, ("vbdsqn", 5.0): V, ("vbdsqn", 1.0): [10.0, 20.0]}, taus=(5.0, 1.0))
+    report.write_report(run_dir, window=GOOD, random_episodes=4, reps=500)
+    t2 = pd.read_csv(run_dir / "tables" / "table2.csv").set_index("algorithm")
+    for label, x in (("DQN", Q), ("DSN", S), ("VBDSQN (τ = 5)", V)):
+        assert t2.loc[label, "mean"] == pytest.approx(np.mean(x))
+        assert t2.loc[label, "std"] == pytest.approx(np.std(x, ddof=1))
+        assert t2.loc[label, "runs"] == len(x)
+    assert t2.loc["Random", "mean"] == pytest.approx(11.5)  # from the cache
+
+    t3 = pd.read_csv(run_dir / "tables" / "table3.csv").set_index("hypothesis")
+    for label, x in (("DQN", Q), ("DSN", S)):
+        want = scipy.stats.ttest_ind(V, x, equal_var=False, alternative="greater")
+        assert t3.loc[f"VBDSQN > {label}", "p_value"] == pytest.approx(want.pvalue)
+        assert t3.loc[f"VBDSQN > {label}", "t"] == pytest.approx(want.statistic)
+        u = scipy.stats.mannwhitneyu(V, x, alternative="greater").statistic
+        assert t3.loc[f"VBDSQN > {label}", "p_improvement"] == pytest.approx(u / (len(V) * len(x)))
+    assert bool(t3.loc["VBDSQN > DQN", "reject_at_0_05"]) is True
+
+    iq = pd.read_csv(run_dir / "tables" / "iqm.csv").set_index("algorithm")
+    for label, x in (("DQN", Q), ("DSN", S), ("VBDSQN (τ = 5)", V)):
+        assert iq.loc[label, "iqm"] == pytest.approx(scipy.stats.trim_mean(x, 0.25))
+        assert iq.loc[label, "ci_low"] <= iq.loc[label, "iqm"] <= iq.loc[label, "ci_high"]
+
+    tau = pd.read_csv(run_dir / "tables" / "tau.csv").set_index("tau")
+    assert tau.loc[1.0, "mean"] == pytest.approx(15.0) and tau.loc[5.0, "mean"] == pytest.approx(np.mean(V))
+    text = (run_dir / "report.md").read_text()
+    assert "k = max(1, ⌈0.2 · n⌉)" in text
+    assert "| VBDSQN > DQN" in text
+
+
+def test_a_wider_window_changes_the_scores(tmp_path):
+    run_dir = synthetic_run(tmp_path, {("dqn", None): [100.0, 200.0], ("vbdsqn", 5.0): [300.0, 400.0]})
+    report.write_report(run_dir, window=0.3, random_episodes=4, reps=100)  # k = 3 includes the 1e4 point
+    t2 = pd.read_csv(run_dir / "tables" / "table2.csv").set_index("algorithm")
+    assert t2.loc["DQN", "mean"] == pytest.approx((1e4 + 2 * 150.0) / 3)
+
+
+def test_single_seed_reports_undefined_statistics_without_crashing(tmp_path):
+    run_dir = synthetic_run(tmp_path, {("dqn", None): [100.0], ("dsn", None): [120.0], ("vbdsqn", 5.0): [150.0]})
+    report.write_report(run_dir, random_episodes=4, reps=100, ci="bootstrap")
+    t2 = pd.read_csv(run_dir / "tables" / "table2.csv").set_index("algorithm")
+    assert t2.loc["DQN", "mean"] == 100.0 and math.isnan(t2.loc["DQN", "std"])
+    t3 = pd.read_csv(run_dir / "tables" / "table3.csv")
+    assert t3["p_value"].isna().all()
+    text = (run_dir / "report.md").read_text()
+    assert "single seed" in text
+    for name in ALL_FIGURES - {"tau_sensitivity.png"}:
+        assert_png(run_dir / "figures" / name)
+
+
+def test_without_vbdsqn_table3_and_tau_figure_are_skipped_with_notes(tmp_path):
+    run_dir = synthetic_run(tmp_path, {("dqn", None): Q, ("dsn", None): S})
+    report.write_report(run_dir, random_episodes=4, reps=100)
+    assert not (run_dir / "tables" / "table3.csv").exists()
+    assert not (run_dir / "figures" / "tau_sensitivity.png").exists()
+    text = (run_dir / "report.md").read_text()
+    assert "Table 3 (VBDSQN > DQN, VBDSQN > DSN) is skipped" in text
+    assert "## Table 3" not in text
+
+
+def test_one_tau_skips_the_sensitivity_figure_with_a_note(tmp_path):
+    run_dir = synthetic_run(tmp_path, {("dqn", None): Q, ("vbdsqn", 5.0): V})
+    report.write_report(run_dir, random_episodes=4, reps=100)
+    assert not (run_dir / "figures" / "tau_sensitivity.png").exists()
+    text = (run_dir / "report.md").read_text()
+    assert "one τ only" in text
+    assert "no VBDSQN > DSN row" in text
+    assert len(pd.read_csv(run_dir / "tables" / "table3.csv")) == 1
+
+
+def test_step_schedule_only_has_no_episode_figure_but_the_same_statistics(tmp_path):
+    run_dir = synthetic_run(tmp_path, {("dqn", None): Q, ("vbdsqn", 5.0): V, ("vbdsqn", 1.0): V}, schedule="step", taus=(5.0, 1.0))
+    report.write_report(run_dir, random_episodes=4, reps=100)
+    figures = {p.name for p in (run_dir / "figures").iterdir()}
+    assert "learning_curve_episodes.png" not in figures
+    assert {"learning_curve_steps.png", "tau_sensitivity.png"} <= figures
+    assert "No episode-based evaluation schedule" in (run_dir / "report.md").read_text()
+    t2 = pd.read_csv(run_dir / "tables" / "table2.csv").set_index("algorithm")
+    assert t2.loc["VBDSQN (τ = 5)", "mean"] == pytest.approx(np.mean(V))
+
+
+# ---------------------------------------------------------------------------------
+# The command line.
+
+
+def run_cli(*args):
+    return subprocess.run([sys.executable, "-m", "vbdsqn_jax.report", *map(str, args)], capture_output=True, text=True, timeout=300)
+
+
+def assert_one_sentence_error(rc, err, *words):
+    assert rc == 2
+    assert "Traceback" not in err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    for w in words:
+        assert w in lines[0]
+
+
+def test_cli_missing_directory_is_exit_2_with_one_sentence(tmp_path):
+    p = run_cli(tmp_path / "missing")
+    assert_one_sentence_error(p.returncode, p.stderr, "missing", "no such directory")
+
+
+def test_cli_bad_inputs_are_exit_2_with_one_sentence(tmp_path, capsys):
+    (tmp_path / "empty").mkdir()
+    assert report.main([str(tmp_path / "empty")]) == 2
+    assert_one_sentence_error(2, capsys.readouterr().err, "not a run directory")
+    run_dir = synthetic_run(tmp_path, {("dqn", None): Q, ("vbdsqn", 5.0): V})
+    (run_dir / "diagnostics.parquet").unlink()
+    assert report.main([str(run_dir)]) == 2
+    assert_one_sentence_error(2, capsys.readouterr().err, "missing diagnostics.parquet")
+    assert report.main([str(tmp_path / "empty"), "--window", "0"]) == 2
+    assert_one_sentence_error(2, capsys.readouterr().err, "--window", "(0, 1]")
+
+
+def test_cli_regenerates_a_report(tmp_path, capsys):
+    run_dir = synthetic_run(tmp_path, {("dqn", None): Q, ("vbdsqn", 5.0): V})
+    assert report.main([str(run_dir), "--ci", "bootstrap", "--window", "0.2", "--random-episodes", "4"]) == 0
+    assert capsys.readouterr().out.strip() == str(run_dir / "report.md")
+    assert (run_dir / "report.md").is_file()
