@@ -11,7 +11,7 @@ import pytest
 import scipy.stats
 
 from vbdsqn_jax import Config, report, run_experiment
-from vbdsqn_jax.rundir import save_tables
+from vbdsqn_jax.rundir import load_tables, save_tables
 
 PNG = b"\x89PNG\r\n\x1a\n"
 ALL_FIGURES = {"learning_curve_episodes.png", "learning_curve_steps.png", "tau_sensitivity.png", "diagnostics.png", "training_returns.png"}
@@ -65,9 +65,17 @@ def test_real_run_writes_report_figures_and_tables(real_run):
         assert f"](figures/{name})" in text
         assert_png(run_dir / "figures" / name)
     t2 = pd.read_csv(run_dir / "tables" / "table2.csv")
-    assert list(t2["algorithm"]) == ["Random", "DQN", "DSN", "VBDSQN (τ = 5)"]
+    assert list(t2["algorithm"]) == ["Random", "Untrained (first evaluation)", "DQN", "DSN", "VBDSQN (τ = 5)"]
     assert list(t2.columns) == ["algorithm", "runs", "episodes", "mean", "std", "paper_mean", "paper_std"]
-    assert list(t2["paper_mean"]) == [9.6, 907.4, 918.9, 992.3]
+    assert list(t2["paper_mean"].fillna(-1)) == [9.6, -1, 907.4, 918.9, 992.3]
+    first = results.evaluations().query("schedule == 'episode' and episode == 0")
+    first = first[first["algorithm"].ne("vbdsqn") | first["tau"].eq(5.0)]
+    assert t2["mean"][1] == pytest.approx(first["eval_return"].mean())
+    loaded = load_tables(run_dir).evaluations
+    expected = results.evaluations()
+    pd.testing.assert_frame_equal(loaded.drop(columns="eval_returns"), expected.drop(columns="eval_returns"), check_dtype=False)
+    for got, want in zip(loaded["eval_returns"], expected["eval_returns"]):
+        np.testing.assert_array_equal(got, want)
     t3 = pd.read_csv(run_dir / "tables" / "table3.csv")
     assert list(t3["hypothesis"]) == ["VBDSQN > DQN", "VBDSQN > DSN"]
     assert list(t3["paper_significance"]) == [0.1728, 0.2822]
@@ -149,6 +157,7 @@ def test_tables_hold_the_known_scores_tests_and_iqm(tmp_path):
         assert t2.loc[label, "std"] == pytest.approx(np.std(x, ddof=1))
         assert t2.loc[label, "runs"] == len(x)
     assert t2.loc["Random", "mean"] == pytest.approx(11.5)  # from the cache
+    assert t2.loc["Untrained (first evaluation)", "mean"] == 0.0
 
     t3 = pd.read_csv(run_dir / "tables" / "table3.csv").set_index("hypothesis")
     for label, x in (("DQN", Q), ("DSN", S)):

@@ -26,6 +26,19 @@ TABLE3: dict[str, dict[str, tuple[int, float]]] = {
 }
 TABLE3_ALPHA = 0.05
 
+# What we can say about the paper's Random column, printed under Table 2.
+RANDOM_NOTES: dict[str, str] = {
+    "CartPole-v1": (
+        "The paper's Random 9.6 is below what uniformly random actions score (about 20–22) and close to a policy that "
+        "always takes the same action (about 9.3), which is what an untrained greedy network usually does; the paper "
+        "does not say which it measured."
+    ),
+    "MountainCar-v0": (
+        "The paper's Random −600.0 cannot occur under gymnasium's 200-step cap (every episode scores at least −200), "
+        "so the paper's random policy must have run under a longer cap."
+    ),
+}
+
 # Which of the paper's figures a run directory's figures correspond to.
 FIGURES: dict[str, dict[str, int]] = {
     "CartPole-v1": {"curve": 3, "tau": 8},

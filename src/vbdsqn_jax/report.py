@@ -197,7 +197,7 @@ class _Report:
                 if curve is None:
                     continue
                 _plot(ax, curve, COLORS.get(algo, "gray"), _legend(self.c, algo))
-                ends.append(f"{_label(algo)} at episode {curve.x[-1]:.0f}" + (f" ({dropped} later points reached by only some seeds)" if dropped else ""))
+                ends.append(f"{_label(algo)} at episode {curve.x[-1]:.0f}" + (f" ({dropped} later point{'s' * (dropped != 1)} reached by only some seeds)" if dropped else ""))
             ax.set_xlabel("training episodes")
             ax.set_ylabel("evaluation return (mean over eval episodes)")
             ax.set_title(f"{self.c.env}: greedy policy every {self.c.eval_every_episodes} training episodes{self.fig_ref('curve')}")
@@ -399,6 +399,14 @@ class _Report:
                 mean=random["mean"] if random else math.nan, std=random["std"] if random else math.nan,
                 paper_mean=p[0], paper_std=math.nan if p[1] is None else p[1],
             ))
+        first = _main_runs(self.c, self.ev).sort_values("env_step", kind="stable").groupby("run").head(1)
+        if len(first):
+            x = first["eval_return"].to_numpy(dtype=float)
+            rows.append(dict(
+                algorithm="Untrained (first evaluation)", runs=len(x), episodes=math.nan,
+                mean=float(x.mean()), std=float(x.std(ddof=1)) if len(x) > 1 else math.nan,
+                paper_mean=math.nan, paper_std=math.nan,
+            ))
         for algo, x in scores.items():
             p = ref.get(_label(algo), (math.nan, math.nan))
             rows.append(dict(
@@ -572,8 +580,13 @@ class _Report:
         })
         out += [f"## Table 2: score after convergence (last {self.window:.0%} of evaluation points per run)", "",
                 self.write_table("table2", t2, shown), ""]
+        lines = []
         if random is not None:
-            out += [f"Random: uniform random actions measured here ({random['episodes']} episodes); the paper's Random is as printed.", ""]
+            lines.append(f"Random: uniform random actions measured here ({random['episodes']} episodes); the paper's Random is as printed.")
+        lines.append("Untrained: the first evaluation of every run in the table (the greedy policy of the initial network), across those runs.")
+        if self.paper_env in paper.RANDOM_NOTES:
+            lines.append(paper.RANDOM_NOTES[self.paper_env])
+        out += [" ".join(lines), ""]
 
         iq = self.iqm_table(scores)
         shown = pd.DataFrame({

@@ -230,10 +230,14 @@ def mean_band(
         return mean, mean - std, mean + std
     if ci == "bootstrap":
         rng = rng if rng is not None else np.random.default_rng(0)
-        idx = rng.integers(0, seeds, size=(reps, seeds))
-        draws = values[idx].mean(axis=1)  # [reps, point]
+        # A resample of seeds is a multinomial count per seed, so its mean is a matrix
+        # product; points go in blocks so memory stays [reps, block].
+        counts = rng.multinomial(seeds, np.full(seeds, 1.0 / seeds), size=reps) / seeds  # [reps, seed]
         alpha = 100 * (1 - confidence) / 2
-        low, high = np.percentile(draws, [alpha, 100 - alpha], axis=0)
+        low, high = np.empty(points), np.empty(points)
+        for start in range(0, points, 512):
+            block = slice(start, start + 512)
+            low[block], high[block] = np.percentile(counts @ values[:, block], [alpha, 100 - alpha], axis=0)
         return mean, low, high
     raise ValueError(f"ci must be one of {CI_METHODS}, not {ci!r}")
 
