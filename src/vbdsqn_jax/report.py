@@ -234,11 +234,13 @@ class _Report:
                 continue
             plotted = True
             _plot(ax, curve, COLORS.get(algo, "gray"), _legend(self.c, algo), steps="step" not in self.schedules)
+        if not plotted:
+            self.notes.append("Too few evaluation points per run for a curve against env steps.")
+            return out
         ax.set_xlabel("env steps")
         ax.set_ylabel("evaluation return (mean over eval episodes)")
         ax.set_title(f"{self.c.env}: evaluation return vs env steps")
-        if plotted:
-            ax.legend(title=_band_text(self.ci), fontsize=9, title_fontsize=8)
+        ax.legend(title=_band_text(self.ci), fontsize=9, title_fontsize=8)
         ax.grid(alpha=0.3)
         name = _finish(fig, self.dir / FIGURES / "learning_curve_steps.png")
         out.append((name, f"Evaluation return against env steps: {how}, {_band_text(self.ci)}."))
