@@ -14,7 +14,7 @@ import pytest
 
 from vbdsqn_jax import checkpoint
 from vbdsqn_jax.config import load
-from vbdsqn_jax.report import load_tables
+from vbdsqn_jax.rundir import load_tables
 from vbdsqn_jax.sweep import CHECKPOINT_FILE, STATUS_FILE, main
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -48,9 +48,9 @@ def wait_for_chunks(run_dir: Path, proc: subprocess.Popen, chunks: int, timeout:
 
 def assert_same_tables(dir_a: Path, dir_b: Path) -> None:
     a, b = load_tables(dir_a), load_tables(dir_b)
-    assert a.keys() == b.keys()
-    for name in a:
-        pd.testing.assert_frame_equal(a[name], b[name], check_exact=True, obj=name)
+    assert a.config == b.config.replace(name=a.config.name)
+    for name in ("evaluations", "episodes", "diagnostics"):
+        pd.testing.assert_frame_equal(getattr(a, name), getattr(b, name), check_exact=True, obj=name)
 
 
 @pytest.fixture(scope="module")
@@ -69,7 +69,7 @@ def test_smoke_end_to_end_through_the_cli(tmp_path):
     config = load(run_dir / "config.yaml")
     assert config == load(SMOKE).replace(name=config.name)
     tables = load_tables(run_dir)
-    evaluations, episodes = tables["evaluations"], tables["episodes"]
+    evaluations, episodes = tables.evaluations, tables.episodes
     runs = 3 * 2 + 2  # dqn, dsn, vbdsqn at τ = 5 × 2 seeds, + vbdsqn at τ = 1 × 2 seeds
     assert evaluations.run.nunique() == runs
     assert {"run", "algorithm", "tau", "seed", "schedule", "episode", "env_step", "eval_return"} <= set(evaluations.columns)

@@ -32,6 +32,7 @@ import yaml
 from vbdsqn_jax import checkpoint
 from vbdsqn_jax.config import Config, ConfigError, load
 from vbdsqn_jax.run import Progress, Runner
+from vbdsqn_jax.rundir import save_tables
 
 CONFIG_FILE = "config.yaml"
 CHECKPOINT_FILE = "checkpoint.npz"
@@ -116,10 +117,10 @@ def _prepare(args) -> tuple[Config, Path, Runner | None]:
 
 
 def _finish(run_dir: Path, runner: Runner, write_report: bool) -> None:
-    from vbdsqn_jax import report
-
-    report.save_tables(runner.results(), run_dir)
+    save_tables(runner.results(), run_dir)
     if write_report:
+        from vbdsqn_jax import report  # matplotlib only when a report is wanted
+
         report.write_report(run_dir)
 
 
