@@ -75,7 +75,7 @@ BAD_FILES = {
     "final epsilon out of range": ("eps_end: -0.1\n", "`eps_end`"),
     "batch larger than buffer": ("batch_size: 64\nbuffer_size: 32\n", "larger than `buffer_size` 32"),
     "unknown algorithm": ("algorithms: [dqn, a2c]\n", "unknown algorithm 'a2c' in `algorithms`; valid algorithms are: dqn, dsn, vbdsqn, ddqn, mix"),
-    "unknown env": ("env: Pong-v5\n", "unknown env 'Pong-v5'; valid envs are: CartPole-v1"),
+    "unknown env": ("env: Pong-v5\n", "unknown env 'Pong-v5'; valid envs are: "),
     "malformed YAML": ("seeds: 3\nalgorithms: [dqn, dsn\nlr: 1\n", "malformed YAML at line"),
     "not a mapping": ("- seeds\n- 3\n", "the top level must be a mapping"),
 }
@@ -88,6 +88,8 @@ def test_bad_config_file_is_one_sentence_exit_2(tmp_path, capsys, case):
     err = cli_error(capsys, [str(path), "--out", str(tmp_path / "run")])
     assert expected in err, err
     assert str(path) in err
+    if case == "unknown env":
+        assert "CartPole-v1" in err and "MountainCar-v0" in err
     assert not (tmp_path / "run").exists()
 
 

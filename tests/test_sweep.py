@@ -1,7 +1,6 @@
 """The sweep CLI end to end: run directory, tables, report, checkpoints and resume."""
 
 import json
-import os
 import signal
 import subprocess
 import sys

@@ -5,11 +5,9 @@ import gymnax
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 
 from vbdsqn_jax import Config, envs, run_experiment
-from vbdsqn_jax import buffer as replay
-from vbdsqn_jax.train import EVAL_BY_EPISODE, EVAL_FINAL, Experiment, epsilon, make_hparams, run_specs
+from vbdsqn_jax.train import Experiment, epsilon, make_hparams, run_specs
 
 # A CartPole whose episodes are cut by the time limit after 6 steps: from the reset
 # state (|θ| < 0.05) the pole cannot fall that fast, so every episode is truncated.
@@ -149,8 +147,8 @@ def test_truncation_bootstraps_and_termination_does_not():
     assert int(chunks[0].episode_count[0]) == 10
     np.testing.assert_array_equal(chunks[0].episode_lengths[0, :10], 6)
 
-    # And CartPole's real terminations are stored as terminal.
-    exp = Experiment(tiny(algorithms=("dqn",), seeds=1, total_steps=200, chunk_steps=200, eval_every_episodes=0, eval_final=False, episode_slots=64))
+    # And CartPole's real terminations are stored as terminal (the TINY program).
+    exp = Experiment(tiny(total_steps=200, chunk_steps=200, eval_every_episodes=0, eval_final=False))
     state, chunks = run_all(exp)
     lengths = chunks[0].episode_lengths[0, : int(chunks[0].episode_count[0])]
     assert lengths.max() < 1000
@@ -166,7 +164,7 @@ def test_same_key_gives_bit_identical_results():
 
 
 def test_different_seeds_differ():
-    cfg = tiny(algorithms=("dqn",), seeds=3)
+    cfg = tiny(algorithms=("dqn", "dsn"), seeds=3)  # 6 runs: the TINY program
     exp = Experiment(cfg)
     state = exp.init()
     kernels = np.asarray(state.params["params"]["Dense_0"]["kernel"])
@@ -185,12 +183,13 @@ def test_vmapped_runs_equal_runs_trained_alone():
     together = tiny(algorithms=("dqn", "dsn", "vbdsqn", "ddqn", "mix"), tau_sweep=(1.0,), seeds=2)
     state_all, chunks_all = run_all(Experiment(together))
     specs = run_specs(together)
-    for name, tau_sweep in [("dqn", ()), ("dsn", ()), ("vbdsqn", (1.0,)), ("mix", ())]:
-        alone_cfg = tiny(algorithms=(name,), seeds=2, tau_sweep=tau_sweep)
+    pick = lambda tree, k: jax.tree.map(lambda x: x[k], tree)
+    # Each alone-config has 2 runs, so they share one compiled program.
+    for name, tau in [("dqn", 5.0), ("dsn", 5.0), ("vbdsqn", 1.0), ("mix", 5.0)]:
+        alone_cfg = tiny(algorithms=(name,), seeds=2, tau=tau)
         state_one, chunks_one = run_all(Experiment(alone_cfg))
         for j, spec in enumerate(run_specs(alone_cfg)):
             i = next(s.index for s in specs if (s.algorithm, s.tau, s.seed) == (spec.algorithm, spec.tau, spec.seed))
-            pick = lambda tree, k: jax.tree.map(lambda x: x[k], tree)
             assert tree_equal(pick(state_all.params, i), pick(state_one.params, j)), (name, spec)
             for ca, co in zip(chunks_all, chunks_one, strict=True):
                 np.testing.assert_array_equal(ca.eval_returns[i], co.eval_returns[j])
@@ -198,16 +197,16 @@ def test_vmapped_runs_equal_runs_trained_alone():
 
 
 def test_algorithms_actually_differ():
-    state, _ = run_all(Experiment(tiny(algorithms=("dqn", "dsn", "vbdsqn"), seeds=1)))
-    kernels = np.asarray(state.params["params"]["Dense_2"]["kernel"])
+    state, _ = run_all(Experiment(tiny()))
+    kernels = np.asarray(state.params["params"]["Dense_2"]["kernel"])[::2]  # seed 0 of dqn, dsn, vbdsqn
     assert not np.array_equal(kernels[0], kernels[1])
     assert not np.array_equal(kernels[1], kernels[2])
     assert not np.array_equal(kernels[0], kernels[2])
 
 
 def test_evaluation_schedule_never_drops_points():
-    # Two slots and an evaluation every 2 episodes: chunks must end early, not drop.
-    cfg = tiny(eval_every_episodes=2, eval_slots=2, total_steps=400, chunk_steps=400)
+    # Four slots and an evaluation every 2 episodes: chunks must end early, not drop.
+    cfg = tiny(eval_every_episodes=2, total_steps=400, chunk_steps=400)
     results = run_experiment(cfg, progress=False)
     table = results.evaluations()
     episodes = results.episodes()

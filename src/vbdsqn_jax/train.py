@@ -29,9 +29,8 @@ log would overflow, so nothing is ever dropped.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable, NamedTuple
+from typing import Any, NamedTuple
 
-import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -69,7 +68,11 @@ class HParams:
     eps_end: jax.Array
     eps_decay_steps: jax.Array
     target_period: jax.Array  # int32
-    total_steps: jax.Array  # int32: the same for every run (the loop's budget)
+    total_steps: jax.Array  # int32; shared by all runs (the loop's budget)
+    learning_starts: jax.Array  # int32; shared by all runs (it gates the vmapped update)
+    eval_every_episodes: jax.Array  # int32; 0 = off
+    eval_every_steps: jax.Array  # int32; 0 = off
+    eval_final: jax.Array  # bool
     eval_epsilon: jax.Array
 
 
@@ -195,14 +198,18 @@ def make_hparams(config: Config, runs: tuple[RunSpec, ...]) -> HParams:
                 eps_decay_steps=config.decay_steps,
                 target_period=config.target_period,
                 total_steps=config.total_steps,
+                learning_starts=config.learning_starts,
+                eval_every_episodes=config.eval_every_episodes,
+                eval_every_steps=config.eval_every_steps,
+                eval_final=config.eval_final,
                 eval_epsilon=config.eval_epsilon,
             )
         )
-    int_fields = {"root_seed", "seed", "target_period", "total_steps"}
+    int_fields = {"root_seed", "seed", "target_period", "total_steps", "learning_starts",
+                  "eval_every_episodes", "eval_every_steps"}
+    dtype = lambda name: jnp.int32 if name in int_fields else jnp.bool_ if name == "eval_final" else jnp.float32
     columns = {
-        f.name: jnp.asarray(
-            np.array([r[f.name] for r in rows]), jnp.int32 if f.name in int_fields else jnp.float32
-        )
+        f.name: jnp.asarray(np.array([r[f.name] for r in rows]), dtype(f.name))
         for f in dataclasses.fields(HParams)
     }
     return HParams(**columns)
@@ -262,10 +269,6 @@ class Static:
     matmul_dtype: str
     buffer_size: int
     batch_size: int
-    learning_starts: int
-    eval_every_episodes: int
-    eval_every_steps: int
-    eval_final: bool
     eval_episodes: int
     eval_slots: int
     episode_slots: int
@@ -317,10 +320,10 @@ class Program:
             count=jnp.int32(0),
         )
         # The untrained policy is evaluation point 0 of both schedules.
-        first_flags = (EVAL_BY_EPISODE if c.eval_every_episodes > 0 else 0) | (
-            EVAL_BY_STEP if c.eval_every_steps > 0 else 0
+        first_flags = jnp.where(hp.eval_every_episodes > 0, EVAL_BY_EPISODE, 0) | jnp.where(
+            hp.eval_every_steps > 0, EVAL_BY_STEP, 0
         )
-        slots = self._snapshot(slots, params, jnp.int32(0), jnp.int32(0), jnp.int32(first_flags))
+        slots = self._snapshot(slots, params, jnp.int32(0), jnp.int32(0), first_flags)
         return TrainState(
             params=params,
             target_params=params,
@@ -380,7 +383,6 @@ class Program:
         step with its episode bookkeeping, the transition to store (step 8), a key for
         the update, and the EVAL_* bits of the snapshots this step calls for.
         """
-        c = self.config
         key, k_act, k_env, k_learn = jax.random.split(state.key, 4)
         eps = epsilon(hp, state.step)
         q = self.network.apply(state.params, state.obs)
@@ -410,13 +412,14 @@ class Program:
             count=log.count + done.astype(jnp.int32),
         )
         episodes = state.episodes + done.astype(jnp.int32)
-        flags = jnp.int32(0)
-        if c.eval_every_episodes > 0:
-            flags |= jnp.where(done & (episodes % c.eval_every_episodes == 0), EVAL_BY_EPISODE, 0)
-        if c.eval_every_steps > 0:
-            flags |= jnp.where(step % c.eval_every_steps == 0, EVAL_BY_STEP, 0)
-        if c.eval_final:
-            flags |= jnp.where(step == hp.total_steps, EVAL_FINAL, 0)
+        # Which evaluation schedules this step completes (a period of 0 turns one off).
+        every_episodes = jnp.maximum(hp.eval_every_episodes, 1)
+        every_steps = jnp.maximum(hp.eval_every_steps, 1)
+        flags = (
+            jnp.where((hp.eval_every_episodes > 0) & done & (episodes % every_episodes == 0), EVAL_BY_EPISODE, 0)
+            | jnp.where((hp.eval_every_steps > 0) & (step % every_steps == 0), EVAL_BY_STEP, 0)
+            | jnp.where(hp.eval_final & (step == hp.total_steps), EVAL_FINAL, 0)
+        )
         state = state.replace(
             env_state=env_state,
             obs=obs.astype(jnp.float32),
@@ -459,7 +462,7 @@ class Program:
 
         learn = jax.vmap(self._learn, in_axes=(0, 0, 0, 0, 0, None, 0, 0))
         params, opt_state, diagnostics = jax.lax.cond(
-            step >= max(self.config.learning_starts, 1),
+            step >= jnp.maximum(hparams.learning_starts[0], 1),
             lambda: learn(s.params, s.target_params, s.opt_state, buffer, s.diagnostics, step, learn_keys, hparams),
             lambda: (s.params, s.opt_state, s.diagnostics),
         )
