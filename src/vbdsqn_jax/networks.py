@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from functools import partial
 from typing import Sequence
 
 import flax.linen as nn
@@ -46,3 +47,79 @@ def _accumulate_in_float32(lhs, rhs, dimension_numbers, precision=None, preferre
     return jax.lax.dot_general(
         lhs, rhs, dimension_numbers, precision=precision, preferred_element_type=jnp.float32
     )
+
+
+# ---------------------------------------------------------------------------------
+# One forward pass for Q(s; θ) and Q(s'; θ), backward only through Q(s; θ).
+
+
+def dense_layers(params) -> list[tuple[jax.Array, jax.Array]]:
+    """The (kernel [in, out], bias [out]) pairs of a QNetwork's params, input layer first."""
+    p = params["params"]
+    return [(p[f"Dense_{i}"]["kernel"], p[f"Dense_{i}"]["bias"]) for i in range(len(p))]
+
+
+def _matmul(x, w, dtype):
+    if dtype == jnp.float32:
+        return x @ w
+    return jnp.dot(x.astype(dtype), w.astype(dtype), preferred_element_type=jnp.float32)
+
+
+def online_pair(params, obs: jax.Array, next_obs: jax.Array, matmul_dtype=jnp.float32):
+    """`(Q(obs; θ), Q(next_obs; θ))` of a QNetwork in ONE forward pass over both batches.
+
+    obs, next_obs: [B, obs_dim] -> two arrays [B, A], equal (to float rounding) to two
+    `QNetwork.apply` calls. The gradient flows only through the first output: the
+    second is the action selector of the double / Sarsa targets, which the trainer
+    wraps in `stop_gradient` anyway, so its cotangent is dropped instead of costing a
+    backward pass over B more rows. Why: on CPU the per-op overhead of the small
+    matmuls, not their FLOPs, dominates; one [2B] pass replaces two [B] passes.
+    """
+    q_s, q_next = _online_pair(jnp.dtype(matmul_dtype), params, obs, next_obs)
+    return q_s, jax.lax.stop_gradient(q_next)
+
+
+def _forward_pair(params, obs, next_obs, dtype):
+    layers = dense_layers(params)
+    b = obs.shape[0]
+    x = jnp.concatenate([obs, next_obs], axis=0).astype(jnp.float32)
+    inputs, masks = [], []
+    for i, (w, bias) in enumerate(layers):
+        inputs.append(x[:b])
+        z = _matmul(x, w, dtype) + bias
+        if i < len(layers) - 1:
+            masks.append(z[:b] > 0)
+            x = jnp.maximum(z, 0.0)
+        else:
+            x = z
+    return x[:b], x[b:], (inputs, masks)
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(0,))
+def _online_pair(dtype, params, obs, next_obs):
+    q_s, q_next, _ = _forward_pair(params, obs, next_obs, dtype)
+    return q_s, q_next
+
+
+def _online_pair_fwd(dtype, params, obs, next_obs):
+    q_s, q_next, res = _forward_pair(params, obs, next_obs, dtype)
+    return (q_s, q_next), (params, res, obs, next_obs)
+
+
+def _online_pair_bwd(dtype, saved, cotangents):
+    params, (inputs, masks), obs, next_obs = saved
+    g = cotangents[0]  # [B, A]; the cotangent of q_next is dropped by design
+    layers = dense_layers(params)
+    grads = [None] * len(layers)
+    for i in range(len(layers) - 1, -1, -1):
+        w, _ = layers[i]
+        h = inputs[i]
+        grads[i] = (_matmul(h.T, g, dtype), jnp.sum(g, axis=0))
+        if i > 0:
+            g = jnp.where(masks[i - 1], _matmul(g, w.T, dtype), 0.0)
+    tree = {"params": {f"Dense_{i}": {"kernel": gw, "bias": gb} for i, (gw, gb) in enumerate(grads)}}
+    tree = jax.tree.map(lambda gr, p: gr.astype(p.dtype), tree, params)
+    return tree, jnp.zeros_like(obs), jnp.zeros_like(next_obs)
+
+
+_online_pair.defvjp(_online_pair_fwd, _online_pair_bwd)

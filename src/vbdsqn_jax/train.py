@@ -40,7 +40,36 @@ from flax import struct
 from vbdsqn_jax import buffer as replay
 from vbdsqn_jax import envs, losses
 from vbdsqn_jax.config import ALGORITHMS, Config
-from vbdsqn_jax.networks import QNetwork
+from vbdsqn_jax.networks import QNetwork, online_pair
+
+# Fast paths (benchmarks/README.md, issue 5). Read when a program is traced, so a
+# benchmark can A/B them; each computes what the plain path computes.
+# FUSED_ONLINE_PASS: Q(s; θ) and Q(s'; θ) in one forward pass over 2B rows, backward
+#   over the B rows of Q(s; θ) only (`networks.online_pair`).
+# UNROLLED_THREEFRY: XLA:CPU gets JAX's *rolled* threefry (a 5-trip while loop per
+#   random draw, ~16 per env step); the unrolled lowering (JAX's GPU one) is the same
+#   function, compiles faster here and runs without the loop overhead. It is a
+#   process-wide lowering rule, registered when a Program is built.
+FUSED_ONLINE_PASS = True
+UNROLLED_THREEFRY = True
+
+
+def use_threefry_lowering(unrolled: bool) -> bool:
+    """Registers JAX's unrolled (or, with False, its default rolled) threefry lowering for CPU.
+
+    Same bits either way (both lower `threefry2x32_p`). Uses a private JAX module;
+    returns False, changing nothing, where that has moved.
+    """
+    try:
+        from jax._src.interpreters import mlir
+        from jax._src.random import threefry2x32 as tf
+
+        rule = tf._threefry2x32_lowering_rule if unrolled else tf._threefry2x32_cpu_lowering_rule
+        mlir.register_lowering(tf.threefry2x32_p, rule, platform="cpu")
+    except (ImportError, AttributeError):
+        return False
+    return True
+
 
 # Bits of `EvalSlots.flags`: why a snapshot was taken.
 EVAL_BY_EPISODE = 1
@@ -294,6 +323,8 @@ class Program:
             hidden=tuple(static.hidden),
             matmul_dtype=jnp.dtype(static.matmul_dtype),
         )
+        if UNROLLED_THREEFRY:
+            use_threefry_lowering(True)
 
     def __hash__(self) -> int:
         return hash(self.config)
@@ -364,8 +395,11 @@ class Program:
 
     def _loss(self, params, target_params, batch: replay.Transition, key, hp: HParams, eps):
         """MSE of the mixed TD error on a minibatch (Table 1, steps 9–15). Returns (loss, aux)."""
-        q_tm1 = self.network.apply(params, batch.obs)  # [B, A]
-        q_t_selector = jax.lax.stop_gradient(self.network.apply(params, batch.next_obs))
+        if FUSED_ONLINE_PASS:
+            q_tm1, q_t_selector = online_pair(params, batch.obs, batch.next_obs, self.network.matmul_dtype)
+        else:
+            q_tm1 = self.network.apply(params, batch.obs)  # [B, A]
+            q_t_selector = jax.lax.stop_gradient(self.network.apply(params, batch.next_obs))
         q_t_value = self.network.apply(target_params, batch.next_obs)
         a_t = epsilon_greedy(key, q_t_selector, eps)  # step 11: redrawn at update time
         discount_t = hp.gamma * (1.0 - batch.terminated.astype(jnp.float32))

@@ -1,0 +1,78 @@
+"""The trainer's fast paths compute what the plain paths compute (issue 5)."""
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from vbdsqn_jax import train
+from vbdsqn_jax.config import Config
+from vbdsqn_jax.networks import QNetwork, online_pair
+
+
+@pytest.mark.parametrize("matmul_dtype, tol", [("float32", 1e-5), ("bfloat16", 3e-2)])
+def test_online_pair_matches_two_applies_and_their_gradient(matmul_dtype, tol):
+    net = QNetwork(num_actions=3, hidden=(16, 8), matmul_dtype=jnp.dtype(matmul_dtype))
+    params = net.init(jax.random.key(0), jnp.zeros(5))
+    k1, k2, k3 = jax.random.split(jax.random.key(1), 3)
+    s, s2 = jax.random.normal(k1, (7, 5)), jax.random.normal(k2, (7, 5))
+    a = jax.random.randint(k3, (7,), 0, 3)
+
+    def loss(p, fused):
+        if fused:
+            q, q2 = online_pair(p, s, s2, matmul_dtype)
+        else:
+            q, q2 = net.apply(p, s), jax.lax.stop_gradient(net.apply(p, s2))
+        chex.assert_shape([q, q2], (7, 3))
+        return jnp.mean((q[jnp.arange(7), a] - 0.9 * q2.max(-1)) ** 2)
+
+    np.testing.assert_allclose(loss(params, True), loss(params, False), rtol=tol)
+    g_fused = jax.jit(jax.grad(lambda p: loss(p, True)))(params)
+    g_plain = jax.grad(lambda p: loss(p, False))(params)
+    for x, y in zip(jax.tree.leaves(g_fused), jax.tree.leaves(g_plain)):
+        np.testing.assert_allclose(x, y, rtol=tol, atol=tol * float(jnp.max(jnp.abs(y))))
+
+
+def test_online_pair_drops_the_selector_gradient():
+    net = QNetwork(num_actions=2, hidden=(8,))
+    params = net.init(jax.random.key(0), jnp.zeros(3))
+    s = jax.random.normal(jax.random.key(1), (4, 3))
+    g = jax.grad(lambda p: jnp.sum(online_pair(p, s, s)[1]))(params)
+    assert all(float(jnp.max(jnp.abs(x))) == 0.0 for x in jax.tree.leaves(g))
+
+
+SWITCHES = ("FUSED_ONLINE_PASS", "UNROLLED_THREEFRY")
+
+
+def _train(monkeypatch, on: bool):
+    for k in SWITCHES:
+        monkeypatch.setattr(train, k, on)
+    train.use_threefry_lowering(on)
+    jax.clear_caches()  # the switches are read at trace time, and jit caches by Static
+    cfg = Config(algorithms=("dqn", "vbdsqn"), seeds=2, total_steps=600, chunk_steps=300, learning_starts=100,
+                 batch_size=8, buffer_size=500, hidden=(16, 16), eval_every_episodes=5, eval_episodes=2,
+                 eval_slots=8, episode_slots=64, target_period=50)
+    exp = train.Experiment(cfg)
+    state = exp.init()
+    out = []
+    while not exp.done(state):
+        state, m = exp.run_chunk(state)
+        out.append(jax.tree.map(np.asarray, m))
+    monkeypatch.undo()
+    train.use_threefry_lowering(train.UNROLLED_THREEFRY)
+    jax.clear_caches()
+    return jax.tree.map(np.asarray, state.params), out
+
+
+def test_fast_paths_train_like_the_plain_path(monkeypatch):
+    p_fast, m_fast = _train(monkeypatch, True)
+    p_plain, m_plain = _train(monkeypatch, False)
+    for x, y in zip(jax.tree.leaves(p_fast), jax.tree.leaves(p_plain)):
+        np.testing.assert_allclose(x, y, rtol=1e-3, atol=1e-4)
+    for a, b in zip(m_fast, m_plain):
+        np.testing.assert_array_equal(a.eval_count, b.eval_count)
+        np.testing.assert_array_equal(a.eval_episode, b.eval_episode)
+        np.testing.assert_array_equal(a.episode_count, b.episode_count)
+        np.testing.assert_allclose(a.eval_returns, b.eval_returns)
+        assert np.all(a.eval_count > 0)
