@@ -17,6 +17,7 @@ import _timing
 A = _timing.args()
 
 import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from vbdsqn_jax import train  # noqa: E402
@@ -48,12 +49,17 @@ def main():
     state = exp.init()
     jax.block_until_ready(state)
     t0 = time.perf_counter()
-    compiled = exp._chunk.lower(state, exp.hparams).compile()
+    if hasattr(exp, "program"):  # trainer since b06fdf7: one jit over (Program, state, hparams, chunk)
+        extra = (exp.hparams, jnp.int32(chunk))
+        compiled = train._run_chunk.lower(exp.program, state, *extra).compile()
+    else:
+        extra = (exp.hparams,)
+        compiled = exp._chunk.lower(state, *extra).compile()
     compile_s = time.perf_counter() - t0
     box = {"s": state}
 
     def call():
-        s, m = compiled(box["s"], exp.hparams)
+        s, m = compiled(box["s"], *extra)
         jax.block_until_ready(m)
         box["s"] = s
 

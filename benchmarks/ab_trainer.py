@@ -1,4 +1,4 @@
-"""A/B timing of the trainer's fast paths (train.FUSED_ONLINE_PASS, SNAPSHOT_OUTSIDE_VMAP, ...).
+"""A/B timing of the trainer's fast paths (train.FUSED_ONLINE_PASS, train.UNROLLED_THREEFRY).
 
 Every variant is compiled first (the switches are read at trace time), then all are
 timed round-robin for `--repeats` rounds, so machine noise hits each alike; medians.
@@ -21,7 +21,7 @@ import numpy as np
 from vbdsqn_jax import train
 from vbdsqn_jax.config import Config
 
-SWITCHES = ("FUSED_ONLINE_PASS", "SNAPSHOT_OUTSIDE_VMAP", "FLAT_OPTIMIZER", "UNROLLED_THREEFRY")
+SWITCHES = ("FUSED_ONLINE_PASS", "UNROLLED_THREEFRY")
 
 
 def variants():
@@ -51,15 +51,17 @@ def main(argv=None):
     for name, sw in variants():
         for k, v in sw.items():
             setattr(train, k, v)
+        jax.clear_caches()  # the switches are read at trace time; jit caches by Static
         exp = train.Experiment(cfg)
         train.use_threefry_lowering(sw["UNROLLED_THREEFRY"])  # process-wide: set per variant
         state = exp.init()
+        extra = (exp.hparams, jnp.int32(a.chunk))
         t0 = time.perf_counter()
-        f = exp._chunk.lower(state, exp.hparams).compile()
+        f = train._run_chunk.lower(exp.program, state, *extra).compile()
         ct = time.perf_counter() - t0
-        state, m = f(state, exp.hparams)
+        state, m = f(state, *extra)
         jax.block_until_ready(m)
-        runs[name] = dict(exp=exp, f=f, state=state, compile=ct, times=[],
+        runs[name] = dict(extra=extra, f=f, state=state, compile=ct, times=[], cpu=[],
                           p0=jax.tree.map(np.asarray, state.params))
     for k, v in saved.items():
         setattr(train, k, v)
@@ -67,20 +69,27 @@ def main(argv=None):
     load0 = os.getloadavg()[0]
     for _ in range(a.repeats):
         for r in runs.values():
-            t0 = time.perf_counter()
-            r["state"], m = r["f"](r["state"], r["exp"].hparams)
+            t0, c0 = time.perf_counter(), time.process_time()
+            r["state"], m = r["f"](r["state"], *r["extra"])
             jax.block_until_ready(m)
             r["times"].append(time.perf_counter() - t0)
+            r["cpu"].append(time.process_time() - c0)
     print(f"runs {a.runs}, batch {a.batch}, chunk {a.chunk}, {a.algorithm}, eval_every_episodes "
           f"{a.eval_every_episodes}, {a.matmul_dtype}; load {load0:.2f} -> {os.getloadavg()[0]:.2f}")
-    print("| variant | env-steps/s summed | vs plain | compile s | max |Δparam| after warm-up chunk |")
-    print("|---|---|---|---|---|")
-    base = None
+    # On this shared 2-core machine wall time swings ±25 % with the other users' load;
+    # the process's CPU time (all threads) is the steadier measure of the work done.
+    print("| variant | env-steps/s summed (wall) | vs plain | env-steps per CPU-s | vs plain | CPU/wall "
+          "| compile s | max abs Δparam after warm-up chunk |")
+    print("|---|---|---|---|---|---|---|---|")
+    base = cbase = None
     for name, r in runs.items():
         sps = a.runs * a.chunk / float(np.median(r["times"]))
-        base = base or sps
+        cps = a.runs * a.chunk / float(np.median(r["cpu"]))
+        base, cbase = base or sps, cbase or cps
+        util = float(np.sum(r["cpu"]) / np.sum(r["times"]))
         dp = max(float(np.max(np.abs(x - y))) for x, y in zip(jax.tree.leaves(r["p0"]), jax.tree.leaves(ref)))
-        print(f"| {name} | {sps:,.0f} | {sps / base:.2f}× | {r['compile']:.1f} | {dp:.1e} |")
+        print(f"| {name} | {sps:,.0f} | {sps / base:.2f}× | {cps:,.0f} | {cps / cbase:.2f}× | {util:.2f} "
+              f"| {r['compile']:.1f} | {dp:.1e} |")
 
 
 if __name__ == "__main__":

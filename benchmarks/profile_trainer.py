@@ -47,23 +47,24 @@ def make_stage(exp: train.Experiment, level: int):
     c = exp.config
     env, env_params, net = exp.env, exp.env_params, exp.network
 
-    def step(carry, hp):
-        params, target, opt_state, buf, env_state, obs, key, t, acc = carry
-        key, k_act, k_env, k_sample, k_next = jax.random.split(key, 5)
+    def act(params, env_state, obs, key, t, hp):
+        key, k_act, k_env, k_learn = jax.random.split(key, 4)
         eps = train.epsilon(hp, t)
         if level >= 1:
             q = net.apply(params, obs)
             action = train.epsilon_greedy(k_act, q, eps)
         else:
-            action = jax.random.randint(k_act, (), 0, exp.num_actions)
+            action = jax.random.randint(k_act, (), 0, exp.program.num_actions)
         obs2, env_state, reward, terminated, truncated, info = env.step(k_env, env_state, action, env_params)
-        obs2 = obs2.astype(jnp.float32)
-        if level >= 2:
-            row = replay.Transition(obs=obs, action=action, reward=reward.astype(jnp.float32),
-                                    next_obs=info["final_observation"].astype(jnp.float32), terminated=terminated)
-            buf = replay.add(buf, row)
+        row = replay.Transition(obs=obs, action=action, reward=reward.astype(jnp.float32),
+                                next_obs=info["final_observation"].astype(jnp.float32), terminated=terminated)
+        return env_state, obs2.astype(jnp.float32), key, k_learn, row
+
+    def learn(params, target, opt_state, buf, t, k_learn, acc, hp):
+        k_sample, k_next = jax.random.split(k_learn)
+        eps = train.epsilon(hp, t)
         if level >= 3:
-            batch = replay.sample(buf, k_sample, c.batch_size)
+            batch = replay.sample(buf, k_sample, c.batch_size, t + 1)
             acc = acc + jnp.sum(batch.reward)
         if level >= 4:
             def loss_fn(p):
@@ -87,12 +88,20 @@ def make_stage(exp: train.Experiment, level: int):
                     updates, opt_state = train.make_optimizer(hp).update(grads, opt_state, params)
                     params = optax.apply_updates(params, updates)
                     target = train._select((t + 1) % hp.target_period == 0, params, target)
+        return params, target, opt_state, acc
+
+    def step_all(carry, hp):
+        params, target, opt_state, buf, env_state, obs, key, t, acc = carry
+        env_state, obs2, key, k_learn, rows = jax.vmap(act)(params, env_state, obs, key, t, hp)
+        if level >= 2:  # as the trainer: one shared write position for all runs
+            buf = jax.vmap(replay.add, in_axes=(0, 0, None))(buf, rows, t[0])
+        params, target, opt_state, acc = jax.vmap(learn)(params, target, opt_state, buf, t, k_learn, acc, hp)
         return (params, target, opt_state, buf, env_state, obs2, key, t + 1, acc)
 
     def chunk(carry, hparams):
         start = carry[7][0]
         return jax.lax.while_loop(lambda s: s[7][0] - start < c.chunk_steps,
-                                  lambda s: jax.vmap(step)(s, hparams), carry)
+                                  lambda s: step_all(s, hparams), carry)
 
     return jax.jit(chunk, donate_argnums=(0,))
 
@@ -132,9 +141,10 @@ def main(argv=None):
         fns.append(f)
         carries.append(carry)
     t0 = time.perf_counter()
-    full = exp._chunk.lower(state, exp.hparams).compile()
+    extra = (exp.hparams, jnp.int32(a.chunk))
+    full = train._run_chunk.lower(exp.program, state, *extra).compile()
     compile_s.append(time.perf_counter() - t0)
-    state, m = full(state, exp.hparams)
+    state, m = full(state, *extra)
     jax.block_until_ready(m)
     times = [[] for _ in names]
     load0 = os.getloadavg()[0]
@@ -145,7 +155,7 @@ def main(argv=None):
             jax.block_until_ready(carries[i])
             times[i].append(time.perf_counter() - t0)
         t0 = time.perf_counter()
-        state, m = full(state, exp.hparams)
+        state, m = full(state, *extra)
         jax.block_until_ready(m)
         times[-1].append(time.perf_counter() - t0)
     med = [float(np.median(t)) for t in times]
