@@ -222,12 +222,16 @@ def epsilon(hp: HParams, step: jax.Array) -> jax.Array:
 
 
 def epsilon_greedy(key: jax.Array, q: jax.Array, eps: jax.Array) -> jax.Array:
-    """ε-greedy actions for Q-values [..., A] -> int32 [...] (Table 1, steps 5 and 11)."""
-    k_explore, k_action = jax.random.split(key)
-    shape = q.shape[:-1]
-    random_action = jax.random.randint(k_action, shape, 0, q.shape[-1])
-    explore = jax.random.uniform(k_explore, shape) < eps
-    return jnp.where(explore, random_action, jnp.argmax(q, axis=-1)).astype(jnp.int32)
+    """ε-greedy actions for Q-values [..., A] -> int32 [...] (Table 1, steps 5 and 11).
+
+    One uniform draw per action decides explore-or-not and, if exploring, which
+    action (`floor(u · A)` is uniform over the A actions): a single PRNG call, which
+    matters for compile time under nested vmaps.
+    """
+    u = jax.random.uniform(key, (*q.shape[:-1], 2))
+    num_actions = q.shape[-1]
+    random_action = jnp.minimum(jnp.floor(u[..., 1] * num_actions), num_actions - 1).astype(jnp.int32)
+    return jnp.where(u[..., 0] < eps, random_action, jnp.argmax(q, axis=-1).astype(jnp.int32))
 
 
 def make_optimizer(hp: HParams) -> optax.GradientTransformation:
@@ -496,32 +500,32 @@ class Program:
         """
         c = self.config
         n_slots, n_eps = c.eval_slots, c.eval_episodes
-        keys = jax.random.split(key, (n_slots, n_eps))
-        reset_keys, step_keys = jax.vmap(jax.vmap(jax.random.split, out_axes=1), out_axes=1)(keys)
+        key, k_reset = jax.random.split(key)
+        per_episode = lambda f: jax.vmap(jax.vmap(f, in_axes=(0, 0, 0, None)), in_axes=(0, 0, 0, None))
         obs, env_state = jax.vmap(jax.vmap(self.env.reset, in_axes=(0, None)), in_axes=(0, None))(
-            reset_keys, self.env_params
+            jax.random.split(k_reset, (n_slots, n_eps)), self.env_params
         )
         used = jnp.arange(n_slots) < slots.count
         alive = jnp.broadcast_to(used[:, None], (n_slots, n_eps))
         returns = jnp.zeros((n_slots, n_eps), jnp.float32)
         policy = jax.vmap(self.network.apply)  # per slot: [n_eps, obs] -> [n_eps, A]
-        per_episode = lambda f: jax.vmap(jax.vmap(f, in_axes=(0, 0, 0, None)), in_axes=(0, 0, 0, None))
         env_step = per_episode(self.env.step)
-        act = jax.vmap(jax.vmap(epsilon_greedy, in_axes=(0, 0, None)), in_axes=(0, 0, None))
 
         def body(carry):
-            obs, env_state, keys, alive, returns = carry
-            keys, k_act, k_env = jnp.moveaxis(jax.vmap(jax.vmap(lambda k: jax.random.split(k, 3)))(keys), 2, 0)
-            q = policy(slots.params, obs.astype(jnp.float32))
-            action = act(k_act, q, hp.eval_epsilon)
+            # One key per run and iteration, split for all slots × episodes at once:
+            # few PRNG calls keep the nested-vmap program quick to compile.
+            obs, env_state, key, alive, returns = carry
+            key, k_act, k_env = jax.random.split(key, 3)
+            q = policy(slots.params, obs.astype(jnp.float32))  # [slots, episodes, A]
+            action = epsilon_greedy(k_act, q, hp.eval_epsilon)
             obs, env_state, reward, terminated, truncated, _ = env_step(
-                k_env, env_state, action, self.env_params
+                jax.random.split(k_env, (n_slots, n_eps)), env_state, action, self.env_params
             )
             returns = returns + jnp.where(alive, reward, 0.0)
             alive = alive & ~(terminated | truncated)
-            return obs, env_state, keys, alive, returns
+            return obs, env_state, key, alive, returns
 
-        carry = (obs, env_state, step_keys, alive, returns)
+        carry = (obs, env_state, key, alive, returns)
         carry = jax.lax.while_loop(lambda carry: jnp.any(carry[3]), body, carry)
         return carry[4]
 
