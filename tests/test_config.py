@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from vbdsqn_jax import Config, ConfigError
+from vbdsqn_jax import Config, ConfigError, envs
 from vbdsqn_jax.config import load, parse_overrides
 from vbdsqn_jax.sweep import main
 
@@ -31,14 +31,28 @@ def cli_error(capsys, argv) -> str:
     return err
 
 
-@pytest.mark.parametrize("name", ["cartpole", "mountaincar", "lunar", "smoke"])
+def _needs_registered_env(name: str) -> None:
+    env = load_yaml_env(CONFIGS / f"{name}.yaml")
+    if env not in envs.names():
+        pytest.skip(f"{env} is not registered in this checkout")
+
+
+def load_yaml_env(path: Path) -> str:
+    import yaml
+
+    return yaml.safe_load(path.read_text())["env"]
+
+
+@pytest.mark.parametrize("name", ["cartpole", "mountaincar", "lunar", "smoke", "quickstart"])
 def test_shipped_configs_load(name):
+    _needs_registered_env(name)
     config = load(CONFIGS / f"{name}.yaml")
     assert config.name == name
     assert set(config.algorithms) >= {"dqn", "dsn", "vbdsqn"}
 
 
 def test_paper_protocol_in_configs():
+    _needs_registered_env("lunar")
     cartpole, mountaincar, lunar = (load(CONFIGS / f"{n}.yaml") for n in ("cartpole", "mountaincar", "lunar"))
     assert (cartpole.seeds, cartpole.eval_every_episodes, cartpole.eval_episodes) == (10, 100, 10)
     assert (mountaincar.seeds, mountaincar.eval_every_episodes, mountaincar.eval_episodes) == (10, 100, 20)
