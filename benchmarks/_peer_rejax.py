@@ -88,7 +88,8 @@ def main():
 
     load0 = _timing.loadavg()
     warm = _timing.timed(call, 1)  # fills the buffer past learning starts
-    times = _timing.timed(call, A["repeats"])
+    cpu = []
+    times = _timing.timed(call, A["repeats"], cpu)
     steps = runs * chunk
     rec = {
         "system": "rejax" if A["sampler"] == "stock" else "rejax+uniform",
@@ -101,7 +102,7 @@ def main():
         "loadavg": [load0, _timing.loadavg()],
         "jax": jax.__version__,
         "global_step": int(jnp.max(state["ts"].global_step)),
-        **_timing.summarize(times, steps, steps),
+        **_timing.summarize(times, steps, steps, cpu),
     }
     _timing.emit(rec)
 

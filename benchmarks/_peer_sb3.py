@@ -49,7 +49,8 @@ def main():
     setup_s = time.perf_counter() - t0
     load0 = _timing.loadavg()
     warm = _timing.timed(lambda: model.learn(A["learning_starts"] + A["warmup"], reset_num_timesteps=False), 1)
-    times = _timing.timed(lambda: model.learn(A["chunk"], reset_num_timesteps=False), A["repeats"])
+    cpu = []
+    times = _timing.timed(lambda: model.learn(A["chunk"], reset_num_timesteps=False), A["repeats"], cpu)
     rec = {
         "system": f"sb3 ({A['threads']} thread{'s' if A['threads'] > 1 else ''})",
         "algorithm": "dqn",
@@ -62,7 +63,7 @@ def main():
         "torch": torch.__version__,
         "threads": torch.get_num_threads(),
         "global_step": int(model.num_timesteps),
-        **_timing.summarize(times, A["chunk"], A["chunk"]),
+        **_timing.summarize(times, A["chunk"], A["chunk"], cpu),
     }
     _timing.emit(rec)
 

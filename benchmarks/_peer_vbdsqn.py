@@ -66,11 +66,11 @@ def main():
     load0 = _timing.loadavg()
     warm = _timing.timed(call, 1)
     steps_before = np.asarray(box["s"].step).sum()
-    times = []
+    times, cpu = [], []
     done = []
     for _ in range(A["repeats"]):
         s0 = int(np.asarray(box["s"].step).sum())
-        times += _timing.timed(call, 1)
+        times += _timing.timed(call, 1, cpu)
         done.append(int(np.asarray(box["s"].step).sum()) - s0)
     assert len(set(done)) == 1 and done[0] == runs * chunk, (done, runs * chunk)
     steps = done[0]
@@ -85,7 +85,7 @@ def main():
         "loadavg": [load0, _timing.loadavg()],
         "jax": jax.__version__,
         "global_step": int(steps_before) + steps * A["repeats"],
-        **_timing.summarize(times, steps, steps),
+        **_timing.summarize(times, steps, steps, cpu),
     }
     _timing.emit(rec)
 

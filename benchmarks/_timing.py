@@ -14,11 +14,19 @@ def loadavg() -> float:
     return os.getloadavg()[0]
 
 
-def summarize(times: list[float], steps_per_call: int, updates_per_call: int) -> dict:
-    """Median/min/max throughput of repeated timed calls, each doing the same work."""
+def summarize(times: list[float], steps_per_call: int, updates_per_call: int, cpu: list[float] | None = None) -> dict:
+    """Median/min/max throughput of repeated timed calls, each doing the same work.
+
+    `cpu`: the process's CPU seconds (all threads) of each call, if measured.
+    """
     t = np.asarray(times)
     med = float(np.median(t))
+    extra = {}
+    if cpu:
+        extra = {"cpu_s": [float(x) for x in cpu], "env_steps_per_cpu_s": steps_per_call / float(np.median(cpu)),
+                 "cpu_per_wall": float(np.sum(cpu) / np.sum(t))}
     return {
+        **extra,
         "repeat_s": [float(x) for x in t],
         "median_s": med,
         "env_steps_per_s": steps_per_call / med,
@@ -34,12 +42,15 @@ def emit(record: dict) -> None:
     print("@@RESULT " + json.dumps(record), flush=True)
 
 
-def timed(fn, repeats: int) -> list[float]:
+def timed(fn, repeats: int, cpu: list | None = None) -> list[float]:
+    """Wall seconds of `repeats` calls; appends each call's process CPU seconds to `cpu`."""
     out = []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
         out.append(time.perf_counter() - t0)
+        if cpu is not None:
+            cpu.append(time.process_time() - c0)
     return out
 
 

@@ -181,7 +181,7 @@ def run_all(a) -> dict:
                     log(r)
                     res["records"].append(r)
         elif sysname == "sb3":
-            for threads in (1, 2):
+            for threads in [int(x) for x in a.sb3_threads.split(",")]:
                 args = {**c, "threads": threads, "chunk": a.sb3_chunk, "warmup": 500, "runs": 1}
                 for r in run_worker(Path(sys.executable), "_peer_sb3.py", args):
                     log(r)
@@ -282,19 +282,20 @@ def to_markdown(res: dict) -> str:
         f"(SB3: {a['sb3_chunk']}), learning starts {a['learning_starts']} (inside the excluded warm-up chunk).",
         "",
         "| system | algorithm | runs | env-steps/s summed | updates/s summed | s per run-million-steps "
-        "| f32 roofline fraction | compile s | load |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| f32 roofline fraction | compile s | load | env-steps per CPU-s (CPU/wall) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in res["records"]:
         if "error" in r:
-            L.append(f"| {r.get('system')} | | {r.get('runs')} | failed | | | | | |")
+            L.append(f"| {r.get('system')} | | {r.get('runs')} | failed | | | | | | |")
             continue
         fr = fraction_of_roofline(r, roof)
         L.append(
             f"| {r['system']} | {r['algorithm']} | {r['runs']} | {r['env_steps_per_s']:,.0f} "
             f"({r.get('env_steps_per_s_min', r['env_steps_per_s']):,.0f}–{r.get('env_steps_per_s_max', r['env_steps_per_s']):,.0f}) "
             f"| {r['updates_per_s']:,.0f} | {r['s_per_run_million_steps']:,.0f} "
-            f"| {'' if fr is None else f'{fr:.3f}'} | {r['compile_s']:.1f} | {r['loadavg'][0]:.2f}–{r['loadavg'][1]:.2f} |"
+            f"| {'' if fr is None else f'{fr:.3f}'} | {r['compile_s']:.1f} | {r['loadavg'][0]:.2f}–{r['loadavg'][1]:.2f} "
+            f"| {_cpu_cell(r)} |"
         )
     sb3 = [r for r in res["records"] if r.get("system") == "sb3 (1 thread)" and "error" not in r]
     if sb3:
@@ -317,6 +318,12 @@ def to_markdown(res: dict) -> str:
     return "\n".join(L) + "\n"
 
 
+def _cpu_cell(r: dict) -> str:
+    if "env_steps_per_cpu_s" not in r:
+        return ""
+    return f"{r['env_steps_per_cpu_s']:,.0f} ({r['cpu_per_wall']:.2f})"
+
+
 def plot(res: dict, path: Path) -> None:
     import matplotlib
 
@@ -326,9 +333,9 @@ def plot(res: dict, path: Path) -> None:
     recs = [r for r in res["records"] if "error" not in r]
     scaling = [r for r in res.get("scaling", []) if "error" not in r]
     ncol = 2 if scaling else 1
-    fig, axes = plt.subplots(1, ncol, figsize=(7 * ncol, 4.8), squeeze=False)
+    fig, axes = plt.subplots(1, ncol, figsize=(7.5 * ncol, max(4.8, 0.3 * len(recs) + 1.5)), squeeze=False)
     ax = axes[0, 0]
-    labels = [f"{r['system']}\n{r['algorithm']} ×{r['runs']}" for r in recs]
+    labels = [f"{r['system']} {r['algorithm']} ×{r['runs']}" for r in recs]
     vals = [r["env_steps_per_s"] for r in recs]
     colors = [_color(r["system"]) for r in recs]
     ax.barh(range(len(vals)), vals, color=colors)
@@ -373,7 +380,17 @@ def _color(system: str) -> str:
             "sb3 (2 threads)": "tab:gray", "sb3 x2 procs": "silver"}.get(system, "tab:blue")
 
 
+def replot(json_path: str) -> None:
+    """Redraws the PNG and the markdown of a results JSON (after a change to the report code)."""
+    path = Path(json_path)
+    res = json.loads(path.read_text())
+    path.with_suffix(".md").write_text(to_markdown(res))
+    plot(res, path.with_suffix(".png"))
+
+
 def main(argv=None):
+    if argv is None and len(sys.argv) == 3 and sys.argv[1] == "--replot":
+        return replot(sys.argv[2])
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
     p.add_argument("--batch", type=int, default=32, choices=(32, 64))
@@ -383,6 +400,7 @@ def main(argv=None):
     p.add_argument("--work", type=int, default=40_000, help="summed env steps per timed chunk (default 40000)")
     p.add_argument("--min-chunk", type=int, default=2_000, help="fewest env steps per run per chunk")
     p.add_argument("--sb3-chunk", type=int, default=5_000)
+    p.add_argument("--sb3-threads", default="1,2", help="torch thread counts for the single SB3 run")
     p.add_argument("--learning-starts", type=int, default=1_000)
     p.add_argument("--scaling", default="", help="run counts for the scaling plot, e.g. 1,2,4,8,16,32,64")
     p.add_argument("--scaling-systems", default="vbdsqn-vbdsqn,rejax+uniform")
