@@ -5,6 +5,7 @@ import gymnax
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pandas as pd
 
 from vbdsqn_jax import Config, envs, run_experiment
 from vbdsqn_jax.train import Experiment, epsilon, make_hparams, run_specs
@@ -194,6 +195,20 @@ def test_vmapped_runs_equal_runs_trained_alone():
             for ca, co in zip(chunks_all, chunks_one, strict=True):
                 np.testing.assert_array_equal(ca.eval_returns[i], co.eval_returns[j])
                 np.testing.assert_array_equal(ca.episode_returns[i], co.episode_returns[j])
+
+
+def test_results_do_not_depend_on_chunk_boundaries():
+    """Chunks end where the host asks or where any run's log fills up, so a run's
+    randomness must not depend on them: one long chunk, many short ones and chunks
+    cut early by full evaluation slots (every episode evaluated) give the same run."""
+    cfg = tiny(eval_every_episodes=1, episode_slots=32)
+    tables = []
+    for chunk_steps in (300, 37, 1):
+        results = run_experiment(cfg.replace(chunk_steps=chunk_steps), progress=False)
+        tables.append((results.evaluations(), results.episodes()))
+    for evaluations, episodes in tables[1:]:
+        pd.testing.assert_frame_equal(evaluations, tables[0][0], check_exact=True)
+        pd.testing.assert_frame_equal(episodes, tables[0][1], check_exact=True)
 
 
 def test_algorithms_actually_differ():

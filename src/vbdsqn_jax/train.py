@@ -156,7 +156,8 @@ class TrainState:
     buffer: replay.Transition  # leaves [buffer_size, ...]; row i = i-th step mod capacity
     env_state: Any
     obs: jax.Array
-    key: jax.Array
+    key: jax.Array  # the training stream: split once per env step
+    eval_key: jax.Array  # constant; snapshot at step t is evaluated with fold_in(eval_key, t)
     step: jax.Array  # int32: env steps done
     episodes: jax.Array  # int32: training episodes completed
     episode_return: jax.Array
@@ -344,7 +345,7 @@ class Program:
     def _init_run(self, hp: HParams) -> TrainState:
         c = self.config
         key = jax.random.fold_in(jax.random.key(hp.root_seed), hp.seed)
-        key, k_net, k_env = jax.random.split(key, 3)
+        key, k_net, k_env, k_eval = jax.random.split(key, 4)
         params = self.network.init(k_net, jnp.zeros(self.obs_shape, jnp.float32))
         obs, env_state = self.env.reset(k_env, self.env_params)
         slots = EvalSlots(
@@ -367,6 +368,7 @@ class Program:
             env_state=env_state,
             obs=obs.astype(jnp.float32),
             key=key,
+            eval_key=k_eval,
             step=jnp.int32(0),
             episodes=jnp.int32(0),
             episode_return=jnp.float32(0.0),
@@ -526,7 +528,7 @@ class Program:
             diagnostics=diagnostics,
         )
 
-    def _evaluate(self, slots: EvalSlots, key: jax.Array, hp: HParams) -> jax.Array:
+    def _evaluate(self, slots: EvalSlots, eval_key: jax.Array, hp: HParams) -> jax.Array:
         """Returns of `eval_episodes` episodes per snapshot slot: [slots, eval_episodes].
 
         Unused slots (index >= count) start finished and score 0; every episode ends
@@ -534,10 +536,15 @@ class Program:
         """
         c = self.config
         n_slots, n_eps = c.eval_slots, c.eval_episodes
-        key, k_reset = jax.random.split(key)
+        # A snapshot's randomness is a function of the run and the step it was taken
+        # at, never of where a chunk happened to end: so a run's results do not depend
+        # on the other runs it is trained with.
+        keys = jax.vmap(jax.random.fold_in, in_axes=(None, 0))(eval_key, slots.env_step)
+        keys, k_reset = jnp.moveaxis(jax.vmap(jax.random.split)(keys), 1, 0)  # [slots] each
+        split_per_episode = jax.vmap(lambda k: jax.random.split(k, n_eps))
         per_episode = lambda f: jax.vmap(jax.vmap(f, in_axes=(0, 0, 0, None)), in_axes=(0, 0, 0, None))
         obs, env_state = jax.vmap(jax.vmap(self.env.reset, in_axes=(0, None)), in_axes=(0, None))(
-            jax.random.split(k_reset, (n_slots, n_eps)), self.env_params
+            split_per_episode(k_reset), self.env_params
         )
         used = jnp.arange(n_slots) < slots.count
         alive = jnp.broadcast_to(used[:, None], (n_slots, n_eps))
@@ -546,20 +553,20 @@ class Program:
         env_step = per_episode(self.env.step)
 
         def body(carry):
-            # One key per run and iteration, split for all slots × episodes at once:
-            # few PRNG calls keep the nested-vmap program quick to compile.
-            obs, env_state, key, alive, returns = carry
-            key, k_act, k_env = jax.random.split(key, 3)
+            # One key per slot and iteration, split for all its episodes at once: few
+            # PRNG call sites keep the nested-vmap program quick to compile.
+            obs, env_state, keys, alive, returns = carry
+            keys, k_act, k_env = jnp.moveaxis(jax.vmap(lambda k: jax.random.split(k, 3))(keys), 1, 0)
             q = policy(slots.params, obs.astype(jnp.float32))  # [slots, episodes, A]
-            action = epsilon_greedy(k_act, q, hp.eval_epsilon)
+            action = jax.vmap(epsilon_greedy, in_axes=(0, 0, None))(k_act, q, hp.eval_epsilon)
             obs, env_state, reward, terminated, truncated, _ = env_step(
-                jax.random.split(k_env, (n_slots, n_eps)), env_state, action, self.env_params
+                split_per_episode(k_env), env_state, action, self.env_params
             )
             returns = returns + jnp.where(alive, reward, 0.0)
             alive = alive & ~(terminated | truncated)
-            return obs, env_state, key, alive, returns
+            return obs, env_state, keys, alive, returns
 
-        carry = (obs, env_state, key, alive, returns)
+        carry = (obs, env_state, keys, alive, returns)
         carry = jax.lax.while_loop(lambda carry: jnp.any(carry[3]), body, carry)
         return carry[4]
 
@@ -594,10 +601,8 @@ class Program:
 
         state = jax.lax.while_loop(keep_going, lambda s: self._step_all(s, hparams), state)
 
-        keys = jax.vmap(jax.random.split)(state.key)
-        state = state.replace(key=keys[:, 0])
         slots = state.eval_slots
-        eval_returns = jax.vmap(self._evaluate)(slots, keys[:, 1], hparams)
+        eval_returns = jax.vmap(self._evaluate)(slots, state.eval_key, hparams)
         log, diag = state.episode_log, state.diagnostics
         metrics = ChunkMetrics(
             eval_returns=eval_returns,
