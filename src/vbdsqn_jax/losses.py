@@ -220,6 +220,15 @@ def vbdsqn(
     )
 
 
+def _pick(q: Array, a: Array) -> Array:
+    """q[..., a] as a one-hot contraction: [B, A], [B] -> [B].
+
+    Same numbers as indexing, but its gradient is a product, not the scatter that a
+    gather's transpose lowers to, which is the slower of the two on CPU.
+    """
+    return jnp.sum(q * jax.nn.one_hot(a, q.shape[-1], dtype=q.dtype), axis=-1)
+
+
 def mixed_td_errors(
     q_tm1: Array,
     a_tm1: Array,
@@ -236,7 +245,8 @@ def mixed_td_errors(
     """Batched TD errors for any algorithm of the family, and the β used.
 
     `β = beta_dynamic · value_difference_beta(...) + (1 − beta_dynamic) · beta_constant`,
-    then `mixed_td_error` per transition.
+    then the target of `mixed_td_error` for every transition (the same arithmetic,
+    written for a batch).
 
     Args:
       q_tm1: [B, A]; a_tm1: [B] int; r_t: [B]; discount_t: [B];
@@ -246,14 +256,17 @@ def mixed_td_errors(
     Returns:
       (td_errors [B], beta [B]).
     """
-    chex.assert_rank([q_tm1, a_tm1, r_t, discount_t, a_t], [2, 1, 1, 1, 1])
-    batch = jnp.arange(q_tm1.shape[0])
-    beta_dyn = value_difference_beta(q_tm1[batch, a_tm1], q_t_selector[batch, a_t], tau)
+    chex.assert_rank([q_tm1, a_tm1, r_t, discount_t, a_t, q_t_value, q_t_selector], [2, 1, 1, 1, 1, 2, 2])
+    chex.assert_equal_shape([q_tm1, q_t_value, q_t_selector])
+    q_taken = _pick(q_tm1, a_tm1)
+    beta_dyn = value_difference_beta(q_taken, _pick(q_t_selector, a_t), tau)
     beta = beta_dynamic * beta_dyn + (1.0 - beta_dynamic) * beta_constant
-    td = jax.vmap(mixed_td_error, in_axes=(0, 0, 0, 0, 0, 0, 0, 0, None))(
-        q_tm1, a_tm1, r_t, discount_t, q_t_value, q_t_selector, a_t, beta, max_weight
-    )
-    return td, beta
+    y_max = r_t + discount_t * jnp.max(q_t_value, axis=-1)
+    y_double = r_t + discount_t * _pick(q_t_value, jnp.argmax(q_t_selector, axis=-1))
+    y_off = max_weight * y_max + (1.0 - max_weight) * y_double
+    y_sarsa = r_t + discount_t * _pick(q_t_value, a_t)
+    target = (1.0 - beta) * y_off + beta * y_sarsa
+    return jax.lax.stop_gradient(target) - q_taken, beta
 
 
 def mse_loss(td_errors: Array) -> Array:
