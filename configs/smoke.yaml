@@ -16,3 +16,4 @@ eval_episodes: 2
 chunk_steps: 200
 eval_slots: 4
 episode_slots: 64
+devices: 2           # a fixed layout, so results are the same bits on any machine

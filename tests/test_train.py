@@ -6,9 +6,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pandas as pd
+import pytest
 
 from vbdsqn_jax import Config, envs, run_experiment
-from vbdsqn_jax.train import Experiment, epsilon, make_hparams, run_specs
+from vbdsqn_jax.run import Runner
+from vbdsqn_jax.train import DeviceError, Experiment, epsilon, make_hparams, run_specs
 
 # A CartPole whose episodes are cut by the time limit after 6 steps: from the reset
 # state (|θ| < 0.05) the pole cannot fall that fast, so every episode is truncated.
@@ -181,13 +183,14 @@ def test_different_seeds_differ():
 
 
 def test_vmapped_runs_equal_runs_trained_alone():
-    together = tiny(algorithms=("dqn", "dsn", "vbdsqn", "ddqn", "mix"), tau_sweep=(1.0,), seeds=2)
+    # On one device (on several, XLA:CPU rounds the last bits per layout: README).
+    together = tiny(algorithms=("dqn", "dsn", "vbdsqn", "ddqn", "mix"), tau_sweep=(1.0,), seeds=2, devices=1)
     state_all, chunks_all = run_all(Experiment(together))
     specs = run_specs(together)
     pick = lambda tree, k: jax.tree.map(lambda x: x[k], tree)
     # Each alone-config has 2 runs, so they share one compiled program.
     for name, tau in [("dqn", 5.0), ("dsn", 5.0), ("vbdsqn", 1.0), ("mix", 5.0)]:
-        alone_cfg = tiny(algorithms=(name,), seeds=2, tau=tau)
+        alone_cfg = tiny(algorithms=(name,), seeds=2, tau=tau, devices=1)
         state_one, chunks_one = run_all(Experiment(alone_cfg))
         for j, spec in enumerate(run_specs(alone_cfg)):
             i = next(s.index for s in specs if (s.algorithm, s.tau, s.seed) == (spec.algorithm, spec.tau, spec.seed))
@@ -195,6 +198,25 @@ def test_vmapped_runs_equal_runs_trained_alone():
             for ca, co in zip(chunks_all, chunks_one, strict=True):
                 np.testing.assert_array_equal(ca.eval_returns[i], co.eval_returns[j])
                 np.testing.assert_array_equal(ca.episode_returns[i], co.episode_returns[j])
+
+
+def test_runs_split_over_devices():
+    """Six runs on the two test devices (conftest): three per device, all recorded;
+    five runs are padded to six and the padding never reaches the results."""
+    assert len(jax.devices()) == 2, "conftest asks for two CPU devices"
+    exp = Experiment(tiny())
+    assert exp.num_devices == 2 and exp.sharding is not None
+    state_a, chunks_a = run_all(exp)
+    state_b, chunks_b = run_all(Experiment(tiny()))
+    assert tree_equal(state_a, state_b) and tree_equal(chunks_a, chunks_b)  # deterministic
+    assert len({d for x in jax.tree.leaves(state_a) for d in x.devices()}) == 2
+    odd = tiny(algorithms=("dqn",), seeds=5)
+    results = run_experiment(odd, progress=False)
+    table = results.evaluations()
+    assert sorted(table.run.unique()) == [0, 1, 2, 3, 4]
+    assert sorted(results.episodes().seed.unique()) == [0, 1, 2, 3, 4]
+    with pytest.raises(DeviceError, match="use_cpu_cores"):
+        Experiment(tiny(devices=3))
 
 
 def test_results_do_not_depend_on_chunk_boundaries():

@@ -5,6 +5,8 @@ Loss functions (rlax style, one transition each; batch with `jax.vmap`):
 `mixed_td_error`, and the batched `mixed_td_errors` / `mse_loss`.
 
 Training: `Config` → `run_experiment(config)` → `Results` (arrays and DataFrames).
+On a multi-core CPU call `use_cpu_cores()` right after import, before JAX runs
+anything, so the runs of an experiment are spread over the cores.
 """
 
 from vbdsqn_jax.config import ALGORITHMS, Config, ConfigError
@@ -20,7 +22,7 @@ from vbdsqn_jax.losses import (
 )
 from vbdsqn_jax.results import Results
 from vbdsqn_jax.run import Runner, run_experiment
-from vbdsqn_jax.train import Experiment
+from vbdsqn_jax.train import Experiment, use_cpu_cores
 
 __version__ = "0.1.0"
 
@@ -38,6 +40,7 @@ __all__ = [
     "q_learning",
     "run_experiment",
     "sarsa",
+    "use_cpu_cores",
     "value_difference_beta",
     "vbdsqn",
 ]

@@ -100,6 +100,6 @@ def restore(path: str | Path, config: Config) -> Runner:
         if not ok:
             raise CheckpointError(f"{path}: the checkpoint does not match this config's training state.")
         leaves.append(leaf)
-    state = jax.tree.unflatten(treedef, leaves)
+    state = experiment.place(jax.tree.unflatten(treedef, leaves))
     records = Records.from_dict({k.split("/", 1)[1]: v for k, v in arrays.items() if k.startswith("records/")})
     return Runner(config, state=state, records=records, experiment=experiment)

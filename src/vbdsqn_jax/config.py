@@ -103,6 +103,10 @@ class Config:
     eval_slots: int = 4
     episode_slots: int = 256
     matmul_dtype: str = "float32"
+    # Devices the runs axis is split over; 0 = every local device. Part of the
+    # config because XLA:CPU rounds the last bits differently per layout: the same
+    # config with the same `devices` gives bit-identical results.
+    devices: int = 0
 
     def __post_init__(self) -> None:
         validate(self)
@@ -179,6 +183,7 @@ def validate(config: Config, source: str = "config") -> None:
     need(c.eval_slots >= 2, "eval_slots", "at least 2")
     need(c.episode_slots >= 2, "episode_slots", "at least 2")
     need(c.matmul_dtype in MATMUL_DTYPES, "matmul_dtype", f"one of {', '.join(MATMUL_DTYPES)}")
+    need(c.devices >= 0, "devices", "a non-negative integer (0 = every local device)")
 
 
 # ---------------------------------------------------------------------------------

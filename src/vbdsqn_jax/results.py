@@ -38,8 +38,9 @@ class Records:
     diag_beta: list = dataclasses.field(default_factory=list)
     diag_q: list = dataclasses.field(default_factory=list)
 
-    def add_chunk(self, metrics: ChunkMetrics, env_step: int) -> None:
-        """Appends the valid entries of one chunk's metrics (numpy or jax arrays)."""
+    def add_chunk(self, metrics: ChunkMetrics, env_steps: np.ndarray) -> None:
+        """Appends the valid entries of one chunk's metrics (numpy or jax arrays);
+        `env_steps` [run] are the runs' step counts at the chunk's end."""
         m = ChunkMetrics(*(np.asarray(x) for x in metrics))
         num_runs = m.eval_count.shape[0]
         slot = np.arange(m.eval_flags.shape[1])
@@ -59,7 +60,7 @@ class Records:
         for r in range(num_runs):
             if m.updates[r] > 0:
                 self.diag_run.append(r)
-                self.diag_env_step.append(env_step)
+                self.diag_env_step.append(int(env_steps[r]))
                 self.diag_updates.append(int(m.updates[r]))
                 self.diag_loss.append(float(m.loss_sum[r] / updates[r]))
                 self.diag_beta.append(float(m.beta_sum[r] / updates[r]))

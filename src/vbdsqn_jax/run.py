@@ -40,8 +40,15 @@ class Runner:
         self.compile_seconds: float | None = None
 
     @property
+    def env_steps(self) -> np.ndarray:
+        """[run] env steps done by each run (runs on different devices may differ
+        between chunks; all reach total_steps)."""
+        return self.experiment.env_steps(self.state)
+
+    @property
     def env_step(self) -> int:
-        return int(self.state.step[0])
+        """Env steps done by the run that is furthest behind."""
+        return int(self.env_steps.min())
 
     @property
     def done(self) -> bool:
@@ -52,10 +59,11 @@ class Runner:
         first = self.compile_seconds is None
         start = time.perf_counter()
         self.state, metrics = self.experiment.run_chunk(self.state)
-        metrics = jax.device_get(metrics)
+        n = self.experiment.num_runs  # drop the padding runs, if any
+        metrics = jax.tree.map(lambda x: np.asarray(x)[:n], jax.device_get(metrics))
         if first:
             self.compile_seconds = time.perf_counter() - start
-        self.records.add_chunk(metrics, self.env_step)
+        self.records.add_chunk(metrics, self.env_steps)
         return metrics
 
     def results(self) -> Results:
@@ -84,7 +92,7 @@ class Progress:
         n = runner.experiment.num_runs
         self.bar = tqdm(
             total=runner.config.total_steps * n,
-            initial=runner.env_step * n,
+            initial=int(runner.env_steps.sum()),
             unit="step",
             unit_scale=True,
             desc=f"{runner.config.name} [{n} runs]",
@@ -92,12 +100,12 @@ class Progress:
             dynamic_ncols=True,
             smoothing=0.1,
         )
-        self._last = runner.env_step
+        self._last = int(runner.env_steps.sum())
 
     def update(self) -> None:
-        n = self.runner.experiment.num_runs
-        self.bar.update((self.runner.env_step - self._last) * n)
-        self._last = self.runner.env_step
+        done = int(self.runner.env_steps.sum())
+        self.bar.update(done - self._last)
+        self._last = done
         scores = self.runner.latest_scores()
         self.bar.set_postfix_str(" ".join(f"{k} {v:.1f}" for k, v in scores.items()), refresh=True)
 

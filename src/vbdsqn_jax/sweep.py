@@ -32,6 +32,7 @@ import yaml
 from vbdsqn_jax import checkpoint
 from vbdsqn_jax.config import Config, ConfigError, load
 from vbdsqn_jax.run import Progress, Runner
+from vbdsqn_jax.train import DeviceError, use_cpu_cores
 from vbdsqn_jax.rundir import save_tables
 
 CONFIG_FILE = "config.yaml"
@@ -91,6 +92,14 @@ def _read_status(run_dir: Path) -> dict:
         return {}
 
 
+def _with_devices(config: Config) -> Config:
+    """Creates the CPU devices the config asks for (0: one per core) before JAX runs
+    anything, and records the count in the config, so a resumed or repeated run
+    splits its runs the same way and reproduces the same bits."""
+    count = use_cpu_cores(config.devices or None)
+    return config if config.devices else config.replace(devices=count)
+
+
 def _prepare(args) -> tuple[Config, Path, Runner | None]:
     """Resolves the config and run directory; restores the runner when resuming."""
     if args.resume:
@@ -99,13 +108,13 @@ def _prepare(args) -> tuple[Config, Path, Runner | None]:
         run_dir = Path(args.resume)
         if not (run_dir / CONFIG_FILE).is_file():
             raise UsageError(f"{run_dir} is not a run directory (it has no {CONFIG_FILE})")
-        config = load(run_dir / CONFIG_FILE)
+        config = _with_devices(load(run_dir / CONFIG_FILE))
         if (run_dir / CHECKPOINT_FILE).is_file():
             return config, run_dir, checkpoint.restore(run_dir / CHECKPOINT_FILE, config)
         return config, run_dir, None  # interrupted before the first checkpoint: start over
     if not args.config:
         raise UsageError("give a config file (e.g. configs/cartpole.yaml) or --resume RUN_DIR")
-    config = load(args.config, args.overrides)
+    config = _with_devices(load(args.config, args.overrides))
     run_dir = Path(args.out) if args.out else Path("runs") / f"{config.name}-{time.strftime('%Y%m%d-%H%M%S')}"
     if run_dir.exists() and any(run_dir.iterdir()):
         if not args.force:
@@ -140,8 +149,9 @@ def run(args) -> int:
     config, run_dir, runner = _prepare(args)
     _enable_compilation_cache()
     runner = runner or Runner(config)
-    print(f"run directory: {run_dir}  ({runner.experiment.num_runs} runs: "
-          f"{', '.join(config.algorithms)} × τ {list(config.taus)} × {config.seeds} seeds)", file=sys.stderr)
+    exp = runner.experiment
+    print(f"run directory: {run_dir}  ({exp.num_runs} runs: {', '.join(config.algorithms)} × "
+          f"τ {list(config.taus)} × {config.seeds} seeds, on {exp.num_devices} device(s))", file=sys.stderr)
 
     stop = {"requested": False}
 
@@ -184,7 +194,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
         return run(args)
-    except (UsageError, ConfigError, checkpoint.CheckpointError) as err:
+    except (UsageError, ConfigError, DeviceError, checkpoint.CheckpointError) as err:
         print(f"error: {err}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:

@@ -29,13 +29,16 @@ log would overflow, so nothing is ever dropped.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, NamedTuple
+import functools
+import os
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
 from flax import struct
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from vbdsqn_jax import buffer as replay
 from vbdsqn_jax import envs, losses
@@ -627,21 +630,99 @@ _init = jax.jit(Program.init, static_argnums=0)
 _run_chunk = jax.jit(Program.run_chunk, static_argnums=0, donate_argnums=1)
 
 
+@functools.lru_cache(maxsize=None)
+def _sharded(program: Program, devices: tuple) -> tuple[Callable, Callable, NamedSharding]:
+    """init and run_chunk with the runs axis split over `devices`.
+
+    Each device trains its block of runs with its own while loop: runs never talk
+    to each other, so no collective is needed, and a device whose block needs an
+    early chunk end does not stop the others. Results are the same as on one device
+    (a run's randomness depends on nothing but itself).
+    """
+    mesh = Mesh(np.array(devices), ("runs",))
+    runs = PartitionSpec("runs")
+    init = jax.jit(
+        jax.shard_map(program.init, mesh=mesh, in_specs=(runs,), out_specs=runs, check_vma=False)
+    )
+    chunk = jax.jit(
+        jax.shard_map(
+            program.run_chunk,
+            mesh=mesh,
+            in_specs=(runs, runs, PartitionSpec()),
+            out_specs=(runs, runs),
+            check_vma=False,
+        ),
+        donate_argnums=0,
+    )
+    return init, chunk, NamedSharding(mesh, runs)
+
+
+class DeviceError(ValueError):
+    """The config asks for more devices than JAX has; the message says what to do."""
+
+
+def resolve_devices(requested: int) -> int:
+    """Devices to split the runs axis over: `requested`, or every local device for 0."""
+    available = len(jax.devices())
+    if requested == 0:
+        return available
+    if requested > available:
+        raise DeviceError(
+            f"the config asks for {requested} devices but JAX has {available}; call "
+            f"vbdsqn_jax.use_cpu_cores({requested}) before JAX runs anything (the sweep CLI does), "
+            "or set devices to at most that"
+        )
+    return requested
+
+
+def use_cpu_cores(count: int | None = None) -> int:
+    """Makes XLA:CPU expose `count` devices (default: every core) so that one
+    experiment can spread its runs over the cores; returns the device count.
+
+    XLA runs one program's small matmuls on about one core, so runs split over
+    devices are ~1.8-2x faster on 2 cores (benchmarks/README.md). Must be called
+    before JAX runs anything; later it leaves the devices as they are.
+    """
+    count = count or os.cpu_count() or 1
+    try:
+        jax.config.update("jax_num_cpu_devices", count)
+    except RuntimeError:
+        pass  # backends already initialised: keep what they have
+    return len(jax.devices())
+
+
 class Experiment:
     """An experiment ready to run: its runs, their hyper-parameters, the program.
 
+    With several devices the runs axis is split over them; if the run count does not
+    divide evenly it is padded with copies of the last run, whose results are
+    dropped (`num_runs` counts real runs, the state's leading axis all of them).
+
     Attributes:
       config: the Config.
-      runs: one RunSpec per run, in the order of the [run] axis.
-      hparams: HParams with leaves [run].
+      runs: one RunSpec per (real) run, in the order of the [run] axis.
+      hparams: HParams with leaves [padded runs].
       program: the Program (env, network and the pure step functions).
+      num_devices: devices the runs axis is split over.
     """
 
     def __init__(self, config: Config):
         self.config = config
         self.runs = run_specs(config)
-        self.hparams = make_hparams(config, self.runs)
         self.program = Program(Static.from_config(config))
+        self.num_devices = min(resolve_devices(config.devices), len(self.runs))
+        padded = -(-len(self.runs) // self.num_devices) * self.num_devices
+        specs = self.runs + (self.runs[-1],) * (padded - len(self.runs))
+        hparams = make_hparams(config, specs)
+        if self.num_devices > 1:
+            devices = tuple(jax.devices()[: self.num_devices])
+            self._init, self._chunk, self.sharding = _sharded(self.program, devices)
+            hparams = jax.device_put(hparams, self.sharding)
+        else:
+            self._init = functools.partial(_init, self.program)
+            self._chunk = functools.partial(_run_chunk, self.program)
+            self.sharding = None
+        self.hparams = hparams
 
     @property
     def num_runs(self) -> int:
@@ -661,16 +742,25 @@ class Experiment:
 
     def init(self) -> TrainState:
         """The initial TrainState of every run (leaves [run, ...])."""
-        return _init(self.program, self.hparams)
+        return self._init(self.hparams)
+
+    def place(self, state: TrainState) -> TrainState:
+        """Puts a state (e.g. read from a checkpoint) where `run_chunk` expects it."""
+        return state if self.sharding is None else jax.device_put(state, self.sharding)
 
     def run_chunk(self, state: TrainState) -> tuple[TrainState, ChunkMetrics]:
         """Advances every run by up to `chunk_steps` env steps, then evaluates.
 
-        A chunk ends early when a run's evaluation snapshots or episode log are full.
-        The input state is donated (its memory is reused): do not use it again.
+        A chunk ends early when a run's evaluation snapshots or episode log are full
+        (on several devices, per device). The input state is donated (its memory is
+        reused): do not use it again.
         """
-        return _run_chunk(self.program, state, self.hparams, jnp.int32(self.config.chunk_steps))
+        return self._chunk(state, self.hparams, jnp.int32(self.config.chunk_steps))
+
+    def env_steps(self, state: TrainState) -> np.ndarray:
+        """[run] env steps done by each (real) run."""
+        return np.asarray(jax.device_get(state.step))[: self.num_runs]
 
     def done(self, state: TrainState) -> bool:
         """Whether every run has reached `total_steps`."""
-        return int(state.step[0]) >= self.config.total_steps
+        return int(self.env_steps(state).min()) >= self.config.total_steps
