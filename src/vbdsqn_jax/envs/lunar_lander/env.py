@@ -236,9 +236,10 @@ class LunarLander(environment.Environment[EnvState, EnvParams]):
         """reset_env with given draws. heights f32 [12], force f32 [2] -> (obs [8], state)."""
         smooth_y = smooth_terrain(heights)
         edges = Wd.terrain_edges(smooth_y)
+        # No contact can exist in this step (see world_step), so skip their code.
         world = Wd.world_step(
             _initial_world(), edges, force.astype(jnp.float32),
-            self.velocity_iterations, self.position_iterations,
+            self.velocity_iterations, self.position_iterations, contacts=False,
         )
         obs = observation(world)
         state = EnvState(

@@ -58,6 +58,36 @@ class Manifold(NamedTuple):
     ids: jax.Array
 
 
+def take(x, i):
+    """x[i] along a small static leading axis, as a chain of selects.
+
+    Under vmap a traced index becomes a gather, which XLA:CPU does not fuse; selects
+    over <= 6 entries fuse with their neighbours.
+    """
+    x = jnp.asarray(x)
+    out = x[-1]
+    for k in range(x.shape[0] - 2, -1, -1):
+        out = jnp.where(i == k, x[k], out)
+    return out
+
+
+def first_argmin(v):
+    """(index, value) of the first minimum of a small vector (a strict '<' scan)."""
+    best_i = jnp.zeros((), jnp.int32)
+    best = v[0]
+    for k in range(1, v.shape[0]):
+        better = v[k] < best
+        best = jnp.where(better, v[k], best)
+        best_i = jnp.where(better, k, best_i)
+    return best_i, best
+
+
+def first_argmax(v):
+    """(index, value) of the first maximum of a small vector (a strict '>' scan)."""
+    i, m = first_argmin(-v)
+    return i, -m
+
+
 def mul_xf(s, c, px, py, vx, vy):
     """b2Mul(transform, v), same operation order as Box2D."""
     return (c * vx - s * vy) + px, (s * vx + c * vy) + py
@@ -145,8 +175,7 @@ def collide_edge_polygon(shape: Shape, edge, s, c, px, py) -> Manifold:
     s1 = pnx * (wvx - v1x) + pny * (wvy - v1y)
     s2 = pnx * (wvx - v2x) + pny * (wvy - v2y)
     poly_s = jnp.minimum(s1, s2)
-    poly_index = jnp.argmax(poly_s)  # first maximum, as the strict '>' scan
-    poly_sep = poly_s[poly_index]
+    poly_index, poly_sep = first_argmax(poly_s)  # the strict '>' scan keeps the first
     # Any polygon axis beyond the radius ends ComputePolygonSeparation with a separation
     # above the radius, and Collide returns without points.
     separated = (edge_sep > TOTAL_RADIUS) | jnp.any(poly_s > TOTAL_RADIUS)
@@ -155,9 +184,9 @@ def collide_edge_polygon(shape: Shape, edge, s, c, px, py) -> Manifold:
     use_poly = poly_sep > np.float32(0.98) * edge_sep + np.float32(0.001)
 
     # Incident edge / reference face, face A (edge) case.
-    best = jnp.argmin(nx * wnx + ny * wny)
+    best, _ = first_argmin(nx * wnx + ny * wny)
     i2 = jnp.where(best + 1 < n, best + 1, 0)
-    ie_a = jnp.stack([jnp.stack([wvx[best], wvy[best]]), jnp.stack([wvx[i2], wvy[i2]])])
+    ie_a = jnp.stack([jnp.stack([take(wvx, best), take(wvy, best)]), jnp.stack([take(wvx, i2), take(wvy, i2)])])
     ida_a = jnp.array([0, 0], jnp.int32)
     idb_a = jnp.stack([best, i2]).astype(jnp.int32)
     rf_a_i1 = jnp.where(front, 0, 1)
@@ -172,9 +201,9 @@ def collide_edge_polygon(shape: Shape, edge, s, c, px, py) -> Manifold:
     ie_b = jnp.stack([jnp.stack([v1x, v1y]), jnp.stack([v2x, v2y])])
     ida_b = jnp.array([0, 0], jnp.int32)
     idb_b = jnp.stack([pi1, pi1]).astype(jnp.int32)
-    rf_b_v1 = jnp.stack([wvx[pi1], wvy[pi1]])
-    rf_b_v2 = jnp.stack([wvx[pi2], wvy[pi2]])
-    rf_b_n = jnp.stack([wnx[pi1], wny[pi1]])
+    rf_b_v1 = jnp.stack([take(wvx, pi1), take(wvy, pi1)])
+    rf_b_v2 = jnp.stack([take(wvx, pi2), take(wvy, pi2)])
+    rf_b_n = jnp.stack([take(wnx, pi1), take(wny, pi1)])
 
     ie = jnp.where(use_poly, ie_b, ie_a)
     ida = jnp.where(use_poly, ida_b, ida_a)
@@ -217,10 +246,12 @@ def collide_edge_polygon(shape: Shape, edge, s, c, px, py) -> Manifold:
     pts = jnp.where(valid[:, None], pts, 0.0)
     ids = jnp.where(valid, ids, -1)
 
-    local_normal = jnp.where(use_poly, ln[pi1], rf_a_n)
-    local_point = jnp.where(use_poly, lv[pi1], rf_a_v1)
+    local_normal = jnp.where(use_poly, take(ln, pi1), rf_a_n)
+    local_point = jnp.where(use_poly, take(lv, pi1), rf_a_v1)
     kind = jnp.where(use_poly, MANIFOLD_FACE_B, MANIFOLD_FACE_A).astype(jnp.int32)
-    return Manifold(count, kind, local_normal, local_point, pts, ids)
+    from vbdsqn_jax.envs.lunar_lander.solver import fuse_tree  # noqa: PLC0415 (cycle)
+
+    return fuse_tree(Manifold(count, kind, local_normal, local_point, pts, ids))
 
 
 def world_points(m: Manifold, s, c, px, py):
@@ -333,22 +364,22 @@ def _distance_features(wvx, wvy, edge):
     d2a, u2a = _point_segment(ax, ay, wvx, wvy, wvx[nxt], wvy[nxt])
     d2b, u2b = _point_segment(bx, by, wvx, wvy, wvx[nxt], wvy[nxt])
     all_d = jnp.concatenate([d1, d2a, d2b])
-    k = jnp.argmin(all_d)
-    dist = jnp.sqrt(all_d[k])
+    k, d_min = first_argmin(all_d)
+    dist = jnp.sqrt(d_min)
     j = k % n
     group = k // n
-    u = jnp.concatenate([u1, u2a, u2b])[k]
+    u = take(jnp.concatenate([u1, u2a, u2b]), k)
     interior = (u > 0.0) & (u < 1.0)
     # group 0: polygon vertex j vs segment; interior -> face A, else vertex-vertex.
     g0_iA0 = jnp.where(interior, 0, jnp.where(u <= 0.0, 0, 1))
     # group 1/2: segment endpoint (0/1) vs polygon edge j; interior -> face B.
     end = group - 1
-    jb = jnp.where(u >= 1.0, nxt[j], j)
+    jb = jnp.where(u >= 1.0, take(nxt, j), j)
     count = jnp.where(interior, 2, 1)
     iA0 = jnp.where(group == 0, g0_iA0, end)
     iA1 = jnp.where(group == 0, jnp.where(interior, 1, g0_iA0), end)
     iB0 = jnp.where(group == 0, j, jnp.where(interior, j, jb))
-    iB1 = jnp.where(group == 0, j, jnp.where(interior, nxt[j], jb))
+    iB1 = jnp.where(group == 0, j, jnp.where(interior, take(nxt, j), jb))
 
     # Overlap (GJK's distance 0): no separating axis among the polygon normals and the
     # segment normal.
@@ -402,7 +433,7 @@ def time_of_impact(shape: Shape, edge, sw: Sweep, max_steps: int = 256):
         return jnp.where(ev[1, 0] * dx + ev[1, 1] * dy > ev[0, 0] * dx + ev[0, 1] * dy, 1, 0)
 
     def support_b(dx, dy):
-        return jnp.argmax(lv[:, 0] * dx + lv[:, 1] * dy)
+        return first_argmax(lv[:, 0] * dx + lv[:, 1] * dy)[0]
 
     def find_min(ftype, axis, lp, t):
         s, c, px, py, wvx, wvy = world_poly(t)
@@ -410,16 +441,18 @@ def time_of_impact(shape: Shape, edge, sw: Sweep, max_steps: int = 256):
         p_ia = support_a(axis[0], axis[1])
         bax, bay = c * -axis[0] + s * -axis[1], -s * -axis[0] + c * -axis[1]
         p_ib = support_b(bax, bay)
-        p_sep = (wvx[p_ib] - ev[p_ia, 0]) * axis[0] + (wvy[p_ib] - ev[p_ia, 1]) * axis[1]
+        pa = take(ev, p_ia)
+        p_sep = (take(wvx, p_ib) - pa[0]) * axis[0] + (take(wvy, p_ib) - pa[1]) * axis[1]
         # face A
         fa_ib = p_ib  # axisB = MulT(qB, -normal) with normal = axis (A is identity)
-        fa_sep = (wvx[fa_ib] - lp[0]) * axis[0] + (wvy[fa_ib] - lp[1]) * axis[1]
+        fa_sep = (take(wvx, fa_ib) - lp[0]) * axis[0] + (take(wvy, fa_ib) - lp[1]) * axis[1]
         # face B
         nbx = c * axis[0] - s * axis[1]
         nby = s * axis[0] + c * axis[1]
         pbx, pby = mul_xf(s, c, px, py, lp[0], lp[1])
         fb_ia = support_a(-nbx, -nby)
-        fb_sep = (ev[fb_ia, 0] - pbx) * nbx + (ev[fb_ia, 1] - pby) * nby
+        fa_pt = take(ev, fb_ia)
+        fb_sep = (fa_pt[0] - pbx) * nbx + (fa_pt[1] - pby) * nby
         sep = jnp.where(ftype == _SEP_POINTS, p_sep, jnp.where(ftype == _SEP_FACE_A, fa_sep, fb_sep))
         ia = jnp.where(ftype == _SEP_FACE_B, fb_ia, jnp.where(ftype == _SEP_POINTS, p_ia, -1))
         ib = jnp.where(ftype == _SEP_FACE_B, -1, p_ib)
@@ -429,12 +462,14 @@ def time_of_impact(shape: Shape, edge, sw: Sweep, max_steps: int = 256):
         s, c, px, py, wvx, wvy = world_poly(t)
         ia_c = jnp.clip(ia, 0, 1)
         ib_c = jnp.clip(ib, 0, lv.shape[0] - 1)
-        p_sep = (wvx[ib_c] - ev[ia_c, 0]) * axis[0] + (wvy[ib_c] - ev[ia_c, 1]) * axis[1]
-        fa_sep = (wvx[ib_c] - lp[0]) * axis[0] + (wvy[ib_c] - lp[1]) * axis[1]
+        pa = take(ev, ia_c)
+        bx_, by_ = take(wvx, ib_c), take(wvy, ib_c)
+        p_sep = (bx_ - pa[0]) * axis[0] + (by_ - pa[1]) * axis[1]
+        fa_sep = (bx_ - lp[0]) * axis[0] + (by_ - lp[1]) * axis[1]
         nbx = c * axis[0] - s * axis[1]
         nby = s * axis[0] + c * axis[1]
         pbx, pby = mul_xf(s, c, px, py, lp[0], lp[1])
-        fb_sep = (ev[ia_c, 0] - pbx) * nbx + (ev[ia_c, 1] - pby) * nby
+        fb_sep = (pa[0] - pbx) * nbx + (pa[1] - pby) * nby
         return jnp.where(ftype == _SEP_POINTS, p_sep, jnp.where(ftype == _SEP_FACE_A, fa_sep, fb_sep))
 
     def init_fcn(t1):
@@ -445,23 +480,25 @@ def time_of_impact(shape: Shape, edge, sw: Sweep, max_steps: int = 256):
         overlapped = _overlap(wvx, wvy, wnx, wny, edge)
         dist = jnp.where(overlapped, 0.0, dist)
         # e_points
-        p_axx, p_axy = normalize(wvx[iB0] - ev[iA0, 0], wvy[iB0] - ev[iA0, 1])
+        a0_ = take(ev, iA0)
+        wb0x, wb0y = take(wvx, iB0), take(wvy, iB0)
+        p_axx, p_axy = normalize(wb0x - a0_[0], wb0y - a0_[1])
         # e_faceB: two points on B, one on A
-        b1 = lv[iB0]
-        b2 = lv[iB1]
+        b1 = take(lv, iB0)
+        b2 = take(lv, iB1)
         fbx, fby = normalize(b2[1] - b1[1], -(b2[0] - b1[0]))
         nbx = c * fbx - s * fby
         nby = s * fbx + c * fby
         fb_lp = 0.5 * (b1 + b2)
         pbx, pby = mul_xf(s, c, px, py, fb_lp[0], fb_lp[1])
-        fb_s = (ev[iA0, 0] - pbx) * nbx + (ev[iA0, 1] - pby) * nby
+        fb_s = (a0_[0] - pbx) * nbx + (a0_[1] - pby) * nby
         fb_flip = fb_s < 0.0
         # e_faceA: two points on A
-        a1 = ev[iA0]
-        a2 = ev[iA1]
+        a1 = a0_
+        a2 = take(ev, iA1)
         fax, fay = normalize(a2[1] - a1[1], -(a2[0] - a1[0]))
         fa_lp = 0.5 * (a1 + a2)
-        fa_s = (wvx[iB0] - fa_lp[0]) * fax + (wvy[iB0] - fa_lp[1]) * fay
+        fa_s = (wb0x - fa_lp[0]) * fax + (wb0y - fa_lp[1]) * fay
         fa_flip = fa_s < 0.0
         face_b = (count == 2) & (iA0 == iA1)
         ftype = jnp.where(count == 1, _SEP_POINTS, jnp.where(face_b, _SEP_FACE_B, _SEP_FACE_A))
@@ -573,7 +610,9 @@ def time_of_impact(shape: Shape, edge, sw: Sweep, max_steps: int = 256):
             outer, push, root,
         )
         out["steps"] = k["steps"] + 1
-        return out
+        from vbdsqn_jax.envs.lunar_lander.solver import BARRIER, fuse_tree  # noqa: PLC0415
+
+        return BARRIER(fuse_tree(out))
 
     def cond(k):
         return (k["phase"] != _PH_DONE) & (k["steps"] < max_steps)

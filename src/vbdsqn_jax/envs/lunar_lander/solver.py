@@ -37,6 +37,8 @@ SLOTS_PER_BODY = 2
 CONTACT_SLOTS = N_BODIES * SLOTS_PER_BODY
 
 LIMIT_INACTIVE, LIMIT_LOWER, LIMIT_UPPER, LIMIT_EQUAL = 0, 1, 2, 3
+BARRIER = jax.lax.optimization_barrier
+MERGE_SLOTS = False
 
 
 class Bodies(NamedTuple):
@@ -496,28 +498,92 @@ def _integrate(h, cx, cy, a, vx, vy, w):
     return cx + h * vx, cy + h * vy, a + h * w, vx, vy, w
 
 
-def _unpack(bodies: Bodies):
-    pos = [(bodies.c[b, 0], bodies.c[b, 1], bodies.a[b]) for b in range(N_BODIES)]
-    vel = [(bodies.v[b, 0], bodies.v[b, 1], bodies.w[b]) for b in range(N_BODIES)]
-    return pos, vel
-
-
-def _pack(pos, vel) -> Bodies:
-    return Bodies(
-        c=jnp.stack([jnp.stack([p[0], p[1]]) for p in pos]),
-        a=jnp.stack([p[2] for p in pos]),
-        v=jnp.stack([jnp.stack([v[0], v[1]]) for v in vel]),
-        w=jnp.stack([v[2] for v in vel]),
-    )
-
-
-def _slot(slots: Slots, b: int, k: int) -> Slots:
-    return jax.tree.map(lambda x: x[b, k], slots)
-
-
 # --------------------------------------------------------------------------------------
 # Island solve (b2Island::Solve)
 # --------------------------------------------------------------------------------------
+
+
+def fused_outputs(*outs):
+    """Materialize several f32 values computed from shared work in one XLA:CPU loop.
+
+    XLA:CPU gives every output of a computation its own loop (separate fusions, or one
+    loop per operand of a concatenate) and recomputes the shared producers in each: a
+    contact solve with 7 outputs ran ~45x slower than with one. A variadic reduce over
+    a dummy axis of size 2 (each value paired with 0) is a single loop with several
+    outputs, and its element cache computes the shared chain once. x + 0 == x exactly.
+    """
+    ops = tuple(jnp.stack([o, jnp.zeros_like(o)]) for o in outs)
+    zeros = tuple(jnp.zeros((), jnp.float32) for _ in outs)
+    return jax.lax.reduce(ops, zeros, lambda a, b: tuple(x + y for x, y in zip(a, b)), (0,))
+
+
+def fuse_tree(tree):
+    """fused_outputs for a pytree of small arrays (any shapes, f32/int32/bool)."""
+    leaves, treedef = jax.tree.flatten(tree)
+    scalars, meta = [], []
+    for leaf in leaves:
+        leaf = jnp.asarray(leaf)
+        dt = leaf.dtype
+        flat = leaf.astype(jnp.int32) if dt == jnp.bool_ else leaf
+        flat = flat.reshape(-1)
+        meta.append((leaf.shape, dt, flat.shape[0]))
+        scalars.extend(flat[i] for i in range(flat.shape[0]))
+    ops = tuple(jnp.stack([x, jnp.zeros_like(x)]) for x in scalars)
+    zeros = tuple(jnp.zeros((), x.dtype) for x in scalars)
+    red = jax.lax.reduce(ops, zeros, lambda a, b: tuple(x + y for x, y in zip(a, b)), (0,))
+    out, i = [], 0
+    for shape, dt, n in meta:
+        v = jnp.stack(red[i : i + n]).reshape(shape) if n else jnp.zeros(shape, dt)
+        out.append(v.astype(dt))
+        i += n
+    return jax.tree.unflatten(treedef, out)
+
+
+class Pack:
+    """Named float32 state for a Gauss-Seidel loop, kept as small per-group vectors.
+
+    A name is a tuple whose first entries name its group (`group_len` of them), e.g.
+    ("v", b, i) is component i of body b's velocity in group ("v", b). Each constraint
+    reads its inputs and returns the updated groups, computed by `fused_outputs` and
+    behind an optimization barrier: XLA emits one loop per constraint, recomputes
+    nothing, and rewrites only the groups the constraint touched.
+    """
+
+    def __init__(self, names, group_len=2):
+        self.names = list(names)
+        self.group_len = group_len
+        self.groups = {}
+        for n in self.names:
+            g = self._group(n)
+            self.groups.setdefault(g, []).append(n)
+        self.pos = {n: (self._group(n), self.groups[self._group(n)].index(n)) for n in self.names}
+
+    def _group(self, n):
+        # Pytree dict keys must sort, so groups are named by strings.
+        return str(n[: self.group_len]) if isinstance(n, tuple) else str(n)
+
+    def make(self, values: dict):
+        return {g: jnp.stack([jnp.asarray(values[n], jnp.float32) for n in ns]) for g, ns in self.groups.items()}
+
+    def get(self, s, name):
+        g, i = self.pos[name]
+        return s[g][i]
+
+    def update(self, s, values: dict):
+        changed = [n for n in self.names if n in values]
+        new = dict(zip(changed, fused_outputs(*(jnp.asarray(values[n], jnp.float32) for n in changed))))
+        touched = {self.pos[n][0] for n in changed}
+        out = dict(s)
+        upd = {
+            g: jnp.stack([new[n] if n in new else s[g][i] for i, n in enumerate(self.groups[g])])
+            for g in touched
+        }
+        out.update(BARRIER(upd))
+        return out
+
+
+def _vel_names(b):
+    return [("v", b, i) for i in range(3)]
 
 
 def solve_island(
@@ -529,8 +595,13 @@ def solve_island(
     velocity_iterations: int,
     position_iterations: int,
     world_points,
+    contacts: bool = True,
 ):
     """One b2Island::Solve of the lander island.
+
+    Box2D sweeps the constraints in island order: joints (legs[1]'s, legs[0]'s), then
+    the contacts of legs[1], the hull and legs[0], each body's newest contact first.
+    The sweep is unrolled over constraints on a packed state (see Pack).
 
     Args:
       bodies: state at the start of the step (after the engine impulses).
@@ -540,84 +611,102 @@ def solve_island(
       dt_ratio: f32 [] warm-start scale (0 on a world's first step, else 1).
       velocity_iterations, position_iterations: static Box2D iteration counts.
       world_points: geometry.world_points.
+      contacts: static; False drops the contact code (for a step known to have none).
     Returns:
       (bodies, joints, ni [3, 2, 2], ti [3, 2, 2], position_solved bool []).
     """
     h = C.DT
-    pos, vel = _unpack(bodies)
-    # Integrate velocities: gravity and the hull force; no damping.
-    vel = [
-        (
-            vx + h * (np.float32(0.0) * np.float32(1.0) + INV_MASS[b] * (force[0] if b == HULL else 0.0)),
-            vy + h * (np.float32(C.GRAVITY_Y) + INV_MASS[b] * (force[1] if b == HULL else 0.0)),
-            w,
+    n_slots = SLOTS_PER_BODY if contacts else 0
+    keys = [(b, k) for b in ISLAND_BODY_ORDER for k in range(n_slots)]
+    sl = {(b, k): jax.tree.map(lambda x: x[b, k], slots) for b, k in keys}
+    pos = {b: (bodies.c[b, 0], bodies.c[b, 1], bodies.a[b]) for b in range(N_BODIES)}
+    vel = {}
+    for b in range(N_BODIES):
+        fx = force[0] if b == HULL else np.float32(0.0)
+        fy = force[1] if b == HULL else np.float32(0.0)
+        # Integrate velocities: gravity and the hull force; no damping.
+        vel[b] = (
+            bodies.v[b, 0] + h * (np.float32(0.0) + INV_MASS[b] * fx),
+            bodies.v[b, 1] + h * (np.float32(C.GRAVITY_Y) + INV_MASS[b] * fy),
+            bodies.w[b],
         )
-        for b, (vx, vy, w) in enumerate(vel)
-    ]
 
-    # Contact constraints, in island order, from the positions at the start of the step.
-    cons = {}
-    ni0 = {}
-    ti0 = {}
-    for b in ISLAND_BODY_ORDER:
-        for k in range(SLOTS_PER_BODY):
-            sl = _slot(slots, b, k)
-            cons[b, k] = _init_contact(MASS[b], sl, *pos[b], *vel[b], world_points)
-            ni0[b, k] = (dt_ratio * sl.ni[0], dt_ratio * sl.ni[1])
-            ti0[b, k] = (dt_ratio * sl.ti[0], dt_ratio * sl.ti[1])
-    for b in ISLAND_BODY_ORDER:
-        for k in range(SLOTS_PER_BODY):
-            vel[b] = _warm_start(MASS[b], cons[b, k], ni0[b, k], ti0[b, k], *vel[b])
-    jcons = {}
-    jimp = {}
-    jmot = {}
+    # Contact constraints from the positions at the start of the step, then warm start.
+    cons = {bk: _init_contact(MASS[bk[0]], sl[bk], *pos[bk[0]], *vel[bk[0]], world_points) for bk in keys}
+    ni0 = {bk: (dt_ratio * sl[bk].ni[0], dt_ratio * sl[bk].ni[1]) for bk in keys}
+    ti0 = {bk: (dt_ratio * sl[bk].ti[0], dt_ratio * sl[bk].ti[1]) for bk in keys}
+    for b, k in keys:
+        vel[b] = _warm_start(MASS[b], cons[b, k], ni0[b, k], ti0[b, k], *vel[b])
+    jcons, jimp, jmot = {}, {}, {}
     for j in JOINT_ORDER:
         b = j + 1
-        jc, imp, mot, lim = _init_joint(
+        jc, imp, mot, _ = _init_joint(
             j, joints.impulse[j], joints.motor[j], joints.limit[j], pos[HULL][2], pos[b][2],
             dt_ratio, True,
         )
         jcons[j] = jc
         vel[HULL], vel[b] = _warm_joint(j, jc, imp, mot, vel[HULL], vel[b])
-        jimp[j] = imp
-        jmot[j] = mot
+        jimp[j], jmot[j] = imp, mot
 
-    def iteration(_, carry):
-        vel, jimp, jmot, ni, ti = carry
-        vel = list(vel)
-        jimp = dict(jimp)
-        jmot = dict(jmot)
-        ni = dict(ni)
-        ti = dict(ti)
+    names = [n for b in range(N_BODIES) for n in _vel_names(b)]
+    names += [("j", j, i) for j in range(2) for i in range(4)]
+    names += [("c", b, k, i) for b, k in keys for i in range(4)]
+    P = Pack(names)
+    init = {("v", b, i): vel[b][i] for b in range(N_BODIES) for i in range(3)}
+    init.update({("j", j, i): jimp[j][i] for j in range(2) for i in range(3)})
+    init.update({("j", j, 3): jmot[j] for j in range(2)})
+    for b, k in keys:
+        init.update({("c", b, k, 0): ni0[b, k][0], ("c", b, k, 1): ni0[b, k][1],
+                     ("c", b, k, 2): ti0[b, k][0], ("c", b, k, 3): ti0[b, k][1]})
+
+    def getv(s, b):
+        return tuple(P.get(s, n) for n in _vel_names(b))
+
+    def iteration(_, s):
         for j in JOINT_ORDER:
             b = j + 1
-            jimp[j], jmot[j], vel[HULL], vel[b] = _solve_joint(
-                j, jcons[j], jimp[j], jmot[j], vel[HULL], vel[b], h
+            imp = jnp.stack([P.get(s, ("j", j, i)) for i in range(3)])
+            imp, mot, va, vb = _solve_joint(
+                j, jcons[j], imp, P.get(s, ("j", j, 3)), getv(s, HULL), getv(s, b), h
             )
-        for b in ISLAND_BODY_ORDER:
-            for k in range(SLOTS_PER_BODY):
-                vx, vy, w, ni[b, k], ti[b, k] = _solve_contact(
-                    MASS[b], cons[b, k], ni[b, k], ti[b, k], *vel[b]
-                )
-                vel[b] = (vx, vy, w)
-        return tuple(vel), jimp, jmot, ni, ti
+            upd = {("j", j, i): imp[i] for i in range(3)}
+            upd[("j", j, 3)] = mot
+            upd.update({("v", HULL, i): va[i] for i in range(3)})
+            upd.update({("v", b, i): vb[i] for i in range(3)})
+            s = P.update(s, upd)
+        # A body's slots run in order; different bodies' contacts do not interact (the
+        # ground is static), so one update carries slot k of all three.
+        for k in range(n_slots):
+            upd = {}
+            for b in ISLAND_BODY_ORDER:
+                if not MERGE_SLOTS and upd:
+                    s = P.update(s, upd)
+                    upd = {}
+                ni = (P.get(s, ("c", b, k, 0)), P.get(s, ("c", b, k, 1)))
+                ti = (P.get(s, ("c", b, k, 2)), P.get(s, ("c", b, k, 3)))
+                vx, vy, w, ni, ti = _solve_contact(MASS[b], cons[b, k], ni, ti, *getv(s, b))
+                upd.update({
+                    ("v", b, 0): vx, ("v", b, 1): vy, ("v", b, 2): w,
+                    ("c", b, k, 0): ni[0], ("c", b, k, 1): ni[1],
+                    ("c", b, k, 2): ti[0], ("c", b, k, 3): ti[1],
+                })
+            s = P.update(s, upd)
+        return s
 
-    vel, jimp, jmot, ni, ti = jax.lax.fori_loop(
-        0, velocity_iterations, iteration, (tuple(vel), jimp, jmot, ni0, ti0)
-    )
-    vel = list(vel)
+    s = jax.lax.fori_loop(0, velocity_iterations, iteration, P.make(init))
+    vel = {b: getv(s, b) for b in range(N_BODIES)}
+    jimp = {j: jnp.stack([P.get(s, ("j", j, i)) for i in range(3)]) for j in range(2)}
+    jmot = {j: P.get(s, ("j", j, 3)) for j in range(2)}
 
     # StoreImpulses: only the points the velocity solver used.
-    ni_out, ti_out = [], []
-    for b in range(N_BODIES):
-        nb, tb = [], []
-        for k in range(SLOTS_PER_BODY):
-            used1 = cons[b, k]["pc"] == 2
-            sl = _slot(slots, b, k)
-            nb.append(jnp.stack([ni[b, k][0], jnp.where(used1, ni[b, k][1], sl.ni[1])]))
-            tb.append(jnp.stack([ti[b, k][0], jnp.where(used1, ti[b, k][1], sl.ti[1])]))
-        ni_out.append(jnp.stack(nb))
-        ti_out.append(jnp.stack(tb))
+    ni_out = slots.ni
+    ti_out = slots.ti
+    for b, k in keys:
+        used1 = cons[b, k]["pc"] == 2
+        n1 = jnp.where(used1, P.get(s, ("c", b, k, 1)), sl[b, k].ni[1])
+        t1 = jnp.where(used1, P.get(s, ("c", b, k, 3)), sl[b, k].ti[1])
+        ni_out = ni_out.at[b, k].set(jnp.stack([P.get(s, ("c", b, k, 0)), n1]))
+        ti_out = ti_out.at[b, k].set(jnp.stack([P.get(s, ("c", b, k, 2)), t1]))
 
     # Integrate positions.
     for b in range(N_BODIES):
@@ -626,36 +715,56 @@ def solve_island(
         vel[b] = (vx, vy, w)
 
     # Position iterations: contacts then joints, stop once both are within slop.
+    Q = Pack([("p", b, i) for b in range(N_BODIES) for i in range(3)] + ["min_sep", "ok"])
+
+    def getp(q, b):
+        return tuple(Q.get(q, ("p", b, i)) for i in range(3))
+
     def pcond(carry):
         i, done, _ = carry
         return (i < position_iterations) & ~done
 
     def pbody(carry):
-        i, _, pos = carry
-        pos = list(pos)
-        min_sep = jnp.zeros((), jnp.float32)
-        for b in ISLAND_BODY_ORDER:
-            for k in range(SLOTS_PER_BODY):
-                cx, cy, a, min_sep = _solve_contact_position(
-                    MASS[b], _slot(slots, b, k), *pos[b], C.BAUMGARTE, min_sep
+        i, _, q = carry
+        q = Q.update(q, {"min_sep": 0.0, "ok": 1.0})
+        for k in range(n_slots):
+            upd = {}
+            min_sep = Q.get(q, "min_sep")
+            for b in ISLAND_BODY_ORDER:
+                cx, cy, a, ms = _solve_contact_position(
+                    MASS[b], sl[b, k], *getp(q, b), C.BAUMGARTE, Q.get(q, "min_sep")
                 )
-                pos[b] = (cx, cy, a)
-        ok = min_sep >= np.float32(-3.0) * C.LINEAR_SLOP
+                upd.update({("p", b, 0): cx, ("p", b, 1): cy, ("p", b, 2): a})
+                min_sep = jnp.minimum(min_sep, ms)
+            upd["min_sep"] = min_sep
+            q = Q.update(q, upd)
+        ok = Q.get(q, "min_sep") >= np.float32(-3.0) * C.LINEAR_SLOP
         for j in JOINT_ORDER:
             b = j + 1
-            pos[HULL], pos[b], jok = _joint_position(j, jcons[j]["limit"], pos[HULL], pos[b])
+            pa, pb, jok = _joint_position(j, jcons[j]["limit"], getp(q, HULL), getp(q, b))
+            upd = {("p", HULL, i): pa[i] for i in range(3)}
+            upd.update({("p", b, i): pb[i] for i in range(3)})
+            q = Q.update(q, upd)
             ok = ok & jok
-        return i + 1, ok, tuple(pos)
+        return i + 1, ok, q
 
-    _, solved, pos = jax.lax.while_loop(
-        pcond, pbody, (jnp.zeros((), jnp.int32), jnp.zeros((), bool), tuple(pos))
+    q0 = Q.make({**{("p", b, i): pos[b][i] for b in range(N_BODIES) for i in range(3)}, "min_sep": 0.0, "ok": 1.0})
+    _, solved, q = jax.lax.while_loop(
+        pcond, pbody, (jnp.zeros((), jnp.int32), jnp.zeros((), bool), q0)
     )
+    pos = {b: getp(q, b) for b in range(N_BODIES)}
     new_joints = Joints(
         impulse=jnp.stack([jimp[0], jimp[1]]),
         motor=jnp.stack([jmot[0], jmot[1]]),
         limit=jnp.stack([jcons[0]["limit"], jcons[1]["limit"]]).astype(jnp.int32),
     )
-    return _pack(list(pos), vel), new_joints, jnp.stack(ni_out), jnp.stack(ti_out), solved
+    out = Bodies(
+        c=jnp.stack([jnp.stack([pos[b][0], pos[b][1]]) for b in range(N_BODIES)]),
+        a=jnp.stack([pos[b][2] for b in range(N_BODIES)]),
+        v=jnp.stack([jnp.stack([vel[b][0], vel[b][1]]) for b in range(N_BODIES)]),
+        w=jnp.stack([vel[b][2] for b in range(N_BODIES)]),
+    )
+    return out, new_joints, ni_out, ti_out, solved
 
 
 # --------------------------------------------------------------------------------------
@@ -677,38 +786,43 @@ def solve_toi(b, pos, vel, slots: Slots, h, velocity_iterations: int, world_poin
       faith" sweep start), the pose after integrating h, and the new velocity.
     """
     mp = mass_of(b)
+    sk = [jax.tree.map(lambda x, k=k: x[k], slots) for k in range(SLOTS_PER_BODY)]
+    Q = Pack(["cx", "cy", "a", "min_sep"])
 
     def pcond(carry):
         i, done, _ = carry
         return (i < C.TOI_POSITION_ITERATIONS) & ~done
 
     def pbody(carry):
-        i, _, p = carry
-        min_sep = jnp.zeros((), jnp.float32)
+        i, _, q = carry
+        q = Q.update(q, {"min_sep": 0.0})
         for k in range(SLOTS_PER_BODY):
             cx, cy, a, min_sep = _solve_contact_position(
-                mp, jax.tree.map(lambda x: x[k], slots), *p, C.TOI_BAUMGARTE, min_sep
+                mp, sk[k], Q.get(q, "cx"), Q.get(q, "cy"), Q.get(q, "a"), C.TOI_BAUMGARTE,
+                Q.get(q, "min_sep"),
             )
-            p = (cx, cy, a)
-        return i + 1, min_sep >= np.float32(-1.5) * C.LINEAR_SLOP, p
+            q = Q.update(q, {"cx": cx, "cy": cy, "a": a, "min_sep": min_sep})
+        return i + 1, Q.get(q, "min_sep") >= np.float32(-1.5) * C.LINEAR_SLOP, q
 
-    _, _, pos = jax.lax.while_loop(pcond, pbody, (jnp.zeros((), jnp.int32), jnp.zeros((), bool), pos))
-    cons = [
-        _init_contact(mp, jax.tree.map(lambda x: x[k], slots), *pos, *vel, world_points)
-        for k in range(SLOTS_PER_BODY)
-    ]
+    q0 = Q.make({"cx": pos[0], "cy": pos[1], "a": pos[2], "min_sep": 0.0})
+    _, _, q = jax.lax.while_loop(pcond, pbody, (jnp.zeros((), jnp.int32), jnp.zeros((), bool), q0))
+    pos = (Q.get(q, "cx"), Q.get(q, "cy"), Q.get(q, "a"))
+    cons = [_init_contact(mp, sk[k], *pos, *vel, world_points) for k in range(SLOTS_PER_BODY)]
+    P = Pack(["vx", "vy", "w"] + [(k, i) for k in range(SLOTS_PER_BODY) for i in range(4)], group_len=1)
 
-    def iteration(_, carry):
-        vel, ni, ti = carry
-        ni = list(ni)
-        ti = list(ti)
+    def iteration(_, s):
         for k in range(SLOTS_PER_BODY):
-            vx, vy, w, ni[k], ti[k] = _solve_contact(mp, cons[k], ni[k], ti[k], *vel)
-            vel = (vx, vy, w)
-        return vel, tuple(ni), tuple(ti)
+            vx, vy, w, ni, ti = _solve_contact(
+                mp, cons[k], (P.get(s, (k, 0)), P.get(s, (k, 1))),
+                (P.get(s, (k, 2)), P.get(s, (k, 3))),
+                P.get(s, "vx"), P.get(s, "vy"), P.get(s, "w"),
+            )
+            s = P.update(s, {"vx": vx, "vy": vy, "w": w, (k, 0): ni[0], (k, 1): ni[1],
+                             (k, 2): ti[0], (k, 3): ti[1]})
+        return s
 
-    zero = jnp.zeros((), jnp.float32)
-    z2 = ((zero, zero),) * SLOTS_PER_BODY
-    vel, _, _ = jax.lax.fori_loop(0, velocity_iterations, iteration, (tuple(vel), z2, z2))
+    s0 = P.make({"vx": vel[0], "vy": vel[1], "w": vel[2], **{(k, i): 0.0 for k in range(SLOTS_PER_BODY) for i in range(4)}})
+    s = jax.lax.fori_loop(0, velocity_iterations, iteration, s0)
+    vel = (P.get(s, "vx"), P.get(s, "vy"), P.get(s, "w"))
     cx, cy, a, vx, vy, w = _integrate(h, *pos, *vel)
     return pos, (cx, cy, a), (vx, vy, w)

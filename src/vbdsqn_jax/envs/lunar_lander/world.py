@@ -140,12 +140,36 @@ def synchronize(b: int, fat, c0, a0, c1, a1):
 
 def _collide_all(bodies: S.Bodies, edges):
     """Manifolds of every (body, edge) pair at the bodies' current transforms."""
-    out = []
-    for b in range(NB):
-        s, c, px, py = S.origin(b, bodies.c[b, 0], bodies.c[b, 1], bodies.a[b])
-        f = lambda e, b=b, s=s, c=c, px=px, py=py: G.collide_edge_polygon(SHAPES[b], e, s, c, px, py)  # noqa: E731
-        out.append(jax.vmap(f)(edges))
-    return jax.tree.map(lambda *x: jnp.stack(x), *out)
+    s, c, px, py = jax.vmap(S.origin)(jnp.arange(NB), bodies.c[:, 0], bodies.c[:, 1], bodies.a)
+
+    def per_shape(shape, s, c, px, py):
+        f = lambda e: G.collide_edge_polygon(shape, e, s, c, px, py)  # noqa: E731
+        return jax.vmap(f)(edges)
+
+    hull = per_shape(G.HULL, s[0], c[0], px[0], py[0])
+    legs = jax.vmap(lambda *x: per_shape(G.LEG, *x))(s[1:], c[1:], px[1:], py[1:])
+    return jax.tree.map(lambda h, l: jnp.concatenate([h[None], l]), hull, legs)
+
+
+def _collide_slots(bodies: S.Bodies, edges, idx, ok):
+    """Manifolds of the pairs (b, idx[b, k]) where ok, as a full [NB, NE] table whose
+    other entries are empty manifolds."""
+    s, c, px, py = jax.vmap(S.origin)(jnp.arange(NB), bodies.c[:, 0], bodies.c[:, 1], bodies.a)
+    hull = jax.vmap(lambda e: G.collide_edge_polygon(G.HULL, e, s[0], c[0], px[0], py[0]))(edges[idx[0]])
+    legs = jax.vmap(
+        lambda e, s_, c_, x_, y_: G.collide_edge_polygon(G.LEG, e, s_, c_, x_, y_)
+    )(edges[idx[1:].reshape(-1)], jnp.repeat(s[1:], 2), jnp.repeat(c[1:], 2),
+      jnp.repeat(px[1:], 2), jnp.repeat(py[1:], 2))
+    m = jax.tree.map(
+        lambda h, l: jnp.concatenate([h[None], l.reshape((2, 2) + l.shape[1:])]), hull, legs
+    )
+    m = m._replace(count=jnp.where(ok, m.count, 0), ids=jnp.where(ok[..., None], m.ids, -1))
+    empty = G.Manifold(
+        count=jnp.zeros((NB, NE), jnp.int32), kind=jnp.ones((NB, NE), jnp.int32),
+        normal=jnp.zeros((NB, NE, 2)), point=jnp.zeros((NB, NE, 2)),
+        points=jnp.zeros((NB, NE, 2, 2)), ids=-jnp.ones((NB, NE, 2), jnp.int32),
+    )
+    return jax.tree.map(lambda full, v: _scatter(full, idx, ok, v), empty, m)
 
 
 def _match_impulses(old_ids, old_count, old_imp, new_ids):
@@ -252,13 +276,19 @@ def _find_new_contacts(pairs: Pairs, counter, fat, edge_fat, moved):
     return pairs, counter
 
 
-def world_step(world: World, edges, force, velocity_iterations: int, position_iterations: int):
+def world_step(
+    world: World, edges, force, velocity_iterations: int, position_iterations: int,
+    contacts: bool = True,
+):
     """b2World::Step(1/50, velocity_iterations, position_iterations) for the lander.
 
     Args:
       world: the World before the step (engine impulses already applied).
       edges: f32 [N_EDGES, 4] terrain segments.
       force: f32 [2] force on the hull, consumed by this step.
+      contacts: static. False skips Collide, contact constraints and TOI: exact for a
+        step in which no contact can exist (reset's first step, bodies 6 m above the
+        highest terrain), and much cheaper.
     Returns:
       The World after the step.
     """
@@ -271,13 +301,19 @@ def world_step(world: World, edges, force, velocity_iterations: int, position_it
     overlap = jnp.stack([_overlap(world.fat[b], edge_fat) for b in range(NB)])
     destroy = awake & pairs.exists & ~overlap
     update = awake & pairs.exists & overlap
-    m = _collide_all(world.bodies, edges)
-    pairs, begin, end = _update_pairs(pairs, m, update)
-    end = end | (destroy & pairs.touching)
-    leg_contact, game_over = _apply_events(leg_contact, game_over, pairs.key, begin, end)
-    pairs = pairs._replace(
-        exists=pairs.exists & ~destroy, touching=pairs.touching & ~destroy
-    )
+    if contacts:
+        # Only pairs whose AABBs (skins included) meet can have manifold points; the
+        # others get Box2D's result for them, an empty manifold.
+        here = dict(c0=world.bodies.c, a0=world.bodies.a, c=world.bodies.c, a=world.bodies.a)
+        reach = jnp.stack([_swept_reach(b, here, edges, np.float32(0.01)) for b in range(NB)])
+        idx, ok = _top2(update & reach, pairs.key)
+        m = _collide_slots(world.bodies, edges, idx, ok)
+        pairs, begin, end = _update_pairs(pairs, m, update)
+        end = end | (destroy & pairs.touching)
+        leg_contact, game_over = _apply_events(leg_contact, game_over, pairs.key, begin, end)
+        pairs = pairs._replace(
+            exists=pairs.exists & ~destroy, touching=pairs.touching & ~destroy
+        )
 
     # --- Solve the island.
     idx, ok = _top2(pairs.touching, pairs.key)
@@ -285,7 +321,7 @@ def world_step(world: World, edges, force, velocity_iterations: int, position_it
     dt_ratio = jnp.where(world.stepped, np.float32(1.0), np.float32(0.0))
     bodies, joints, ni, ti, solved = S.solve_island(
         world.bodies, world.joints, slots, force, dt_ratio,
-        velocity_iterations, position_iterations, G.world_points,
+        velocity_iterations, position_iterations, G.world_points, contacts,
     )
     ok = ok & awake
     pairs = pairs._replace(ni=_scatter(pairs.ni, idx, ok, ni), ti=_scatter(pairs.ti, idx, ok, ti))
@@ -330,11 +366,12 @@ def world_step(world: World, edges, force, velocity_iterations: int, position_it
         toi=jnp.ones((NB, NE), jnp.float32), count=jnp.zeros((NB, NE), jnp.int32),
         done=~awake_after, events=jnp.zeros((), jnp.int32),
     )
-    toi_state = jax.lax.while_loop(
-        lambda st: ~st["done"] & (st["events"] < MAX_TOI_EVENTS),
-        lambda st: _toi_event(st, edges, edge_fat, velocity_iterations),
-        toi_state,
-    )
+    if contacts:
+        toi_state = jax.lax.while_loop(
+            lambda st: ~st["done"] & (st["events"] < MAX_TOI_EVENTS),
+            lambda st: _toi_event(st, edges, edge_fat, velocity_iterations),
+            toi_state,
+        )
     sw = toi_state["sweep"]
     bodies = S.Bodies(c=sw["c"], a=sw["a"], v=toi_state["v"], w=toi_state["w"])
     return World(
@@ -379,18 +416,19 @@ def _toi_event(st, edges, edge_fat, velocity_iterations):
     idx, ok = _top2(pairs.exists & reach, pairs.key)
     rows = jnp.arange(NB)[:, None]
 
-    # TOIs of the contacts without a cached value.
-    alphas = []
-    for b in range(NB):
-        sw = _body_sweep(sweep, b)
-        e = edges[idx[b]]
-        toi = jax.vmap(lambda ed, sw=sw, b=b: G.time_of_impact(SHAPES[b], ed, sw))(e)
-        state, t = toi
-        a = jnp.where(
-            state == G.TOI_TOUCHING, jnp.minimum(sw.alpha0 + (1.0 - sw.alpha0) * t, 1.0), 1.0
-        )
-        alphas.append(a)
-    alphas = jnp.stack(alphas)  # [NB, 2]
+    # TOIs of the contacts without a cached value (the legs share one shape).
+    sws = [_body_sweep(sweep, b) for b in range(NB)]
+    legs_sw = jax.tree.map(lambda *x: jnp.repeat(jnp.stack(x), 2, axis=0), sws[1], sws[2])
+    hull_st, hull_t = jax.vmap(lambda ed: G.time_of_impact(G.HULL, ed, sws[0]))(edges[idx[0]])
+    legs_st, legs_t = jax.vmap(lambda ed, sw: G.time_of_impact(G.LEG, ed, sw))(
+        edges[idx[1:].reshape(-1)], legs_sw
+    )
+    state = jnp.concatenate([hull_st[None], legs_st.reshape(2, 2)])
+    t = jnp.concatenate([hull_t[None], legs_t.reshape(2, 2)])
+    alpha0 = sweep["alpha0"][:, None]
+    alphas = jnp.where(
+        state == G.TOI_TOUCHING, jnp.minimum(alpha0 + (1.0 - alpha0) * t, 1.0), 1.0
+    )
     need = ok & ~st["valid"][rows, idx] & eligible[rows, idx]
     toi = _scatter(st["toi"], idx, need, alphas)
     valid = _scatter(st["valid"], idx, need, jnp.ones((NB, 2), bool))
