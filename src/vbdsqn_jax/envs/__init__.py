@@ -55,5 +55,16 @@ def _mountain_car() -> tuple[Environment, EnvParams]:
     return gymnax.make("MountainCar-v0")  # 200-step cap, as gymnasium's registration
 
 
+def _lunar_lander() -> tuple[Environment, EnvParams]:
+    # Imported lazily: the other environments need none of the Box2D port.
+    from vbdsqn_jax.envs.lunar_lander import LunarLander
+
+    env = LunarLander()
+    return env, env.default_params  # 1000-step cap, as gymnasium's registration
+
+
 register("CartPole-v1", _cartpole)
 register("MountainCar-v0", _mountain_car)
+register("LunarLander-v3", _lunar_lander)
+# Without wind, v2 and v3 share their dynamics (v3 changed wind seeding and bounds).
+register("LunarLander-v2", _lunar_lander)

@@ -119,27 +119,32 @@ def run_gymnasium(heights, force, dispersions, policy, steps: int = MAX_STEPS) -
                    float(rewards.sum()), contact_step)
 
 
-def make_rollout(env: E.LunarLander, steps: int = MAX_STEPS, policy: str = "heuristic"):
-    """A jitted batch rollout of our env on explicit draws.
+class Rollout:
+    """Batched episodes of our env on explicit draws, run in compiled chunks of steps.
 
-    Returns f(heights [B, 12], force [B, 2], disp [B, steps + 1, 2], actions [B, steps])
-    -> dict of obs [B, steps + 1, 8], rewards [B, steps], actions [B, steps],
-    done [B, steps] (terminated at that step), outcome [B, steps], touching [B, steps].
-    `actions` is ignored for the heuristic policy. Steps after termination are
-    computed on a frozen state and must be masked by the caller.
+    One compiled chunk function serves every policy and batch content of a given batch
+    size: the policy (gymnasium's heuristic or replayed actions) is a traced flag.
+
+    Args:
+      env: the LunarLander.
+      chunk: steps per compiled call; the run stops after the chunk in which every
+        episode has ended.
     """
 
-    def one(heights, force, disp, acts):
-        obs0, st0 = env.reset_from_draws(heights, force)
+    def __init__(self, env: E.LunarLander, chunk: int = 100):
+        self.env = env
+        self.chunk = chunk
 
         def body(carry, x):
             obs, st, done = carry
-            d, a_given, t = x
-            a = E.heuristic(obs) if policy == "heuristic" else a_given
+            d, a_given, use_heuristic, freeze = x
+            a = jnp.where(use_heuristic, E.heuristic(obs), a_given).astype(jnp.int32)
             obs2, st2, r, term = env.step_with_dispersion(st, a, d)
-            # Freeze a finished episode so its values stay finite and fixed.
-            st2 = jax.tree.map(lambda n, o: jnp.where(done, o, n), st2, st)
-            obs2 = jnp.where(done, obs, obs2)
+            # A finished episode is frozen (unless `freeze` is off, for robustness
+            # tests that keep simulating after termination).
+            hold = done & freeze
+            st2 = jax.tree.map(lambda n, o: jnp.where(hold, o, n), st2, st)
+            obs2 = jnp.where(hold, obs, obs2)
             out = dict(
                 obs=obs2, rewards=jnp.where(done, 0.0, r), actions=a,
                 done=term & ~done, outcome=E.outcome(st2),
@@ -147,26 +152,64 @@ def make_rollout(env: E.LunarLander, steps: int = MAX_STEPS, policy: str = "heur
             )
             return (obs2, st2, done | term), out
 
-        xs = (disp[1:], acts, jnp.arange(steps))
-        _, out = jax.lax.scan(body, (obs0, st0, jnp.zeros((), bool)), xs)
-        out["obs"] = jnp.concatenate([obs0[None], out["obs"]], 0)
-        return out
+        def run(obs, st, done, disp, acts, use_heuristic, freeze):
+            n = disp.shape[0]
+            xs = (disp, acts, jnp.broadcast_to(use_heuristic, (n,)), jnp.broadcast_to(freeze, (n,)))
+            (obs, st, done), out = jax.lax.scan(body, (obs, st, done), xs)
+            return obs, st, done, out
 
-    return jax.jit(jax.vmap(one))
+        self._chunk = jax.jit(jax.vmap(run, in_axes=(0, 0, 0, 0, 0, None, None)))
+        self._reset = jax.jit(jax.vmap(env.reset_from_draws))
+
+    def reset(self, heights, force):
+        """(obs [B, 8], state) after reset on the given draws."""
+        return self._reset(heights, force)
+
+    def run(self, heights, force, disp, actions=None, heuristic=True, steps=MAX_STEPS,
+            start=None, freeze=True):
+        """Run B episodes for up to `steps` steps.
+
+        Args:
+          heights [B, 12], force [B, 2], disp [B, steps + 1, 2] (row 0 is reset's),
+          actions [B, steps] (replayed unless heuristic), start: optional (obs, state)
+          to begin from instead of the reset.
+        Returns numpy arrays: obs [B, L + 1, 8], rewards/actions/done/outcome/touching
+        [B, L] with L <= steps the steps actually run.
+        """
+        b = heights.shape[0]
+        obs, st = self.reset(heights, force) if start is None else start
+        done = jnp.zeros(b, bool)
+        if actions is None:
+            actions = jnp.zeros((b, steps), jnp.int32)
+        outs = []
+        for t0 in range(0, steps, self.chunk):
+            n = min(self.chunk, steps - t0)
+            d = disp[:, 1 + t0 : 1 + t0 + self.chunk]
+            a = actions[:, t0 : t0 + self.chunk]
+            if n < self.chunk:  # keep one compiled shape; the padding steps are dropped
+                d = jnp.pad(d, ((0, 0), (0, self.chunk - n), (0, 0)))
+                a = jnp.pad(a, ((0, 0), (0, self.chunk - n)))
+            first_obs = obs
+            obs, st, done, out = self._chunk(obs, st, done, d, a, jnp.asarray(heuristic), jnp.asarray(freeze))
+            out = jax.tree.map(lambda x: np.asarray(x)[:, :n], out)
+            if not outs:
+                out["obs"] = np.concatenate([np.asarray(first_obs)[:, None], out["obs"]], 1)
+            outs.append(out)
+            if freeze and bool(np.all(np.asarray(done))):
+                break
+        self.last_state = st
+        return {k: np.concatenate([o[k] for o in outs], 1) for k in outs[0]}
 
 
 def summarize_ours(out, steps: int = MAX_STEPS) -> list[Episode]:
-    """Turn a make_rollout result (numpy) into Episodes."""
+    """Turn a Rollout.run result into Episodes."""
     eps = []
-    n = out["rewards"].shape[0]
+    n, run = out["rewards"].shape
     for i in range(n):
         done = np.asarray(out["done"][i])
-        end = int(np.argmax(done)) if done.any() else steps - 1
+        end = int(np.argmax(done)) if done.any() else run - 1
         length = end + 1
-        if done.any():
-            outcome = int(out["outcome"][i][end])
-        else:
-            outcome = OUTCOME_TIME_LIMIT
+        outcome = int(out["outcome"][i][end]) if done.any() else OUTCOME_TIME_LIMIT
         touch = np.asarray(out["touching"][i][:length])
         rewards = np.asarray(out["rewards"][i][:length], np.float64)
         eps.append(Episode(
@@ -175,3 +218,25 @@ def summarize_ours(out, steps: int = MAX_STEPS) -> list[Episode]:
             int(np.argmax(touch)) + 1 if touch.any() else -1,
         ))
     return eps
+
+
+def run_gymnasium_seeded(seed: int, policy: str = "heuristic", rng=None) -> Episode:
+    """A plain gymnasium episode from `reset(seed=seed)` (its own draws), for
+    distribution comparisons. policy: "heuristic" or "random" (actions from rng)."""
+    from gymnasium.envs.box2d.lunar_lander import LunarLander, heuristic
+
+    env = LunarLander()
+    obs, _ = env.reset(seed=seed)
+    rewards, outcome = [], OUTCOME_TIME_LIMIT
+    for _ in range(MAX_STEPS):
+        a = int(heuristic(env, obs)) if policy == "heuristic" else int(rng.integers(4))
+        obs, r, term, _, _ = env.step(a)
+        rewards.append(r)
+        if term:
+            outcome = (E.OUTCOME_LANDED if not env.lander.awake else
+                       E.OUTCOME_CRASHED if env.game_over else E.OUTCOME_OUT_OF_BOUNDS)
+            break
+    env.close()
+    rewards = np.asarray(rewards, np.float64)
+    return Episode(np.zeros((0, 8), np.float32), rewards, np.zeros(0), outcome,
+                   float(rewards.sum()), -1)
