@@ -1,0 +1,182 @@
+"""LunarLander speed and fidelity report.
+
+    python benchmarks/lunar_lander_speed.py                # speed table + fidelity
+    python benchmarks/lunar_lander_speed.py --no-fidelity  # speed only
+
+Speed: steps/s of our env (gymnax `step` with auto-reset, random actions, inside one
+`lax.scan` per call, compile time reported apart) for 1, 64, 256 and 1024 vmapped
+environments on one XLA CPU device, 1024 split over two devices (`pmap`, one per core),
+and the same at reduced solver iterations; beside gymnasium's single-env steps/s
+measured in the same run. The machine's load average is printed with the numbers: on a
+shared machine other processes take cores and every figure moves.
+
+Fidelity, per iteration setting (issue 2's checks, not asserted here):
+1. free flight, 20 seeds, random actions: max |obs difference| over contact-free steps;
+2. 100 matched heuristic episodes: outcome agreement, median |return difference|;
+3. 200 independent episodes a side: heuristic and random mean returns.
+Results are written to benchmarks/results/lunar_lander.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+# Two XLA CPU devices, one per core, must be requested before jax is imported.
+os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from vbdsqn_jax.envs.lunar_lander import LunarLander  # noqa: E402
+from vbdsqn_jax.envs.lunar_lander import reference as R  # noqa: E402
+
+
+def load() -> str:
+    return "load average " + ", ".join(f"{x:.2f}" for x in os.getloadavg())
+
+
+def gymnasium_speed(steps: int) -> float:
+    from gymnasium.envs.box2d.lunar_lander import LunarLander as GymLander
+
+    env = GymLander()
+    rng = np.random.default_rng(0)
+    env.reset(seed=0)
+    t = time.perf_counter()
+    for _ in range(steps):
+        _, _, term, _, _ = env.step(int(rng.integers(4)))
+        if term:
+            env.reset()
+    return steps / (time.perf_counter() - t)
+
+
+def ours_speed(env, n_envs: int, steps: int, devices: int = 1) -> dict:
+    params = env.default_params
+    n = n_envs // devices
+
+    def run(key):
+        keys = jax.random.split(key, n)
+        _, st = jax.vmap(env.reset, in_axes=(0, None))(keys, params)
+
+        def body(st, k):
+            k1, k2 = jax.random.split(k)
+            a = jax.random.randint(k2, (n,), 0, 4)
+            _, st, r, _, _, _ = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
+                jax.random.split(k1, n), st, a, params
+            )
+            return st, r.sum()
+
+        _, rs = jax.lax.scan(body, st, jax.random.split(key, steps))
+        return rs.sum()
+
+    if devices == 1:
+        key = jax.random.key(0)
+        t = time.perf_counter()
+        f = jax.jit(run).lower(key).compile()
+    else:
+        key = jax.random.split(jax.random.key(0), devices)
+        t = time.perf_counter()
+        f = jax.pmap(run)
+        jax.block_until_ready(f(key))  # pmap compiles on first call
+    compile_s = time.perf_counter() - t
+    t = time.perf_counter()
+    c = time.process_time()
+    jax.block_until_ready(f(key))
+    wall = time.perf_counter() - t
+    cpu = time.process_time() - c
+    return dict(envs=n_envs, devices=devices, steps_per_s=n_envs * steps / wall,
+                compile_s=compile_s, run_s=wall, cpu_s=cpu, load=load())
+
+
+def fidelity(env, gym_cache: dict) -> dict:
+    """Issue 2's checks 1-3 for one env setting (same draws as the tests)."""
+    roll = R.Rollout(env, chunk=100)
+    res = {}
+    # 1. free flight
+    keys = jax.random.split(jax.random.key(11), 200)
+    h, f, d = jax.vmap(lambda k: R.episode_draws(k, R.MAX_STEPS))(keys)
+    acts = jax.random.randint(jax.random.key(12), (200, R.MAX_STEPS), 0, 4)
+    ours_r = R.summarize_ours(roll.run(h, f, d, acts, heuristic=False))
+    worst = 0.0
+    for i in range(20):
+        g = gym_cache.setdefault(("free", i), R.run_gymnasium(
+            np.asarray(h[i]), np.asarray(f[i]), np.asarray(d[i]), np.asarray(acts[i]), 100))
+        o = ours_r[i]
+        lim = min([101, len(g.obs), len(o.obs)] + [c for c in (g.contact_step, o.contact_step) if c > 0])
+        worst = max(worst, float(np.abs(g.obs[:lim] - o.obs[:lim]).max()))
+    res["free_flight_max_obs_diff"] = worst
+    # 2. matched heuristic
+    keys = jax.random.split(jax.random.key(21), 200)
+    h, f, d = jax.vmap(lambda k: R.episode_draws(k, R.MAX_STEPS))(keys)
+    ours_h = R.summarize_ours(roll.run(h, f, d, heuristic=True))
+    agree, diffs = 0, []
+    for i in range(100):
+        g = gym_cache.setdefault(("matched", i), R.run_gymnasium(
+            np.asarray(h[i]), np.asarray(f[i]), np.asarray(d[i]), "heuristic"))
+        agree += g.outcome == ours_h[i].outcome
+        diffs.append(abs(g.ret - ours_h[i].ret))
+    res["matched_outcome_agree_of_100"] = int(agree)
+    res["matched_median_abs_return_diff"] = float(np.median(diffs))
+    # 3. in distribution
+    if "heur" not in gym_cache:
+        gym_cache["heur"] = [R.run_gymnasium_seeded(10_000 + i, "heuristic").ret for i in range(200)]
+        rng = np.random.default_rng(7)
+        gym_cache["rand"] = [R.run_gymnasium_seeded(20_000 + i, "random", rng).ret for i in range(200)]
+    for name, ours, theirs in (("heuristic", ours_h, gym_cache["heur"]), ("random", ours_r, gym_cache["rand"])):
+        r_o = np.array([e.ret for e in ours])
+        r_g = np.array(theirs)
+        se = float(np.sqrt(r_o.var(ddof=1) / len(r_o) + r_g.var(ddof=1) / len(r_g)))
+        res[f"{name}_mean_return_ours"] = float(r_o.mean())
+        res[f"{name}_mean_return_gymnasium"] = float(r_g.mean())
+        res[f"{name}_mean_diff_se"] = se
+    return res
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--steps", type=int, default=200, help="steps per timed scan")
+    ap.add_argument("--envs", type=int, nargs="+", default=[1, 64, 256, 1024])
+    ap.add_argument("--reduced", type=str, nargs="*", default=["60,20", "20,8"],
+                    help="reduced velocity,position iteration settings")
+    ap.add_argument("--no-fidelity", action="store_true")
+    ap.add_argument("--out", default="benchmarks/results/lunar_lander.json")
+    args = ap.parse_args(argv)
+    settings = [(180, 60)] + [tuple(int(x) for x in s.split(",")) for s in args.reduced]
+    report = dict(jax=jax.__version__, devices=[str(d) for d in jax.devices()], speed=[], fidelity={})
+
+    g = gymnasium_speed(20_000)
+    report["gymnasium_steps_per_s"] = g
+    print(f"gymnasium LunarLander-v3, 1 env, random actions: {g:,.0f} steps/s ({load()})", flush=True)
+    for vi, pi in settings:
+        env = LunarLander(vi, pi)
+        counts = args.envs if (vi, pi) == (180, 60) else [1024]
+        for n in counts:
+            r = dict(iterations=f"{vi}/{pi}", **ours_speed(env, n, args.steps))
+            report["speed"].append(r)
+            print(f"ours {vi}/{pi}: {n:5d} envs, 1 device: {r['steps_per_s']:10,.0f} steps/s "
+                  f"(compile {r['compile_s']:.0f}s, run {r['run_s']:.2f}s, cpu {r['cpu_s']:.2f}s, {r['load']})", flush=True)
+        if len(jax.devices()) >= 2:
+            r = dict(iterations=f"{vi}/{pi}", **ours_speed(env, 1024, args.steps, devices=2))
+            report["speed"].append(r)
+            print(f"ours {vi}/{pi}:  1024 envs, 2 devices: {r['steps_per_s']:10,.0f} steps/s "
+                  f"(compile {r['compile_s']:.0f}s, run {r['run_s']:.2f}s, cpu {r['cpu_s']:.2f}s, {r['load']})", flush=True)
+    if not args.no_fidelity:
+        cache = {}
+        for vi, pi in settings:
+            t = time.perf_counter()
+            res = fidelity(LunarLander(vi, pi), cache)
+            report["fidelity"][f"{vi}/{pi}"] = res
+            print(f"fidelity {vi}/{pi} ({time.perf_counter() - t:.0f}s): " + json.dumps(res), flush=True)
+    os.makedirs(os.path.dirname(args.out), exist_ok=True)
+    with open(args.out, "w") as fh:
+        json.dump(report, fh, indent=1)
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
