@@ -156,3 +156,15 @@ def test_real_entry_point_prints_no_traceback(tmp_path):
     assert proc.returncode == 2
     assert proc.stderr.strip().count("\n") == 0 and "Traceback" not in proc.stderr
     assert "`tau` is -1.0" in proc.stderr
+
+
+def test_import_leaves_jax_backends_alone():
+    """`use_cpu_cores` must be callable after `import vbdsqn_jax` (gymnax, imported
+    at module level, would start the backends)."""
+    code = (
+        "from jax._src import xla_bridge as xb; import vbdsqn_jax, vbdsqn_jax.sweep, vbdsqn_jax.report; "
+        "assert not xb.backends_are_initialized(); print(vbdsqn_jax.use_cpu_cores(3))"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == "3"

@@ -7,12 +7,14 @@ episode caps the paper uses. Environments are gymnax `Environment`s: pure
 
 from __future__ import annotations
 
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
-import gymnax
-from gymnax.environments.environment import Environment, EnvParams
+if TYPE_CHECKING:
+    from gymnax.environments.environment import Environment, EnvParams
 
-EnvFactory = Callable[[], tuple[Environment, EnvParams]]
+# Factories import gymnax when called, not here: importing gymnax starts JAX's
+# backends, and `vbdsqn_jax.use_cpu_cores` must run before that.
+EnvFactory = Callable[[], "tuple[Environment, EnvParams]"]
 
 _REGISTRY: dict[str, EnvFactory] = {}
 
@@ -45,6 +47,8 @@ def make(name: str) -> tuple[Environment, EnvParams]:
 
 
 def _cartpole() -> tuple[Environment, EnvParams]:
+    import gymnax
+
     env, params = gymnax.make("CartPole-v1")
     # The paper caps CartPole-v1 episodes at 1000 steps (threshold Δ, Section 3.1),
     # not gymnasium's 500.
@@ -52,8 +56,21 @@ def _cartpole() -> tuple[Environment, EnvParams]:
 
 
 def _mountain_car() -> tuple[Environment, EnvParams]:
+    import gymnax
+
     return gymnax.make("MountainCar-v0")  # 200-step cap, as gymnasium's registration
+
+
+def _lunar_lander() -> tuple[Environment, EnvParams]:
+    # Imported lazily: the other environments need none of the Box2D port.
+    from vbdsqn_jax.envs.lunar_lander import LunarLander
+
+    env = LunarLander()
+    return env, env.default_params  # 1000-step cap, as gymnasium's registration
 
 
 register("CartPole-v1", _cartpole)
 register("MountainCar-v0", _mountain_car)
+register("LunarLander-v3", _lunar_lander)
+# Without wind, v2 and v3 share their dynamics (v3 changed wind seeding and bounds).
+register("LunarLander-v2", _lunar_lander)
