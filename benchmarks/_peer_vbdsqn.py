@@ -23,6 +23,10 @@ import numpy as np  # noqa: E402
 from vbdsqn_jax import train  # noqa: E402
 from vbdsqn_jax.config import Config  # noqa: E402
 
+# Devices for the runs axis (0: one per core), created before JAX runs anything.
+# Trainers older than the multi-device one have no use_cpu_cores: one device.
+DEVICES = train.use_cpu_cores(A.get("devices") or None) if hasattr(train, "use_cpu_cores") else 1
+
 
 def main():
     runs, chunk = A["runs"], A["chunk"]
@@ -43,13 +47,17 @@ def main():
         # CartPole episodes are >= 8 steps, so this many slots never fill in a chunk.
         episode_slots=chunk // 8 + 2,
         matmul_dtype=A.get("matmul_dtype", "float32"),
+        **({"devices": DEVICES} if "devices" in Config.__dataclass_fields__ else {}),
     )
     make = getattr(train, "make_experiment", train.Experiment)
     exp = make(cfg)
     state = exp.init()
     jax.block_until_ready(state)
     t0 = time.perf_counter()
-    if hasattr(exp, "program"):  # trainer since b06fdf7: one jit over (Program, state, hparams, chunk)
+    if hasattr(exp, "lower"):  # multi-device trainer
+        extra = (exp.hparams, jnp.int32(chunk))
+        compiled = exp.lower(state).compile()
+    elif hasattr(exp, "program"):  # trainer since b06fdf7: one jit over (Program, state, hparams, chunk)
         extra = (exp.hparams, jnp.int32(chunk))
         compiled = train._run_chunk.lower(exp.program, state, *extra).compile()
     else:
@@ -75,7 +83,8 @@ def main():
     assert len(set(done)) == 1 and done[0] == runs * chunk, (done, runs * chunk)
     steps = done[0]
     rec = {
-        "system": "vbdsqn_jax" + ("" if cfg.matmul_dtype == "float32" else f" ({cfg.matmul_dtype})"),
+        "system": "vbdsqn_jax" + ("" if cfg.matmul_dtype == "float32" else f" ({cfg.matmul_dtype})")
+        + (f" ({getattr(exp, 'num_devices', 1)} dev)" if getattr(exp, "num_devices", 1) > 1 else ""),
         "algorithm": A["algorithm"],
         "runs": runs,
         "batch": A["batch"],

@@ -47,7 +47,8 @@ sys.path.insert(0, str(HERE))
 import roofline  # noqa: E402
 
 ALL_SYSTEMS = ("rejax", "rejax+uniform", "sb3", "sb3x2", "vbdsqn-dqn", "vbdsqn-vbdsqn")
-# Also accepted: "REF:vbdsqn-ALG", our trainer as committed at git ref REF (e.g.
+# Also accepted: "vbdsqn-ALG/N", our trainer on N devices (default --devices), and
+# "REF:vbdsqn-ALG", our trainer as committed at git ref REF (e.g.
 # "main:vbdsqn-vbdsqn"), exported with `git archive` and put first on PYTHONPATH, so
 # a change can be compared with its baseline in the same invocation.
 
@@ -202,10 +203,11 @@ def run_all(a) -> dict:
                 res["records"].extend(recs)
         elif sysname.split(":")[-1].startswith("vbdsqn-"):
             ref, _, name = sysname.rpartition(":")
+            name, _, dev = name.partition("/")  # "vbdsqn-vbdsqn/1": on one device
             alg = name.split("-", 1)[1]
             for runs in runs_list:
                 args = {**c, "runs": runs, "chunk": chunk_for(runs, a.work, a.min_chunk), "algorithm": alg,
-                        "matmul_dtype": a.matmul_dtype}
+                        "matmul_dtype": a.matmul_dtype, "devices": int(dev) if dev else a.devices}
                 recs = run_worker(Path(sys.executable), "_peer_vbdsqn.py", args,
                                   pythonpath=source_at(ref) if ref else None)
                 for r in recs:
@@ -223,8 +225,9 @@ def run_all(a) -> dict:
                 chunk = chunk_for(runs, a.work, a.min_chunk)
                 if sysname.split(":")[-1].startswith("vbdsqn-"):
                     ref, _, name = sysname.rpartition(":")
+                    name, _, dev = name.partition("/")
                     args = {**c, "runs": runs, "chunk": chunk, "algorithm": name.split("-", 1)[1],
-                            "matmul_dtype": a.matmul_dtype}
+                            "matmul_dtype": a.matmul_dtype, "devices": int(dev) if dev else a.devices}
                     recs = run_worker(Path(sys.executable), "_peer_vbdsqn.py", args,
                                       pythonpath=source_at(ref) if ref else None)
                     for r in recs:
@@ -405,6 +408,8 @@ def main(argv=None):
     p.add_argument("--scaling", default="", help="run counts for the scaling plot, e.g. 1,2,4,8,16,32,64")
     p.add_argument("--scaling-systems", default="vbdsqn-vbdsqn,rejax+uniform")
     p.add_argument("--matmul-dtype", default="float32", choices=("float32", "bfloat16"))
+    p.add_argument("--devices", type=int, default=0,
+                   help="devices vbdsqn_jax splits its runs over (0: one per core, 1: a single device)")
     p.add_argument("--no-roofline", action="store_true")
     p.add_argument("--quick", action="store_true", help="1 repeat, small chunks: checks the harness, not the numbers")
     p.add_argument("--tag", default="", help="suffix for the result file names")

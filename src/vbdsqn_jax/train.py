@@ -757,6 +757,14 @@ class Experiment:
         """
         return self._chunk(state, self.hparams, jnp.int32(self.config.chunk_steps))
 
+    def lower(self, state: TrainState):
+        """`run_chunk` lowered for `state`; `.compile()` it to time compilation. The
+        compiled function takes `(state, hparams, chunk_steps)`."""
+        args = (state, self.hparams, jnp.int32(self.config.chunk_steps))
+        if self.sharding is None:
+            return _run_chunk.lower(self.program, *args)
+        return self._chunk.lower(*args)
+
     def env_steps(self, state: TrainState) -> np.ndarray:
         """[run] env steps done by each (real) run."""
         return np.asarray(jax.device_get(state.step))[: self.num_runs]
