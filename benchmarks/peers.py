@@ -156,6 +156,19 @@ def common(a) -> dict:
     }
 
 
+def run_ours(sysname: str, runs: int, chunk: int, common: dict, a) -> list[dict]:
+    """Records of our trainer for `[REF:]vbdsqn-ALG[/DEVICES]` at `runs` runs."""
+    ref, _, name = sysname.rpartition(":")
+    name, _, dev = name.partition("/")  # "vbdsqn-vbdsqn/1": on one device
+    args = {**common, "runs": runs, "chunk": chunk, "algorithm": name.split("-", 1)[1],
+            "matmul_dtype": a.matmul_dtype, "devices": int(dev) if dev else a.devices}
+    recs = run_worker(Path(sys.executable), "_peer_vbdsqn.py", args, pythonpath=source_at(ref) if ref else None)
+    for r in recs:
+        if ref and "error" not in r:
+            r["system"] += f"@{ref}"
+    return recs
+
+
 def run_all(a) -> dict:
     res: dict = {
         "started": time.strftime("%Y-%m-%d %H:%M:%S"),
@@ -202,17 +215,8 @@ def run_all(a) -> dict:
             else:
                 res["records"].extend(recs)
         elif sysname.split(":")[-1].startswith("vbdsqn-"):
-            ref, _, name = sysname.rpartition(":")
-            name, _, dev = name.partition("/")  # "vbdsqn-vbdsqn/1": on one device
-            alg = name.split("-", 1)[1]
             for runs in runs_list:
-                args = {**c, "runs": runs, "chunk": chunk_for(runs, a.work, a.min_chunk), "algorithm": alg,
-                        "matmul_dtype": a.matmul_dtype, "devices": int(dev) if dev else a.devices}
-                recs = run_worker(Path(sys.executable), "_peer_vbdsqn.py", args,
-                                  pythonpath=source_at(ref) if ref else None)
-                for r in recs:
-                    if ref and "error" not in r:
-                        r["system"] += f"@{ref}"
+                for r in run_ours(sysname, runs, chunk_for(runs, a.work, a.min_chunk), c, a):
                     log(r)
                     res["records"].append(r)
         else:
@@ -224,15 +228,7 @@ def run_all(a) -> dict:
             for runs in [int(x) for x in a.scaling.split(",")]:
                 chunk = chunk_for(runs, a.work, a.min_chunk)
                 if sysname.split(":")[-1].startswith("vbdsqn-"):
-                    ref, _, name = sysname.rpartition(":")
-                    name, _, dev = name.partition("/")
-                    args = {**c, "runs": runs, "chunk": chunk, "algorithm": name.split("-", 1)[1],
-                            "matmul_dtype": a.matmul_dtype, "devices": int(dev) if dev else a.devices}
-                    recs = run_worker(Path(sys.executable), "_peer_vbdsqn.py", args,
-                                      pythonpath=source_at(ref) if ref else None)
-                    for r in recs:
-                        if ref and "error" not in r:
-                            r["system"] += f"@{ref}"
+                    recs = run_ours(sysname, runs, chunk, c, a)
                 else:
                     args = {**c, "runs": runs, "chunk": chunk,
                             "sampler": "stock" if sysname == "rejax" else "uniform"}
