@@ -84,7 +84,7 @@ def main():
     steps = done[0]
     rec = {
         "system": "vbdsqn_jax" + ("" if cfg.matmul_dtype == "float32" else f" ({cfg.matmul_dtype})")
-        + (f" ({getattr(exp, 'num_devices', 1)} dev)" if getattr(exp, "num_devices", 1) > 1 else ""),
+        + (f" ({getattr(exp, 'num_devices', 1)} dev)" if runs > 1 else ""),
         "algorithm": A["algorithm"],
         "runs": runs,
         "batch": A["batch"],

@@ -33,6 +33,7 @@ import argparse
 import json
 import os
 import platform
+import re
 import subprocess
 import sys
 import time
@@ -353,9 +354,16 @@ def plot(res: dict, path: Path) -> None:
     ax.set_title(f"CartPole-v1, 2×100 ReLU, batch {b} — {res['started']}", fontsize=9)
     if scaling:
         ax = axes[0, 1]
-        for name in sorted({(r["system"], r["algorithm"]) for r in scaling}):
-            rs = sorted((r for r in scaling if (r["system"], r["algorithm"]) == name), key=lambda r: r["runs"])
-            ax.plot([r["runs"] for r in rs], [r["env_steps_per_s"] for r in rs], "o-", label=" ".join(name),
+        # One line per system: ours runs 1 run on one device and more on all of them,
+        # so the device suffix is folded into the label, not a second series.
+        def series(r):
+            return re.sub(r" \(\d+ dev\)", "", r["system"]), r["algorithm"]
+
+        for name in sorted({series(r) for r in scaling}):
+            rs = sorted((r for r in scaling if series(r) == name), key=lambda r: r["runs"])
+            devs = sorted({m.group(1) for r in rs if (m := re.search(r"\((\d+) dev\)", r["system"]))})
+            label = " ".join(name) + (f" (1 run: 1 device, more: {'/'.join(devs)})" if devs else "")
+            ax.plot([r["runs"] for r in rs], [r["env_steps_per_s"] for r in rs], "o-", label=label,
                     color=_color(name[0]))
         if roof:
             ax.axhline(roofline.roofline_updates_per_s(roof["roofline_f32_gflops"], b, "vbdsqn"), color="k", ls="--",

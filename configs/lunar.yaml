@@ -5,6 +5,10 @@
 # Section 3 hyper-parameters are the defaults.
 # Budget: 1,000,000 env steps per run, about 3,000–6,000 training episodes (the
 # paper's curves reach ~10,000 episodes; raise total_steps to get there).
+# Cost: 100 runs x 1M = 100M env steps. The Box2D port is the expensive part: ~5.5k
+# env-steps/s summed were measured training 20 runs on 2 cores, so about 5 hours
+# (plus ~2 minutes of compilation). For a first look:
+#   python -m vbdsqn_jax.sweep configs/lunar.yaml --set seeds=4 total_steps=200000 "tau_sweep=[]"
 name: lunar
 env: LunarLander-v2
 algorithms: [dqn, dsn, vbdsqn]
