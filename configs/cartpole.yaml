@@ -5,8 +5,8 @@
 # buffer 10,000, C = 300, ε 0.5 → 0.01 over all steps, τ = 5) are the defaults.
 # Budget: 500,000 env steps per run, about 1,000–1,500 training episodes once the
 # pole is balanced for most of the 1000-step cap (the paper's curves run to ~1,000).
-# Cost: 80 runs x 500k = 40M env steps; at the ~17k env-steps/s measured for CartPole
-# on 2 cores (README, Speed) about 40-60 minutes. The progress bar shows the ETA.
+# Cost: 80 runs x 500k = 40M env steps: 37.5 minutes measured on 2 CPU cores
+# (17.8k env-steps/s with evaluation). The progress bar shows the ETA.
 name: cartpole
 env: CartPole-v1
 algorithms: [dqn, dsn, vbdsqn]

@@ -4,7 +4,7 @@
 # are the defaults.
 # Budget: 1,000,000 env steps per run, about 5,000–7,000 training episodes (the
 # paper's curves show 3,000 episodes "to the end" and beyond).
-# Cost: 80 runs x 1M = 80M env steps, about 1.5-2 hours on 2 cores (estimated from
+# Cost: 80 runs x 1M = 80M env steps, about 1.5 hours on 2 cores (estimated from
 # the measured CartPole throughput; MountainCar's step is as cheap).
 name: mountaincar
 env: MountainCar-v0
