@@ -101,6 +101,8 @@ class Progress:
             smoothing=0.1,
         )
         self._last = int(runner.env_steps.sum())
+        # The bar moves once per chunk, and the first chunk also compiles the program.
+        self.bar.set_postfix_str("compiling, then the first chunk", refresh=True)
 
     def update(self) -> None:
         done = int(self.runner.env_steps.sum())
