@@ -5,10 +5,13 @@
 # Section 3 hyper-parameters are the defaults.
 # Budget: 1,000,000 env steps per run, about 3,000–6,000 training episodes (the
 # paper's curves reach ~10,000 episodes; raise total_steps to get there).
-# Cost: 100 runs x 1M = 100M env steps. The Box2D port is the expensive part: ~5.5k
-# env-steps/s summed were measured training 20 runs on 2 cores, so about 5 hours
-# (plus ~2 minutes of compilation). For a first look:
+# Cost: 100 runs x 1M = 100M env steps, and the greedy evaluation (50 episodes of up to
+# 1000 steps every 100 training episodes, on the Box2D port) costs more than training:
+# 12 runs x 200k steps of this config took 46 minutes on 2 CPU cores (~880 env-steps/s
+# summed with evaluation, against ~5.5k for training alone), so the full config needs
+# about 30 hours there. For a first look (46 minutes):
 #   python -m vbdsqn_jax.sweep configs/lunar.yaml --set seeds=4 total_steps=200000 "tau_sweep=[]"
+# and `eval_episodes=10` cuts the evaluation's work 5x (at the cost of noisier points).
 name: lunar
 env: LunarLander-v2
 algorithms: [dqn, dsn, vbdsqn]
