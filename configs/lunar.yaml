@@ -7,9 +7,9 @@
 # paper's curves reach ~10,000 episodes; raise total_steps to get there).
 # Cost: 100 runs x 1M = 100M env steps, and the greedy evaluation (50 episodes of up to
 # 1000 steps every 100 training episodes, on the Box2D port) costs more than training:
-# 12 runs x 200k steps of this config took 46 minutes on 2 CPU cores (~880 env-steps/s
+# 12 runs x 200k steps of this config took 39 minutes on 2 CPU cores (~1k env-steps/s
 # summed with evaluation, against ~5.5k for training alone), so the full config needs
-# about 30 hours there. For a first look (46 minutes):
+# about 30 hours there. For a first look (39 minutes):
 #   python -m vbdsqn_jax.sweep configs/lunar.yaml --set seeds=4 total_steps=200000 "tau_sweep=[]"
 # and `eval_episodes=10` cuts the evaluation's work 5x (at the cost of noisier points).
 name: lunar
