@@ -28,7 +28,7 @@ import pandas as pd  # noqa: E402
 import scipy.stats  # noqa: E402
 
 from vbdsqn_jax import rundir, stats  # noqa: E402
-from vbdsqn_jax.report import _legend, _main_runs  # noqa: E402  (the report's own selection and labels)
+from vbdsqn_jax.report import _legend, _main_runs, _plot, _step_curve  # noqa: E402  (the report's own pieces)
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -37,14 +37,6 @@ def main_runs(tables: rundir.RunTables, schedules=("episode",)) -> pd.DataFrame:
     """Evaluations of the given schedules at the config's main τ (every algorithm)."""
     e = tables.evaluations
     return _main_runs(tables.config, e[e["schedule"].isin(schedules)])
-
-
-def curve(rows: pd.DataFrame, grid: np.ndarray) -> np.ndarray:
-    """[seed, grid] latest evaluation return at each grid step."""
-    return np.stack([
-        stats.hold_last(g["env_step"].to_numpy(), g["eval_return"].to_numpy(), grid)
-        for _, g in rows.sort_values("env_step").groupby("seed")
-    ])
 
 
 def main(argv=None) -> int:
@@ -61,19 +53,22 @@ def main(argv=None) -> int:
     if runs["bfloat16"].config.matmul_dtype != "bfloat16":
         raise SystemExit("bf16_learning.py: the second run directory was not trained with matmul_dtype=bfloat16.")
     cfg = runs["float32"].config
-    algos = list(dict.fromkeys(main_runs(runs["float32"])["algorithm"]))
-    grid = np.linspace(0, cfg.total_steps, 121)
+    # Curves as the report draws them against env steps; scores on the episode schedule (Table 2).
+    curve_rows = {d: main_runs(t, ("episode", "final")).drop_duplicates(["run", "env_step"], keep="last")
+                  for d, t in runs.items()}
+    score_rows = {d: main_runs(t) for d, t in runs.items()}
+    algos = list(dict.fromkeys(score_rows["float32"]["algorithm"]))
     fig, axes = plt.subplots(1, len(algos), figsize=(4.2 * len(algos), 3.4), sharey=True, squeeze=False)
+    rng = np.random.default_rng(0)
     rows = []
     for ax, alg in zip(axes[0], algos):
         scores = {}
         for dtype, color in (("float32", "tab:blue"), ("bfloat16", "tab:red")):
-            ev = main_runs(runs[dtype], ("episode", "final"))
-            values = curve(ev[ev["algorithm"] == alg], grid)
-            mean, lo, hi = stats.mean_band(values[:, 1:], "std")
-            ax.plot(grid[1:], mean, color=color, label=dtype)
-            ax.fill_between(grid[1:], lo, hi, color=color, alpha=0.15, lw=0)
-            ev = main_runs(runs[dtype])
+            ev = curve_rows[dtype]
+            curve = _step_curve(ev[ev["algorithm"] == alg], "env_step", "eval_return", "std", rng)
+            if curve is not None:
+                _plot(ax, curve, color, dtype, steps=True)
+            ev = score_rows[dtype]
             scores[dtype] = stats.after_convergence(ev[ev["algorithm"] == alg], a.window)["score"].to_numpy()
         p = scipy.stats.ttest_ind(scores["float32"], scores["bfloat16"], equal_var=False).pvalue
         rows.append({
