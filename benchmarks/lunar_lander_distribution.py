@@ -54,8 +54,7 @@ def gymnasium(policy: str, n: int, seed: int) -> list[R.Episode]:
 
 def compare(o: list[R.Episode], g: list[R.Episode]) -> dict:
     r_o, r_g = np.array([e.ret for e in o]), np.array([e.ret for e in g])
-    diff = r_o.mean() - r_g.mean()
-    se = float(np.sqrt(r_o.var(ddof=1) / len(r_o) + r_g.var(ddof=1) / len(r_g)))
+    diff, se = R.mean_difference(r_o, r_g)
     welch = stats.ttest_ind(r_o, r_g, equal_var=False)
     counts = np.array([[sum(e.outcome == k for e in side) for k in OUTCOMES] for side in (o, g)])
     keep = counts.sum(0) > 0

@@ -129,7 +129,7 @@ def fidelity(env, gym_cache: dict) -> dict:
     for name, ours, theirs in (("heuristic", ours_h, gym_cache["heur"]), ("random", ours_r, gym_cache["rand"])):
         r_o = np.array([e.ret for e in ours])
         r_g = np.array(theirs)
-        se = float(np.sqrt(r_o.var(ddof=1) / len(r_o) + r_g.var(ddof=1) / len(r_g)))
+        _, se = R.mean_difference(r_o, r_g)
         res[f"{name}_mean_return_ours"] = float(r_o.mean())
         res[f"{name}_mean_return_gymnasium"] = float(r_g.mean())
         res[f"{name}_mean_diff_se"] = se

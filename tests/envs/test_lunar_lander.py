@@ -145,8 +145,7 @@ def _compare_means(ours, gym, label):
     check 2 shows every drawn episode plays out as in gymnasium."""
     r_o = np.array([e.ret for e in ours])
     r_g = np.array([e.ret for e in gym])
-    diff = r_o.mean() - r_g.mean()
-    se = np.sqrt(r_o.var(ddof=1) / len(r_o) + r_g.var(ddof=1) / len(r_g))
+    diff, se = R.mean_difference(r_o, r_g)
     print(
         f"{label} mean return: ours {r_o.mean():.2f} gymnasium {r_g.mean():.2f} "
         f"diff {diff:+.2f} (s.e. {se:.2f}; within +-5: {abs(diff) <= 5})"

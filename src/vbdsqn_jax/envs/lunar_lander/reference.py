@@ -220,6 +220,16 @@ def summarize_ours(out, steps: int = MAX_STEPS) -> list[Episode]:
     return eps
 
 
+def mean_difference(ours, theirs) -> tuple[float, float]:
+    """Difference of two sample means and its (Welch) standard error.
+
+    Args: ours [n], theirs [m] episode returns. Returns (mean(ours) - mean(theirs), s.e.).
+    """
+    ours, theirs = np.asarray(ours, np.float64), np.asarray(theirs, np.float64)
+    se = np.sqrt(ours.var(ddof=1) / len(ours) + theirs.var(ddof=1) / len(theirs))
+    return float(ours.mean() - theirs.mean()), float(se)
+
+
 def run_gymnasium_seeded(seed: int, policy: str = "heuristic", rng=None) -> Episode:
     """A plain gymnasium episode from `reset(seed=seed)` (its own draws), for
     distribution comparisons. policy: "heuristic" or "random" (actions from rng)."""
