@@ -11,12 +11,15 @@ The Box2D part lives in `world.py`/`solver.py`/`geometry.py`; see their docstrin
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
 from gymnax.environments import environment, spaces
 
+from vbdsqn_jax import lanes
 from vbdsqn_jax.envs.lunar_lander import constants as C
 from vbdsqn_jax.envs.lunar_lander import geometry as G
 from vbdsqn_jax.envs.lunar_lander import solver as S
@@ -253,13 +256,20 @@ class LunarLander(environment.Environment[EnvState, EnvParams]):
 
         Returns (obs [8], state, reward [], terminated bool []).
         """
-        action = jnp.asarray(action, jnp.int32)
-        world, m_power, s_power = apply_engines(state.world, action, dispersion)
-        edges = Wd.terrain_edges(state.smooth_y)
+        world, edges, powers = self._before_world_step(state, action, dispersion)
         world = Wd.world_step(
             world, edges, jnp.zeros(2, jnp.float32), self.velocity_iterations,
             self.position_iterations,
         )
+        return self._after_world_step(state, action, world, powers)
+
+    def _before_world_step(self, state: EnvState, action, dispersion):
+        action = jnp.asarray(action, jnp.int32)
+        world, m_power, s_power = apply_engines(state.world, action, dispersion)
+        return world, Wd.terrain_edges(state.smooth_y), (m_power, s_power)
+
+    def _after_world_step(self, state: EnvState, action, world: Wd.World, powers):
+        m_power, s_power = powers
         obs = observation(world)
         shape_ = shaping(obs)
         reward = shape_ - state.prev_shaping - 0.30 * m_power - 0.03 * s_power
@@ -270,9 +280,46 @@ class LunarLander(environment.Environment[EnvState, EnvParams]):
         terminated = crashed | asleep
         new = EnvState(
             world=world, smooth_y=state.smooth_y, prev_shaping=shape_,
-            last_action=action, time=state.time + 1,
+            last_action=jnp.asarray(action, jnp.int32), time=state.time + 1,
         )
         return obs, new, reward.astype(jnp.float32), terminated
+
+    def step_env_batch(self, key, state: EnvState, action, params: EnvParams):
+        """`step_env` for a batch of episodes (leading axis N on every argument).
+
+        The same result for every episode as `jax.vmap(self.step_env)`, with the
+        continuous-collision loop run only for the episodes that need it.
+        """
+        world, edges, powers = jax.vmap(self._before_world_step)(
+            state, action, jax.vmap(draw_dispersion)(key)
+        )
+        n = action.shape[0]
+        world = Wd.world_step_batch(
+            world, edges, jnp.zeros((n, 2), jnp.float32), self.velocity_iterations,
+            self.position_iterations,
+        )
+        obs, new, reward, terminated = jax.vmap(self._after_world_step)(state, action, world, powers)
+        return obs, new, reward, terminated, {"outcome": jax.vmap(outcome)(new)}
+
+    def step_batch(self, key, state: EnvState, action, params: EnvParams):
+        """gymnax's `step` (step, time limit, auto-reset) for a batch of episodes.
+
+        Bit for bit `jax.vmap(self.step)` of the plain per-episode step, which is
+        what `jax.vmap(env.step)` calls (see `step`): only the episodes that ended
+        pay for a reset, only those near the terrain for continuous collision.
+        """
+        keys = jax.vmap(jax.random.split)(key)
+        key_step, key_reset = keys[:, 0], keys[:, 1]
+        obs_st, state_st, reward, terminated, info = self.step_env_batch(
+            key_step, state, action, params
+        )
+        truncated = jax.vmap(self.is_truncated)(state_st, params)
+        done = terminated | truncated
+        obs, state = lanes.where_lanes(
+            done, self.reset_env, (key_reset, params), (obs_st, state_st)
+        )
+        info = {**info, "terminated": terminated, "truncated": truncated, "final_observation": obs_st}
+        return obs, state, reward, terminated, truncated, info
 
     # ---- gymnax interface ----------------------------------------------------------
     def reset_env(self, key, params: EnvParams) -> tuple[jax.Array, EnvState]:
@@ -286,6 +333,37 @@ class LunarLander(environment.Environment[EnvState, EnvParams]):
             state, action, draw_dispersion(key)
         )
         return obs, state, reward, terminated, {"outcome": outcome(state)}
+
+    def step(self, key, state: EnvState, action, params: EnvParams | None = None):
+        """gymnax's `step` for one episode; under `jax.vmap` it becomes `step_batch`.
+
+        Returns (obs, state, reward, terminated, truncated, info) as gymnax does.
+        """
+        if params is None:
+            params = self.default_params
+        return self._step(key, state, jnp.asarray(action, jnp.int32), params)
+
+    @functools.cached_property
+    def _step(self):
+        plain = super().step
+
+        @jax.custom_batching.custom_vmap
+        def step(key, state, action, params):
+            return plain(key, state, action, params)
+
+        @step.def_vmap
+        def step_rule(axis_size, in_batched, key, state, action, params):
+            def batched(tree, is_batched):
+                return jax.tree.map(
+                    lambda x, b: x if b else jnp.broadcast_to(x, (axis_size,) + jnp.shape(x)),
+                    tree, is_batched,
+                )
+
+            args = [batched(a, b) for a, b in zip((key, state, action, params), in_batched)]
+            out = self.step_batch(*args)
+            return out, jax.tree.map(lambda _: True, out)
+
+        return step
 
     def get_obs(self, state: EnvState, params=None, key=None) -> jax.Array:
         return observation(state.world)

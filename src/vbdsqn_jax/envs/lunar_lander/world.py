@@ -33,6 +33,7 @@ import numpy as np
 from vbdsqn_jax.envs.lunar_lander import constants as C
 from vbdsqn_jax.envs.lunar_lander import geometry as G
 from vbdsqn_jax.envs.lunar_lander import solver as S
+from vbdsqn_jax import lanes
 
 NE = C.N_EDGES
 NB = S.N_BODIES
@@ -276,22 +277,12 @@ def _find_new_contacts(pairs: Pairs, counter, fat, edge_fat, moved):
     return pairs, counter
 
 
-def world_step(
+def solve_step(
     world: World, edges, force, velocity_iterations: int, position_iterations: int,
     contacts: bool = True,
 ):
-    """b2World::Step(1/50, velocity_iterations, position_iterations) for the lander.
-
-    Args:
-      world: the World before the step (engine impulses already applied).
-      edges: f32 [N_EDGES, 4] terrain segments.
-      force: f32 [2] force on the hull, consumed by this step.
-      contacts: static. False skips Collide, contact constraints and TOI: exact for a
-        step in which no contact can exist (reset's first step, bodies 6 m above the
-        highest terrain), and much cheaper.
-    Returns:
-      The World after the step.
-    """
+    """The part of `world_step` before continuous collision: Collide, the island
+    solve, sleep and the broad-phase. Returns (toi_state, rest) for `finish_step`."""
     edge_fat = edge_fat_aabbs(edges)
     pairs = world.pairs
     awake = world.awake
@@ -354,7 +345,7 @@ def world_step(
     pairs, counter = _find_new_contacts(pairs, world.key_counter, fat, edge_fat, jnp.stack(moved))
     awake_after = awake & ~fall_asleep
 
-    # --- Continuous collision.
+    # --- Continuous collision (its loop lives in `finish_step`).
     sweep = dict(
         c0=world.bodies.c, a0=world.bodies.a, c=bodies.c, a=bodies.a,
         alpha0=jnp.zeros(NB, jnp.float32),
@@ -364,22 +355,86 @@ def world_step(
         leg_contact=leg_contact, game_over=game_over,
         enabled=jnp.ones((NB, NE), bool), valid=jnp.zeros((NB, NE), bool),
         toi=jnp.ones((NB, NE), jnp.float32), count=jnp.zeros((NB, NE), jnp.int32),
-        done=~awake_after, events=jnp.zeros((), jnp.int32),
+        done=~awake_after | ~jnp.asarray(contacts) | ~_any_toi_candidate(pairs, sweep, edges),
+        events=jnp.zeros((), jnp.int32), edges=edges, edge_fat=edge_fat,
     )
-    if contacts:
-        toi_state = jax.lax.while_loop(
-            lambda st: ~st["done"] & (st["events"] < MAX_TOI_EVENTS),
-            lambda st: _toi_event(st, edges, edge_fat, velocity_iterations),
-            toi_state,
-        )
+    rest = dict(joints=joints, sleep_time=sleep_time, awake=awake_after)
+    return toi_state, rest
+
+
+def toi_pending(st) -> jax.Array:
+    """bool []: the TOI loop of this world has another event to look for."""
+    return ~st["done"] & (st["events"] < MAX_TOI_EVENTS)
+
+
+def toi_event(st, velocity_iterations: int):
+    """One turn of the TOI loop (see `_toi_event`), a function of the carry alone."""
+    return _toi_event(st, st["edges"], st["edge_fat"], velocity_iterations)
+
+
+def finish_step(toi_state, rest) -> World:
+    """The World after the TOI loop has run on `toi_state`."""
     sw = toi_state["sweep"]
     bodies = S.Bodies(c=sw["c"], a=sw["a"], v=toi_state["v"], w=toi_state["w"])
     return World(
-        bodies=bodies, joints=joints, pairs=toi_state["pairs"], fat=toi_state["fat"],
-        sleep_time=sleep_time, awake=awake_after, leg_contact=toi_state["leg_contact"],
+        bodies=bodies, joints=rest["joints"], pairs=toi_state["pairs"], fat=toi_state["fat"],
+        sleep_time=rest["sleep_time"], awake=rest["awake"], leg_contact=toi_state["leg_contact"],
         game_over=toi_state["game_over"], key_counter=toi_state["counter"],
         stepped=jnp.ones((), bool),
     )
+
+
+def world_step(
+    world: World, edges, force, velocity_iterations: int, position_iterations: int,
+    contacts: bool = True,
+):
+    """b2World::Step(1/50, velocity_iterations, position_iterations) for the lander.
+
+    Args:
+      world: the World before the step (engine impulses already applied).
+      edges: f32 [N_EDGES, 4] terrain segments.
+      force: f32 [2] force on the hull, consumed by this step.
+      contacts: static. False skips Collide, contact constraints and TOI: exact for a
+        step in which no contact can exist (reset's first step, bodies 6 m above the
+        highest terrain), and much cheaper.
+    Returns:
+      The World after the step.
+    """
+    toi_state, rest = solve_step(world, edges, force, velocity_iterations, position_iterations, contacts)
+    if contacts:
+        toi_state = jax.lax.while_loop(
+            toi_pending, lambda st: toi_event(st, velocity_iterations), toi_state
+        )
+    return finish_step(toi_state, rest)
+
+
+def world_step_batch(
+    world: World, edges, force, velocity_iterations: int, position_iterations: int,
+    capacity=None,
+):
+    """`world_step` for a batch of worlds (leading axis N on every leaf).
+
+    The TOI loop, which only worlds about to hit the terrain need, runs on those
+    worlds alone (`lanes.while_lanes`); the result of each world is the one
+    `world_step` gives it.
+    """
+    toi_state, rest = jax.vmap(
+        lambda w, e, f: solve_step(w, e, f, velocity_iterations, position_iterations)
+    )(world, edges, force)
+    toi_state = lanes.while_lanes(
+        toi_pending, lambda st: toi_event(st, velocity_iterations), toi_state, capacity
+    )
+    return jax.vmap(finish_step)(toi_state, rest)
+
+
+def _any_toi_candidate(pairs: Pairs, sweep, edges) -> jax.Array:
+    """bool []: some existing pair is within reach of its body's sweep.
+
+    Without one, the first turn of the TOI loop finds no candidate and ends it; this
+    is that turn's answer, without its cost.
+    """
+    reach = jnp.stack([_swept_reach(b, sweep, edges) for b in range(NB)])
+    return jnp.any(pairs.exists & reach)
 
 
 def _swept_reach(b: int, sweep, edges, margin=np.float32(0.05)):

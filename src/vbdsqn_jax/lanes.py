@@ -1,0 +1,150 @@
+"""Control flow over a batch of independent lanes whose cost follows the busy lanes.
+
+Under `jax.vmap` a `lax.while_loop` runs until its slowest lane is done and a
+`lax.cond` computes both branches for every lane: a batch of 1024 simulations in which
+three need a rare, expensive step pays for 1024. The functions here take per-lane
+functions, like `vmap`, and work on the batched pytree (leading axis N): when few
+lanes need work they are gathered into a sub-batch of fixed capacity (stream
+compaction), worked on there and scattered back; when many do, the whole batch runs
+with the others masked.
+
+Each lane gets exactly the arithmetic it would get alone: a lane's result never
+depends on which other lanes share its batch (tests check this bit for bit).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+
+Tree = Any
+
+
+def _size(tree: Tree) -> int:
+    return jax.tree.leaves(tree)[0].shape[0]
+
+
+def _select(pred: jax.Array, on_true: Tree, on_false: Tree) -> Tree:
+    """Per-lane select of two batched pytrees: pred bool [N]."""
+
+    def sel(a, b):
+        return jnp.where(pred.reshape(pred.shape + (1,) * (a.ndim - 1)), a, b)
+
+    return jax.tree.map(sel, on_true, on_false)
+
+
+def _compact(pred: jax.Array, capacity: int) -> tuple[jax.Array, jax.Array]:
+    """Indices of the first `capacity` lanes where pred holds, padded with N.
+
+    Returns (idx int32 [capacity], valid bool [capacity]).
+    """
+    n = pred.shape[0]
+    (idx,) = jnp.nonzero(pred, size=capacity, fill_value=n)
+    return idx.astype(jnp.int32), idx < n
+
+
+def _gather(tree: Tree, idx: jax.Array) -> Tree:
+    n = _size(tree)
+    safe = jnp.minimum(idx, n - 1)  # padding reads the last lane; its result is dropped
+    return jax.tree.map(lambda a: a[safe], tree)
+
+
+def _scatter(tree: Tree, idx: jax.Array, sub: Tree) -> Tree:
+    # Padding indices are N: out of bounds, dropped.
+    return jax.tree.map(
+        lambda a, s: a.at[idx].set(s, mode="drop", unique_indices=True), tree, sub
+    )
+
+
+def default_capacity(n: int) -> int:
+    """Sub-batch size for a batch of n lanes: n / 8 rounded up to a multiple of 16
+    (a whole number of AVX-512 vectors, so every lane runs the same vector code),
+    and never more than n."""
+    return min(n, max(16, -(-n // 8 // 16) * 16))
+
+
+def where_lanes(
+    pred: jax.Array,
+    fn: Callable[..., Tree],
+    args: Tree,
+    default: Tree,
+    capacity: int | None = None,
+) -> Tree:
+    """out[i] = fn(*args[i]) where pred[i], else default[i]; fn runs on the selected
+    lanes only, `capacity` at a time.
+
+    Args:
+      pred: bool [N], which lanes need fn.
+      fn: per-lane function of the leaves of `args` (a tuple), returning a pytree
+        shaped like one lane of `default`.
+      args: tuple of batched pytrees (leading axis N).
+      default: batched pytree, the result where pred is false.
+      capacity: static sub-batch size (default `default_capacity(N)`).
+    Returns:
+      A batched pytree like `default`.
+    """
+    n = pred.shape[0]
+    capacity = capacity or default_capacity(n)
+    vfn = jax.vmap(fn)
+
+    def piece(carry):
+        out, todo = carry
+        idx, _ = _compact(todo, capacity)
+        out = _scatter(out, idx, vfn(*_gather(args, idx)))
+        return out, todo.at[idx].set(False, mode="drop", unique_indices=True)
+
+    out, _ = jax.lax.while_loop(lambda c: jnp.any(c[1]), piece, (default, pred))
+    return out
+
+
+def while_lanes(
+    cond: Callable[[Tree], jax.Array],
+    body: Callable[[Tree], Tree],
+    carry: Tree,
+    capacity: int | None = None,
+) -> Tree:
+    """`jax.vmap(lambda c: lax.while_loop(cond, body, c))(carry)`, paying for busy lanes.
+
+    cond and body are per-lane functions. Each turn gathers up to `capacity` busy
+    lanes into a sub-batch and runs body there; the sub-batch stays resident (its
+    lanes loop on) while no other lane waits or while more than half of it is busy,
+    then it is scattered back and the next busy lanes are gathered. The body is one
+    compiled computation at one shape whatever the number of busy lanes, so a lane's
+    arithmetic never depends on the others.
+
+    Args:
+      cond: one lane's carry -> bool [] (keep going). Evaluated on every lane each
+        outer turn, so it should be cheap (read a flag).
+      body: one lane's carry -> carry.
+      carry: batched pytree, leading axis N.
+      capacity: static sub-batch size (default `default_capacity(N)`).
+    Returns:
+      The batched carry after every lane's loop has ended.
+    """
+    n = _size(carry)
+    capacity = capacity or default_capacity(n)
+    vcond, vbody = jax.vmap(cond), jax.vmap(body)
+
+    def turn(c):
+        busy = vcond(c)
+        idx, valid = _compact(busy, capacity)
+        waiting = jnp.sum(busy) - jnp.sum(valid)
+
+        def inner_cond(state):
+            sub, first = state
+            b = vcond(sub) & valid
+            # At least one turn: every gathered lane is busy.
+            return first | (jnp.any(b) & ((waiting == 0) | (2 * jnp.sum(b) > capacity)))
+
+        def inner_body(state):
+            sub, _ = state
+            return _select(vcond(sub) & valid, vbody(sub), sub), jnp.zeros((), bool)
+
+        sub, _ = jax.lax.while_loop(
+            inner_cond, inner_body, (_gather(c, idx), jnp.ones((), bool))
+        )
+        return _scatter(c, idx, sub)
+
+    return jax.lax.while_loop(lambda c: jnp.any(vcond(c)), turn, carry)
