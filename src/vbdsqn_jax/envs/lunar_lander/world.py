@@ -421,10 +421,58 @@ def world_step_batch(
     toi_state, rest = jax.vmap(
         lambda w, e, f: solve_step(w, e, f, velocity_iterations, position_iterations)
     )(world, edges, force)
-    toi_state = lanes.while_lanes(
-        toi_pending, lambda st: toi_event(st, velocity_iterations), toi_state, capacity
-    )
+    toi_state = toi_loop_batch(toi_state, velocity_iterations, capacity)
     return jax.vmap(finish_step)(toi_state, rest)
+
+
+def toi_loop_batch(st, velocity_iterations: int, capacity=None):
+    """The TOI loop of a batch of worlds (leading axis N), paying for busy ones.
+
+    Each turn gathers up to `capacity` worlds whose loop goes on, computes the times
+    of impact their turn needs (only the uncached ones, pair by pair, on a pool of
+    pairs: `lanes.where_lanes`), resolves the turn of each, and scatters them back.
+    Every world goes through the same turns as in `world_step`.
+    """
+    n = jax.tree.leaves(st)[0].shape[0]
+    kw = capacity or lanes.default_capacity(n)
+
+    def shape_tois(shape, sub, idx, need, bodies):
+        # Flatten (world, body, slot) for the bodies sharing `shape`.
+        nb = len(bodies)
+        e = sub["edges"][jnp.arange(kw)[:, None, None], idx[:, bodies]]  # [kw, nb, 2, 4]
+        sw = jax.vmap(lambda s: jax.tree.map(
+            lambda *x: jnp.repeat(jnp.stack(x), 2, axis=0),
+            *[_body_sweep(s, b) for b in bodies]))(sub["sweep"])
+        flat = lambda x: x.reshape((kw * nb * 2,) + x.shape[2:])  # noqa: E731
+        default = (
+            jnp.full((kw * nb * 2,), G.TOI_SEPARATED, jnp.int32),
+            jnp.ones((kw * nb * 2,), jnp.float32),
+        )
+        state, t = lanes.where_lanes(
+            need[:, bodies].reshape(-1),
+            lambda ed, swp: G.time_of_impact(shape, ed, swp),
+            (e.reshape(-1, 4), jax.tree.map(flat, sw)),
+            default,
+        )
+        return state.reshape(kw, nb, 2), t.reshape(kw, nb, 2)
+
+    def turn(st):
+        pending = jax.vmap(toi_pending)(st)
+        idx_w, valid_w = lanes._compact(pending, kw)
+        sub = lanes._gather(st, idx_w)
+        busy = jax.vmap(toi_pending)(sub) & valid_w
+        idx, ok, need = jax.vmap(_toi_candidates)(sub)
+        need = need & busy[:, None, None]
+        hull_s, hull_t = shape_tois(G.HULL, sub, idx, need, [S.HULL])
+        legs_s, legs_t = shape_tois(G.LEG, sub, idx, need, [S.LEG0, S.LEG1])
+        toi_s = jnp.concatenate([hull_s, legs_s], axis=1)
+        toi_t = jnp.concatenate([hull_t, legs_t], axis=1)
+        new = jax.vmap(
+            lambda *a: _toi_resolve(*a, velocity_iterations)
+        )(sub, idx, ok, need, toi_s, toi_t)
+        return lanes._scatter(st, idx_w, lanes._select(busy, new, sub))
+
+    return jax.lax.while_loop(lambda st: jnp.any(jax.vmap(toi_pending)(st)), turn, st)
 
 
 def _any_toi_candidate(pairs: Pairs, sweep, edges) -> jax.Array:
@@ -458,33 +506,58 @@ def _body_sweep(sweep, b):
     )
 
 
-def _toi_event(st, edges, edge_fat, velocity_iterations):
-    """One turn of b2World::SolveTOI's loop: find the earliest TOI and resolve it."""
+def _toi_candidates(st):
+    """Which contacts of this world take part in the next TOI turn.
+
+    Returns (idx int32 [NB, 2], ok bool [NB, 2], need bool [NB, 2]): each body's two
+    newest existing pairs within reach of its sweep, and those of them whose time of
+    impact is not cached yet.
+    """
     pairs = st["pairs"]
-    sweep = st["sweep"]
     eligible = pairs.exists & st["enabled"] & (st["count"] <= C.MAX_SUB_STEPS)
     # Only pairs the body can reach during its sweep can have a time of impact: the
     # TOI target (0.005 m between cores) lies inside both skins, so the swept AABB must
     # meet the edge's AABB. Box2D also visits existing pairs that fail this test (their
     # result is "separated"); leaving them out keeps at most two per body.
-    reach = jnp.stack([_swept_reach(b, sweep, edges) for b in range(NB)])
+    reach = jnp.stack([_swept_reach(b, st["sweep"], st["edges"]) for b in range(NB)])
     idx, ok = _top2(pairs.exists & reach, pairs.key)
     rows = jnp.arange(NB)[:, None]
+    need = ok & ~st["valid"][rows, idx] & eligible[rows, idx]
+    return idx, ok, need
 
-    # TOIs of the contacts without a cached value (the legs share one shape).
-    sws = [_body_sweep(sweep, b) for b in range(NB)]
+
+def _all_tois(st, idx):
+    """Times of impact of all slots: (state int32 [NB, 2], t f32 [NB, 2])."""
+    # The legs share one shape: one vmapped call covers both.
+    sws = [_body_sweep(st["sweep"], b) for b in range(NB)]
     legs_sw = jax.tree.map(lambda *x: jnp.repeat(jnp.stack(x), 2, axis=0), sws[1], sws[2])
+    edges = st["edges"]
     hull_st, hull_t = jax.vmap(lambda ed: G.time_of_impact(G.HULL, ed, sws[0]))(edges[idx[0]])
     legs_st, legs_t = jax.vmap(lambda ed, sw: G.time_of_impact(G.LEG, ed, sw))(
         edges[idx[1:].reshape(-1)], legs_sw
     )
     state = jnp.concatenate([hull_st[None], legs_st.reshape(2, 2)])
     t = jnp.concatenate([hull_t[None], legs_t.reshape(2, 2)])
+    return state, t
+
+
+def _toi_event(st, edges, edge_fat, velocity_iterations):
+    """One turn of b2World::SolveTOI's loop: find the earliest TOI and resolve it."""
+    idx, ok, need = _toi_candidates(st)
+    toi_state, toi_t = _all_tois(st, idx)
+    return _toi_resolve(st, idx, ok, need, toi_state, toi_t, velocity_iterations)
+
+
+def _toi_resolve(st, idx, ok, need, toi_state, toi_t, velocity_iterations):
+    """The rest of a TOI turn, given the times of impact of the `need` slots."""
+    pairs = st["pairs"]
+    sweep = st["sweep"]
+    edges, edge_fat = st["edges"], st["edge_fat"]
+    eligible = pairs.exists & st["enabled"] & (st["count"] <= C.MAX_SUB_STEPS)
     alpha0 = sweep["alpha0"][:, None]
     alphas = jnp.where(
-        state == G.TOI_TOUCHING, jnp.minimum(alpha0 + (1.0 - alpha0) * t, 1.0), 1.0
+        toi_state == G.TOI_TOUCHING, jnp.minimum(alpha0 + (1.0 - alpha0) * toi_t, 1.0), 1.0
     )
-    need = ok & ~st["valid"][rows, idx] & eligible[rows, idx]
     toi = _scatter(st["toi"], idx, need, alphas)
     valid = _scatter(st["valid"], idx, need, jnp.ones((NB, 2), bool))
     in_table = _scatter(jnp.zeros((NB, NE), bool), idx, ok, jnp.ones((NB, 2), bool))
