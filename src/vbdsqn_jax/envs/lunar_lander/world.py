@@ -139,38 +139,56 @@ def synchronize(b: int, fat, c0, a0, c1, a1):
     return jnp.where(contained, fat, new), ~contained
 
 
-def _collide_all(bodies: S.Bodies, edges):
-    """Manifolds of every (body, edge) pair at the bodies' current transforms."""
-    s, c, px, py = jax.vmap(S.origin)(jnp.arange(NB), bodies.c[:, 0], bodies.c[:, 1], bodies.a)
-
-    def per_shape(shape, s, c, px, py):
-        f = lambda e: G.collide_edge_polygon(shape, e, s, c, px, py)  # noqa: E731
-        return jax.vmap(f)(edges)
-
-    hull = per_shape(G.HULL, s[0], c[0], px[0], py[0])
-    legs = jax.vmap(lambda *x: per_shape(G.LEG, *x))(s[1:], c[1:], px[1:], py[1:])
-    return jax.tree.map(lambda h, l: jnp.concatenate([h[None], l]), hull, legs)
-
-
-def _collide_slots(bodies: S.Bodies, edges, idx, ok):
-    """Manifolds of the pairs (b, idx[b, k]) where ok, as a full [NB, NE] table whose
-    other entries are empty manifolds."""
+def _slot_manifolds(bodies: S.Bodies, edges, idx) -> G.Manifold:
+    """Manifolds of the pairs (b, idx[b, k]): leaves [NB, 2, ...]."""
     s, c, px, py = jax.vmap(S.origin)(jnp.arange(NB), bodies.c[:, 0], bodies.c[:, 1], bodies.a)
     hull = jax.vmap(lambda e: G.collide_edge_polygon(G.HULL, e, s[0], c[0], px[0], py[0]))(edges[idx[0]])
     legs = jax.vmap(
         lambda e, s_, c_, x_, y_: G.collide_edge_polygon(G.LEG, e, s_, c_, x_, y_)
     )(edges[idx[1:].reshape(-1)], jnp.repeat(s[1:], 2), jnp.repeat(c[1:], 2),
       jnp.repeat(px[1:], 2), jnp.repeat(py[1:], 2))
-    m = jax.tree.map(
+    return jax.tree.map(
         lambda h, l: jnp.concatenate([h[None], l.reshape((2, 2) + l.shape[1:])]), hull, legs
     )
-    m = m._replace(count=jnp.where(ok, m.count, 0), ids=jnp.where(ok[..., None], m.ids, -1))
-    empty = G.Manifold(
-        count=jnp.zeros((NB, NE), jnp.int32), kind=jnp.ones((NB, NE), jnp.int32),
-        normal=jnp.zeros((NB, NE, 2)), point=jnp.zeros((NB, NE, 2)),
-        points=jnp.zeros((NB, NE, 2, 2)), ids=-jnp.ones((NB, NE, 2), jnp.int32),
+
+
+def _empty_manifold(shape=()) -> G.Manifold:
+    return G.Manifold(
+        count=jnp.zeros(shape, jnp.int32), kind=jnp.ones(shape, jnp.int32),
+        normal=jnp.zeros(shape + (2,)), point=jnp.zeros(shape + (2,)),
+        points=jnp.zeros(shape + (2, 2)), ids=-jnp.ones(shape + (2,), jnp.int32),
     )
-    return jax.tree.map(lambda full, v: _scatter(full, idx, ok, v), empty, m)
+
+
+def _slot_manifolds_batch(bodies: S.Bodies, edges, idx, ok) -> G.Manifold:
+    """`_slot_manifolds` of a batch of worlds, computed for the `ok` slots only (the
+    others are left empty): leaves [N, NB, 2, ...]."""
+    n = idx.shape[0]
+    s, c, px, py = jax.vmap(jax.vmap(S.origin))(
+        jnp.broadcast_to(jnp.arange(NB), (n, NB)), bodies.c[..., 0], bodies.c[..., 1], bodies.a
+    )
+    xf = jnp.stack([s, c, px, py], -1)  # [N, NB, 4]
+    e = edges[jnp.arange(n)[:, None, None], idx]  # [N, NB, 2, 4]
+    out = []
+    for shape, bodies_ in ((G.HULL, [S.HULL]), (G.LEG, [S.LEG0, S.LEG1])):
+        nb = len(bodies_)
+        flat_e = e[:, bodies_].reshape(-1, 4)
+        flat_xf = jnp.repeat(xf[:, bodies_], 2, axis=1).reshape(-1, 4)
+        m = lanes.where_lanes(
+            ok[:, bodies_].reshape(-1),
+            lambda ed, x, shape=shape: G.collide_edge_polygon(shape, ed, x[0], x[1], x[2], x[3]),
+            (flat_e, flat_xf),
+            _empty_manifold((n * nb * 2,)),
+        )
+        out.append(jax.tree.map(lambda x, nb=nb: x.reshape((n, nb, 2) + x.shape[1:]), m))
+    return jax.tree.map(lambda h, l: jnp.concatenate([h, l], axis=1), *out)
+
+
+def _manifold_table(m: G.Manifold, idx, ok) -> G.Manifold:
+    """Slot manifolds [NB, 2, ...] as a full [NB, NE] table whose entries other than
+    the `ok` slots are empty manifolds."""
+    m = m._replace(count=jnp.where(ok, m.count, 0), ids=jnp.where(ok[..., None], m.ids, -1))
+    return jax.tree.map(lambda full, v: _scatter(full, idx, ok, v), _empty_manifold((NB, NE)), m)
 
 
 def _match_impulses(old_ids, old_count, old_imp, new_ids):
@@ -283,37 +301,88 @@ def solve_step(
 ):
     """The part of `world_step` before continuous collision: Collide, the island
     solve, sleep and the broad-phase. Returns (toi_state, rest) for `finish_step`."""
+    if contacts:
+        idx, ok, aux = _collide_begin(world, edges)
+        m = _slot_manifolds(world.bodies, edges, idx)
+        pairs, leg_contact, game_over = _collide_end(world, idx, ok, m, aux)
+    else:
+        pairs, leg_contact, game_over = world.pairs, world.leg_contact, world.game_over
+    island = _island_inputs(world, pairs, force)
+    solved = S.solve_island(
+        *island[:5], velocity_iterations, position_iterations, G.world_points, contacts
+    )
+    return _after_island(world, edges, pairs, leg_contact, game_over, island, solved)
+
+
+def solve_step_batch(world: World, edges, force, velocity_iterations: int, position_iterations: int):
+    """`solve_step` for a batch of worlds: the narrow phase runs on the pairs that
+    can touch, and the island solve of a world without touching contacts drops
+    the contact constraints (which are no-ops for it)."""
+    idx, ok, aux = jax.vmap(_collide_begin)(world, edges)
+    m = _slot_manifolds_batch(world.bodies, edges, idx, ok)
+    pairs, leg_contact, game_over = jax.vmap(_collide_end)(world, idx, ok, m, aux)
+    island = jax.vmap(_island_inputs)(world, pairs, force)
+    touching = jnp.any(island[2].active, axis=(1, 2))
+
+    def solve(contacts):
+        return lambda *a: S.solve_island(
+            *a, velocity_iterations, position_iterations, G.world_points, contacts
+        )
+
+    shapes = jax.eval_shape(jax.vmap(solve(False)), *island[:5])
+    empty = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
+    solved = lanes.where_lanes(touching, solve(True), island[:5], empty)
+    solved = lanes.where_lanes(~touching, solve(False), island[:5], solved)
+    return jax.vmap(_after_island)(world, edges, pairs, leg_contact, game_over, island, solved)
+
+
+def _collide_begin(world: World, edges):
+    """Collide, first half: which pairs are destroyed, updated, and which of the
+    updated ones can have manifold points (two per body at most)."""
     edge_fat = edge_fat_aabbs(edges)
     pairs = world.pairs
     awake = world.awake
-    leg_contact, game_over = world.leg_contact, world.game_over
-
-    # --- Collide: destroy pairs whose fat AABBs separated, update the rest.
+    # Destroy pairs whose fat AABBs separated, update the rest.
     overlap = jnp.stack([_overlap(world.fat[b], edge_fat) for b in range(NB)])
     destroy = awake & pairs.exists & ~overlap
     update = awake & pairs.exists & overlap
-    if contacts:
-        # Only pairs whose AABBs (skins included) meet can have manifold points; the
-        # others get Box2D's result for them, an empty manifold.
-        here = dict(c0=world.bodies.c, a0=world.bodies.a, c=world.bodies.c, a=world.bodies.a)
-        reach = jnp.stack([_swept_reach(b, here, edges, np.float32(0.01)) for b in range(NB)])
-        idx, ok = _top2(update & reach, pairs.key)
-        m = _collide_slots(world.bodies, edges, idx, ok)
-        pairs, begin, end = _update_pairs(pairs, m, update)
-        end = end | (destroy & pairs.touching)
-        leg_contact, game_over = _apply_events(leg_contact, game_over, pairs.key, begin, end)
-        pairs = pairs._replace(
-            exists=pairs.exists & ~destroy, touching=pairs.touching & ~destroy
-        )
+    # Only pairs whose AABBs (skins included) meet can have manifold points; the
+    # others get Box2D's result for them, an empty manifold.
+    here = dict(c0=world.bodies.c, a0=world.bodies.a, c=world.bodies.c, a=world.bodies.a)
+    reach = jnp.stack([_swept_reach(b, here, edges, np.float32(0.01)) for b in range(NB)])
+    idx, ok = _top2(update & reach, pairs.key)
+    return idx, ok, (destroy, update)
 
-    # --- Solve the island.
+
+def _collide_end(world: World, idx, ok, m: G.Manifold, aux):
+    """Collide, second half: contact updates and listener events from the slot
+    manifolds m (leaves [NB, 2, ...])."""
+    destroy, update = aux
+    m = _manifold_table(m, idx, ok)
+    pairs, begin, end = _update_pairs(world.pairs, m, update)
+    end = end | (destroy & pairs.touching)
+    leg_contact, game_over = _apply_events(
+        world.leg_contact, world.game_over, pairs.key, begin, end
+    )
+    pairs = pairs._replace(exists=pairs.exists & ~destroy, touching=pairs.touching & ~destroy)
+    return pairs, leg_contact, game_over
+
+
+def _island_inputs(world: World, pairs: Pairs, force):
+    """Arguments of `solver.solve_island` (bodies, joints, slots, force, dt_ratio) and
+    the slot indices (idx, ok) the impulses go back to."""
     idx, ok = _top2(pairs.touching, pairs.key)
     slots = _gather(pairs, idx, ok)
     dt_ratio = jnp.where(world.stepped, np.float32(1.0), np.float32(0.0))
-    bodies, joints, ni, ti, solved = S.solve_island(
-        world.bodies, world.joints, slots, force, dt_ratio,
-        velocity_iterations, position_iterations, G.world_points, contacts,
-    )
+    return world.bodies, world.joints, slots, force, dt_ratio, idx, ok
+
+
+def _after_island(world: World, edges, pairs: Pairs, leg_contact, game_over, island, solved):
+    """Sleep, broad-phase and the TOI loop's initial state after the island solve."""
+    edge_fat = edge_fat_aabbs(edges)
+    awake = world.awake
+    idx, ok = island[5], island[6]
+    bodies, joints, ni, ti, solved = solved
     ok = ok & awake
     pairs = pairs._replace(ni=_scatter(pairs.ni, idx, ok, ni), ti=_scatter(pairs.ti, idx, ok, ti))
 
@@ -355,7 +424,7 @@ def solve_step(
         leg_contact=leg_contact, game_over=game_over,
         enabled=jnp.ones((NB, NE), bool), valid=jnp.zeros((NB, NE), bool),
         toi=jnp.ones((NB, NE), jnp.float32), count=jnp.zeros((NB, NE), jnp.int32),
-        done=~awake_after | ~jnp.asarray(contacts) | ~_any_toi_candidate(pairs, sweep, edges),
+        done=~awake_after | ~_any_toi_candidate(pairs, sweep, edges),
         events=jnp.zeros((), jnp.int32), edges=edges, edge_fat=edge_fat,
     )
     rest = dict(joints=joints, sleep_time=sleep_time, awake=awake_after)
@@ -418,9 +487,7 @@ def world_step_batch(
     worlds alone (`lanes.while_lanes`); the result of each world is the one
     `world_step` gives it.
     """
-    toi_state, rest = jax.vmap(
-        lambda w, e, f: solve_step(w, e, f, velocity_iterations, position_iterations)
-    )(world, edges, force)
+    toi_state, rest = solve_step_batch(world, edges, force, velocity_iterations, position_iterations)
     toi_state = toi_loop_batch(toi_state, velocity_iterations, capacity)
     return jax.vmap(finish_step)(toi_state, rest)
 
