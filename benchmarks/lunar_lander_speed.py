@@ -3,14 +3,17 @@
     python benchmarks/lunar_lander_speed.py                # speed table + fidelity
     python benchmarks/lunar_lander_speed.py --no-fidelity  # speed only
 
-Speed: steps/s of our env (gymnax `step` with auto-reset, random actions, inside one
-`lax.scan` per call, compile time reported apart) for 1, 64, 256 and 1024 vmapped
-environments on one XLA CPU device, 1024 split over two devices (`pmap`, one per core),
-and the same at reduced solver iterations; beside gymnasium's single-env steps/s
-measured in the same run. The machine's load average is printed with the numbers: on a
-shared machine other processes take cores and every figure moves.
+Speed: steps/s of `jax.vmap(env.step)` (gymnax step with auto-reset, random actions,
+100 steps inside one `lax.scan` per call) for 64, 256 and 1024 environments on one
+XLA CPU device and split over two (`pmap`, one device per core), timed after a
+300-step warm-up so the batch mixes flying, touching, crashing and restarting landers;
+median of 3 timed scans, compile time apart. gymnasium's single-env Box2D speed is
+measured in the same run, before (median of 3) and after ours. The machine's load
+average is printed with every number: on a shared machine other processes take
+cores and every figure moves.
 
-Fidelity, per iteration setting (issue 2's checks, not asserted here):
+Fidelity, per iteration setting (the checks of tests/envs/test_lunar_lander.py,
+reported here, asserted there):
 1. free flight, 20 seeds, random actions: max |obs difference| over contact-free steps;
 2. 100 matched heuristic episodes: outcome agreement, median |return difference|;
 3. 200 independent episodes a side: heuristic and random mean returns.
@@ -54,14 +57,15 @@ def gymnasium_speed(steps: int) -> float:
     return steps / (time.perf_counter() - t)
 
 
-def ours_speed(env, n_envs: int, steps: int, devices: int = 1) -> dict:
+def ours_speed(env, n_envs: int, steps: int, devices: int = 1, warmup: int = 300,
+               repeats: int = 3) -> dict:
+    """steps/s of `jax.vmap(env.step)` (auto-reset, random actions) on `devices` XLA
+    CPU devices, timed after `warmup` steps so that the batch mixes flying, touching,
+    crashing and restarting landers; median of `repeats` timed scans."""
     params = env.default_params
     n = n_envs // devices
 
-    def run(key):
-        keys = jax.random.split(key, n)
-        _, st = jax.vmap(env.reset, in_axes=(0, None))(keys, params)
-
+    def run(state, key):
         def body(st, k):
             k1, k2 = jax.random.split(k)
             a = jax.random.randint(k2, (n,), 0, 4)
@@ -70,26 +74,30 @@ def ours_speed(env, n_envs: int, steps: int, devices: int = 1) -> dict:
             )
             return st, r.sum()
 
-        _, rs = jax.lax.scan(body, st, jax.random.split(key, steps))
-        return rs.sum()
+        state, rs = jax.lax.scan(body, state, jax.random.split(key, steps))
+        return state, rs.sum()
 
-    if devices == 1:
-        key = jax.random.key(0)
-        t = time.perf_counter()
-        f = jax.jit(run).lower(key).compile()
-    else:
-        key = jax.random.split(jax.random.key(0), devices)
-        t = time.perf_counter()
-        f = jax.pmap(run)
-        jax.block_until_ready(f(key))  # pmap compiles on first call
-    compile_s = time.perf_counter() - t
+    def reset(key):
+        return jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(key, n), params)[1]
+
+    keys = lambda seed: jax.random.split(jax.random.key(seed), devices)  # noqa: E731
+    run_p, reset_p = jax.pmap(run), jax.pmap(reset)
     t = time.perf_counter()
-    c = time.process_time()
-    jax.block_until_ready(f(key))
-    wall = time.perf_counter() - t
-    cpu = time.process_time() - c
+    state = reset_p(keys(0))
+    state, _ = jax.block_until_ready(run_p(state, keys(1)))  # compiles
+    compile_s = time.perf_counter() - t
+    for i in range(max(0, warmup // steps - 1)):
+        state, _ = jax.block_until_ready(run_p(state, keys(2 + i)))
+    walls, cpus = [], []
+    for r in range(repeats):
+        t, c = time.perf_counter(), time.process_time()
+        state, _ = jax.block_until_ready(run_p(state, keys(100 + r)))
+        walls.append(time.perf_counter() - t)
+        cpus.append(time.process_time() - c)
+    wall = float(np.median(walls))
     return dict(envs=n_envs, devices=devices, steps_per_s=n_envs * steps / wall,
-                compile_s=compile_s, run_s=wall, cpu_s=cpu, load=load())
+                steps_per_s_min=n_envs * steps / max(walls), steps_per_s_max=n_envs * steps / min(walls),
+                compile_s=compile_s, run_s=wall, cpu_s=float(np.median(cpus)), load=load())
 
 
 def fidelity(env, gym_cache: dict) -> dict:
@@ -138,9 +146,9 @@ def fidelity(env, gym_cache: dict) -> dict:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--steps", type=int, default=200, help="steps per timed scan")
-    ap.add_argument("--envs", type=int, nargs="+", default=[1, 64, 256, 1024])
-    ap.add_argument("--reduced", type=str, nargs="*", default=["60,20", "20,8"],
+    ap.add_argument("--steps", type=int, default=100, help="steps per timed scan")
+    ap.add_argument("--envs", type=int, nargs="+", default=[64, 256, 1024])
+    ap.add_argument("--reduced", type=str, nargs="*", default=[],
                     help="reduced velocity,position iteration settings")
     ap.add_argument("--no-fidelity", action="store_true")
     ap.add_argument("--out", default="benchmarks/results/lunar_lander.json")
@@ -148,22 +156,30 @@ def main(argv=None) -> int:
     settings = [(180, 60)] + [tuple(int(x) for x in s.split(",")) for s in args.reduced]
     report = dict(jax=jax.__version__, devices=[str(d) for d in jax.devices()], speed=[], fidelity={})
 
-    g = gymnasium_speed(20_000)
+    gs = [gymnasium_speed(20_000) for _ in range(3)]
+    g = float(np.median(gs))
     report["gymnasium_steps_per_s"] = g
-    print(f"gymnasium LunarLander-v3, 1 env, random actions: {g:,.0f} steps/s ({load()})", flush=True)
+    report["gymnasium_steps_per_s_runs"] = gs
+    print(f"gymnasium LunarLander-v3, 1 env, random actions: {g:,.0f} steps/s "
+          f"(median of {[round(x) for x in gs]}, {load()})", flush=True)
+    n_dev = min(2, len(jax.devices()))
     for vi, pi in settings:
         env = LunarLander(vi, pi)
         counts = args.envs if (vi, pi) == (180, 60) else [1024]
         for n in counts:
-            r = dict(iterations=f"{vi}/{pi}", **ours_speed(env, n, args.steps))
-            report["speed"].append(r)
-            print(f"ours {vi}/{pi}: {n:5d} envs, 1 device: {r['steps_per_s']:10,.0f} steps/s "
-                  f"(compile {r['compile_s']:.0f}s, run {r['run_s']:.2f}s, cpu {r['cpu_s']:.2f}s, {r['load']})", flush=True)
-        if len(jax.devices()) >= 2:
-            r = dict(iterations=f"{vi}/{pi}", **ours_speed(env, 1024, args.steps, devices=2))
-            report["speed"].append(r)
-            print(f"ours {vi}/{pi}:  1024 envs, 2 devices: {r['steps_per_s']:10,.0f} steps/s "
-                  f"(compile {r['compile_s']:.0f}s, run {r['run_s']:.2f}s, cpu {r['cpu_s']:.2f}s, {r['load']})", flush=True)
+            for d in sorted({1, n_dev}):
+                if n % d:
+                    continue
+                r = dict(iterations=f"{vi}/{pi}", **ours_speed(env, n, args.steps, devices=d))
+                r["vs_gymnasium"] = r["steps_per_s"] / g
+                report["speed"].append(r)
+                print(f"ours {vi}/{pi}: {n:5d} envs, {d} device(s): {r['steps_per_s']:10,.0f} steps/s "
+                      f"= {r['vs_gymnasium']:.2f}x gymnasium (min-max {r['steps_per_s_min']:,.0f}-"
+                      f"{r['steps_per_s_max']:,.0f}; compile {r['compile_s']:.0f}s, run {r['run_s']:.2f}s, "
+                      f"cpu {r['cpu_s']:.2f}s, {r['load']})", flush=True)
+    g_after = gymnasium_speed(20_000)
+    report["gymnasium_steps_per_s_after"] = g_after
+    print(f"gymnasium again after ours: {g_after:,.0f} steps/s ({load()})", flush=True)
     if not args.no_fidelity:
         cache = {}
         for vi, pi in settings:

@@ -41,7 +41,7 @@ from flax import struct
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from vbdsqn_jax import buffer as replay
-from vbdsqn_jax import envs, losses
+from vbdsqn_jax import envs, lanes, losses
 from vbdsqn_jax.config import ALGORITHMS, Config
 from vbdsqn_jax.networks import QNetwork, online_pair
 
@@ -532,46 +532,66 @@ class Program:
         )
 
     def _evaluate(self, slots: EvalSlots, eval_key: jax.Array, hp: HParams) -> jax.Array:
-        """Returns of `eval_episodes` episodes per snapshot slot: [slots, eval_episodes].
+        """Returns of `eval_episodes` greedy episodes per snapshot slot of every run.
 
-        Unused slots (index >= count) start finished and score 0; every episode ends
-        by the env's time limit, so the loop is bounded.
+        Args: slots, eval_key, hp with leading [run] axes. Returns f32
+        [run, slots, eval_episodes]; unused slots (index >= count) score 0.
+
+        The episodes of all runs and slots are one flat batch of lanes. The policy
+        runs per (run, slot) on its lanes; the environment steps only the lanes whose
+        episode is still running (`lanes.where_lanes`), so evaluation costs what the
+        used slots' episodes cost, and a finished or unused lane does no physics.
+        Every episode ends by the env's time limit, so the loop is bounded.
         """
         c = self.config
+        n_runs = eval_key.shape[0]
         n_slots, n_eps = c.eval_slots, c.eval_episodes
+        n_lanes = n_runs * n_slots * n_eps
+        flat = lambda x: x.reshape((n_lanes,) + x.shape[3:])  # noqa: E731
+        grouped = lambda x: x.reshape((n_runs, n_slots, n_eps) + x.shape[1:])  # noqa: E731
+        split_per_episode = jax.vmap(jax.vmap(lambda k: jax.random.split(k, n_eps)))
+
         # A snapshot's randomness is a function of the run and the step it was taken
         # at, never of where a chunk happened to end: so a run's results do not depend
         # on the other runs it is trained with.
-        keys = jax.vmap(jax.random.fold_in, in_axes=(None, 0))(eval_key, slots.env_step)
-        keys, k_reset = jnp.moveaxis(jax.vmap(jax.random.split)(keys), 1, 0)  # [slots] each
-        split_per_episode = jax.vmap(lambda k: jax.random.split(k, n_eps))
-        per_episode = lambda f: jax.vmap(jax.vmap(f, in_axes=(0, 0, 0, None)), in_axes=(0, 0, 0, None))
-        obs, env_state = jax.vmap(jax.vmap(self.env.reset, in_axes=(0, None)), in_axes=(0, None))(
-            split_per_episode(k_reset), self.env_params
+        keys = jax.vmap(jax.vmap(jax.random.fold_in, in_axes=(None, 0)))(eval_key, slots.env_step)
+        keys, k_reset = jnp.moveaxis(jax.vmap(jax.vmap(jax.random.split))(keys), 2, 0)  # [run, slots]
+        used = jnp.arange(n_slots)[None, :] < slots.count[:, None]
+        alive = flat(jnp.broadcast_to(used[:, :, None], (n_runs, n_slots, n_eps)))
+        reset = lambda k: self.env.reset(k, self.env_params)  # noqa: E731
+        blank = jax.tree.map(
+            lambda x: jnp.zeros(x.shape, x.dtype),
+            jax.eval_shape(jax.vmap(reset), flat(split_per_episode(k_reset))),
         )
-        used = jnp.arange(n_slots) < slots.count
-        alive = jnp.broadcast_to(used[:, None], (n_slots, n_eps))
-        returns = jnp.zeros((n_slots, n_eps), jnp.float32)
-        policy = jax.vmap(self.network.apply)  # per slot: [n_eps, obs] -> [n_eps, A]
-        env_step = per_episode(self.env.step)
+        obs, env_state = lanes.where_lanes(alive, reset, (flat(split_per_episode(k_reset)),), blank)
+        policy = jax.vmap(jax.vmap(self.network.apply))  # [run, slots]: [eps, obs] -> [eps, A]
+        greedy = jax.vmap(jax.vmap(epsilon_greedy, in_axes=(0, 0, None)))
+
+        def step(key, env_state, action):
+            obs, env_state, reward, terminated, truncated, _ = self.env.step(
+                key, env_state, action, self.env_params
+            )
+            return obs, env_state, reward.astype(jnp.float32), terminated | truncated
 
         def body(carry):
             # One key per slot and iteration, split for all its episodes at once: few
-            # PRNG call sites keep the nested-vmap program quick to compile.
+            # PRNG call sites keep the program quick to compile.
             obs, env_state, keys, alive, returns = carry
-            keys, k_act, k_env = jnp.moveaxis(jax.vmap(lambda k: jax.random.split(k, 3))(keys), 1, 0)
-            q = policy(slots.params, obs.astype(jnp.float32))  # [slots, episodes, A]
-            action = jax.vmap(epsilon_greedy, in_axes=(0, 0, None))(k_act, q, hp.eval_epsilon)
-            obs, env_state, reward, terminated, truncated, _ = env_step(
-                split_per_episode(k_env), env_state, action, self.env_params
+            keys, k_act, k_env = jnp.moveaxis(
+                jax.vmap(jax.vmap(lambda k: jax.random.split(k, 3)))(keys), 2, 0
+            )
+            q = policy(slots.params, grouped(obs).astype(jnp.float32))  # [run, slots, eps, A]
+            action = flat(greedy(k_act, q, hp.eval_epsilon))
+            stay = (obs, env_state, jnp.zeros((n_lanes,), jnp.float32), ~alive)
+            obs, env_state, reward, done = lanes.where_lanes(
+                alive, step, (flat(split_per_episode(k_env)), env_state, action), stay
             )
             returns = returns + jnp.where(alive, reward, 0.0)
-            alive = alive & ~(terminated | truncated)
-            return obs, env_state, keys, alive, returns
+            return obs, env_state, keys, alive & ~done, returns
 
-        carry = (obs, env_state, keys, alive, returns)
+        carry = (obs, env_state, keys, alive, jnp.zeros((n_lanes,), jnp.float32))
         carry = jax.lax.while_loop(lambda carry: jnp.any(carry[3]), body, carry)
-        return carry[4]
+        return grouped(carry[4])
 
     # -- the compiled chunk ---------------------------------------------------------
 
@@ -605,7 +625,7 @@ class Program:
         state = jax.lax.while_loop(keep_going, lambda s: self._step_all(s, hparams), state)
 
         slots = state.eval_slots
-        eval_returns = jax.vmap(self._evaluate)(slots, state.eval_key, hparams)
+        eval_returns = self._evaluate(slots, state.eval_key, hparams)
         log, diag = state.episode_log, state.diagnostics
         metrics = ChunkMetrics(
             eval_returns=eval_returns,

@@ -269,3 +269,36 @@ def test_gymnax_step_jit_vmap_thousands():
             assert np.all(np.asarray(st.time)[~np.asarray(trunc)] == 1)
             assert not np.array_equal(np.asarray(info["final_observation"]), before)
     assert r.dtype == jnp.float32 and term.dtype == jnp.bool_ and obs.shape == (n, 8)
+
+
+@pytest.mark.slow
+def test_batched_step_is_the_vmapped_step():
+    """`jax.vmap(env.step)` runs `step_batch` (reset, narrow phase, contact solve and
+    TOI only where needed); every episode must get the per-episode step's bits."""
+    from gymnax.environments.environment import Environment
+
+    env = LunarLander()
+    params = env.default_params
+    n, steps = 48, 250
+
+    def roll(step_fn):
+        @jax.jit
+        def run(key):
+            _, st = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(key, n), params)
+
+            def body(st, k):
+                k1, k2 = jax.random.split(k)
+                a = jax.random.randint(k2, (n,), 0, 4)
+                out = jax.vmap(step_fn, in_axes=(0, 0, 0, None))(jax.random.split(k1, n), st, a, params)
+                return out[1], (out[0], out[2], out[3], out[4], out[1].world.leg_contact)
+
+            return jax.lax.scan(body, st, jax.random.split(key, steps))
+
+        return run(jax.random.key(4))
+
+    batched = roll(env.step)
+    plain = roll(lambda *a: Environment.step(env, *a))
+    for x, y in zip(jax.tree.leaves(batched), jax.tree.leaves(plain)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    terminated, legs = np.asarray(batched[1][2]), np.asarray(batched[1][4])
+    assert terminated.sum() >= 10 and legs.any()  # the batch crashed, landed, restarted
