@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from vbdsqn_jax.envs.lunar_lander import constants as C
+from vbdsqn_jax.envs.lunar_lander.xla_cpu import BARRIER, fuse_tree
 
 F32 = jnp.float32
 RADIUS = C.POLYGON_RADIUS  # polygon and edge skins are both b2_polygonRadius
@@ -249,8 +250,6 @@ def collide_edge_polygon(shape: Shape, edge, s, c, px, py) -> Manifold:
     local_normal = jnp.where(use_poly, take(ln, pi1), rf_a_n)
     local_point = jnp.where(use_poly, take(lv, pi1), rf_a_v1)
     kind = jnp.where(use_poly, MANIFOLD_FACE_B, MANIFOLD_FACE_A).astype(jnp.int32)
-    from vbdsqn_jax.envs.lunar_lander.solver import fuse_tree  # noqa: PLC0415 (cycle)
-
     return fuse_tree(Manifold(count, kind, local_normal, local_point, pts, ids))
 
 
@@ -610,8 +609,6 @@ def time_of_impact(shape: Shape, edge, sw: Sweep, max_steps: int = 256):
             outer, push, root,
         )
         out["steps"] = k["steps"] + 1
-        from vbdsqn_jax.envs.lunar_lander.solver import BARRIER, fuse_tree  # noqa: PLC0415
-
         return BARRIER(fuse_tree(out))
 
     def cond(k):
