@@ -56,6 +56,7 @@ ALGORITHMS: dict[str, Algorithm] = {
     )
 }
 
+INITS = ("flax", "torch", "tensorflow")  # networks.INITS, without importing flax here
 MATMUL_DTYPES = ("float32", "bfloat16")
 
 
@@ -76,6 +77,10 @@ class Config:
     total_steps: int = 100_000
     # Agent (paper, Section 3).
     hidden: tuple[int, ...] = (100, 100)
+    # Dense-layer initialisation as each framework's default: flax (LeCun-normal,
+    # zero biases), torch (weights and biases U(±1/sqrt(fan_in))), tensorflow
+    # (Glorot-uniform, zero biases; the paper's framework).
+    init: str = "flax"
     lr: float = 1e-4
     adam_b1: float = 0.95
     adam_b2: float = 0.999
@@ -183,6 +188,7 @@ def validate(config: Config, source: str = "config") -> None:
     need(c.eval_slots >= 2, "eval_slots", "at least 2")
     need(c.episode_slots >= 2, "episode_slots", "at least 2")
     need(c.matmul_dtype in MATMUL_DTYPES, "matmul_dtype", f"one of {', '.join(MATMUL_DTYPES)}")
+    need(c.init in INITS, "init", f"one of {', '.join(INITS)}")
     need(c.devices >= 0, "devices", "a non-negative integer (0 = every local device)")
 
 

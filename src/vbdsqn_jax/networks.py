@@ -19,26 +19,61 @@ class QNetwork(nn.Module):
       matmul_dtype: dtype the dense layers compute in. float32 by default;
         bfloat16 runs the matmuls on bf16 units with float32 parameters and
         float32 accumulation (`preferred_element_type`), and returns float32.
+      initializer: how the dense layers are initialised, as each framework's default
+        (see `_initializers`): "flax" (LeCun-normal weights, zero biases), "torch"
+        (weights and biases U(±1/√fan_in)) or "tensorflow" (Glorot-uniform weights,
+        zero biases; the paper's framework).
     """
 
     num_actions: int
     hidden: Sequence[int] = (100, 100)
     matmul_dtype: jnp.dtype = jnp.float32
+    initializer: str = "flax"  # not `init`: flax modules have an init method
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> jax.Array:
         x = obs.astype(jnp.float32)
         for width in self.hidden:
-            x = nn.relu(self._dense(width)(x))
-        return self._dense(self.num_actions)(x).astype(jnp.float32)
+            x = nn.relu(self._dense(width, x.shape[-1])(x))
+        return self._dense(self.num_actions, x.shape[-1])(x).astype(jnp.float32)
 
-    def _dense(self, features: int) -> nn.Dense:
+    def _dense(self, features: int, fan_in: int) -> nn.Dense:
+        kernel_init, bias_init = _initializers(self.initializer, fan_in)
         return nn.Dense(
             features,
+            kernel_init=kernel_init,
+            bias_init=bias_init,
             dtype=self.matmul_dtype,
             param_dtype=jnp.float32,
             dot_general=_accumulate_in_float32 if self.matmul_dtype != jnp.float32 else jax.lax.dot_general,
         )
+
+
+def _torch_uniform(key, shape, dtype=jnp.float32, fan_in=None):
+    """U(-1/sqrt(fan_in), 1/sqrt(fan_in)): torch.nn.Linear's default for weights
+    (kaiming_uniform with a = sqrt(5)) and biases."""
+    bound = 1.0 / jnp.sqrt(jnp.asarray(fan_in, dtype))
+    return jax.random.uniform(key, shape, dtype, -bound, bound)
+
+
+def _torch_kernel(key, shape, dtype=jnp.float32):
+    return _torch_uniform(key, shape, dtype, fan_in=shape[0])  # flax kernels are [in, out]
+
+
+def _initializers(init: str, fan_in: int):
+    """(kernel_init, bias_init) of a dense layer with `fan_in` inputs, as the named
+    framework's default. A flax bias initialiser is not told the fan-in, so torch's
+    bias bound is closed over here."""
+    if init == "flax":
+        return nn.initializers.lecun_normal(), nn.initializers.zeros
+    if init == "tensorflow":
+        return nn.initializers.glorot_uniform(), nn.initializers.zeros
+    if init == "torch":
+        return _torch_kernel, partial(_torch_uniform, fan_in=fan_in)
+    raise ValueError(f"unknown init {init!r}; valid: {', '.join(INITS)}")
+
+
+INITS = ("flax", "torch", "tensorflow")
 
 
 def _accumulate_in_float32(lhs, rhs, dimension_numbers, precision=None, preferred_element_type=None):

@@ -304,6 +304,7 @@ class Static:
     env: str
     hidden: tuple[int, ...]
     matmul_dtype: str
+    init: str
     buffer_size: int
     batch_size: int
     eval_episodes: int
@@ -330,6 +331,7 @@ class Program:
             num_actions=self.num_actions,
             hidden=tuple(static.hidden),
             matmul_dtype=jnp.dtype(static.matmul_dtype),
+            initializer=static.init,
         )
         if UNROLLED_THREEFRY:
             use_threefry_lowering(True)

@@ -329,10 +329,16 @@ def solve_step_batch(world: World, edges, force, velocity_iterations: int, posit
             *a, velocity_iterations, position_iterations, G.world_points, contacts
         )
 
-    shapes = jax.eval_shape(jax.vmap(solve(False)), *island[:5])
-    empty = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
-    solved = lanes.where_lanes(touching, solve(True), island[:5], empty)
-    solved = lanes.where_lanes(~touching, solve(False), island[:5], solved)
+    n = touching.shape[0]
+    if lanes.default_capacity(n) >= n:
+        # A small batch: one solve with contacts (a no-op for the others) has the
+        # fewest kernels, and at this size each step's latency is its kernel count.
+        solved = jax.vmap(solve(True))(*island[:5])
+    else:
+        # Every world gets the joints-only solve at once; the few that touch the
+        # terrain get the full one, `capacity` at a time.
+        free = jax.vmap(solve(False))(*island[:5])
+        solved = lanes.where_lanes(touching, solve(True), island[:5], free)
     return jax.vmap(_after_island)(world, edges, pairs, leg_contact, game_over, island, solved)
 
 
