@@ -56,3 +56,11 @@ def timed(fn, repeats: int, cpu: list | None = None) -> list[float]:
 
 def args() -> dict:
     return json.loads(sys.argv[1])
+
+
+def write_json(report: dict, path: str) -> None:
+    """Writes a benchmark's report (creating its folder) and says where."""
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    with open(path, "w") as fh:
+        json.dump(report, fh, indent=1)
+    print(f"wrote {path}")

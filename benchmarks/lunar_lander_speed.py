@@ -31,6 +31,8 @@ import time
 # Two XLA CPU devices, one per core, must be requested before jax is imported.
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
 
+from _timing import write_json  # noqa: E402
+
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
@@ -187,10 +189,7 @@ def main(argv=None) -> int:
             res = fidelity(LunarLander(vi, pi), cache)
             report["fidelity"][f"{vi}/{pi}"] = res
             print(f"fidelity {vi}/{pi} ({time.perf_counter() - t:.0f}s): " + json.dumps(res), flush=True)
-    os.makedirs(os.path.dirname(args.out), exist_ok=True)
-    with open(args.out, "w") as fh:
-        json.dump(report, fh, indent=1)
-    print(f"wrote {args.out}")
+    write_json(report, args.out)
     return 0
 
 

@@ -15,11 +15,12 @@ lower rate). Writes benchmarks/results/lunar_sweep_speed.json.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import sys
 import time
+
+from _timing import write_json
 
 from vbdsqn_jax import use_cpu_cores
 
@@ -88,10 +89,7 @@ def main(argv=None) -> int:
         a, b = args.envs
         report["ratio"] = rates[a] / rates[b]
         print(f"{a} / {b}: {report['ratio']:.2f}")
-    os.makedirs(os.path.dirname(args.out), exist_ok=True)
-    with open(args.out, "w") as fh:
-        json.dump(report, fh, indent=1)
-    print(f"wrote {args.out}")
+    write_json(report, args.out)
     return 0
 
 

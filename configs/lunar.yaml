@@ -5,11 +5,11 @@
 # Section 3 hyper-parameters are the defaults.
 # Budget: 1,000,000 env steps per run, about 3,000–6,000 training episodes (the
 # paper's curves reach ~10,000 episodes; raise total_steps to get there).
-# Cost: 100 runs x 1M = 100M env steps, and the greedy evaluation (50 episodes of up to
-# 1000 steps every 100 training episodes, on the Box2D port) costs more than training:
-# 12 runs x 200k steps of this config took 39 minutes on 2 CPU cores (~1k env-steps/s
-# summed with evaluation, against ~5.5k for training alone), so the full config needs
-# about 30 hours there. For a first look (39 minutes):
+# Cost: 100 runs x 1M = 100M env steps plus the greedy evaluation. Measured at this
+# config's shape (100 runs, 2 CPU cores, benchmarks/lunar_sweep_speed.py, first 60k
+# steps of each run): 8.5k env-steps/s summed with evaluation, i.e. about 3.3 hours for
+# the whole config (estimated from that rate; not yet run to the end). Compile + first
+# chunk of 20k steps: ~5 min. For a first look (12 runs x 200k steps):
 #   python -m vbdsqn_jax.sweep configs/lunar.yaml --set seeds=4 total_steps=200000 "tau_sweep=[]"
 # and `eval_episodes=10` cuts the evaluation's work 5x (at the cost of noisier points).
 name: lunar

@@ -516,6 +516,7 @@ def solve_island(
     position_iterations: int,
     world_points,
     contacts: bool = True,
+    merge_bodies: bool = False,
 ):
     """One b2Island::Solve of the lander island.
 
@@ -532,6 +533,10 @@ def solve_island(
       velocity_iterations, position_iterations: static Box2D iteration counts.
       world_points: geometry.world_points.
       contacts: static; False drops the contact code (for a step known to have none).
+      merge_bodies: static; solve slot k of the three bodies (independent: the ground
+        is static) in one kernel instead of three. The same arithmetic; fewer kernels
+        per iteration, which pays at small batches, where a step's latency is its
+        kernel count, and costs at large ones.
     Returns:
       (bodies, joints, ni [3, 2, 2], ti [3, 2, 2], position_solved bool []).
     """
@@ -599,7 +604,7 @@ def solve_island(
         for k in range(n_slots):
             upd = {}
             for b in ISLAND_BODY_ORDER:
-                if upd:  # one update per contact: merged updates ran slower
+                if upd and not merge_bodies:
                     s = P.update(s, upd)
                     upd = {}
                 ni = (P.get(s, ("c", b, k, 0)), P.get(s, ("c", b, k, 1)))

@@ -40,6 +40,9 @@ NB = S.N_BODIES
 SHAPES = (G.HULL, G.LEG, G.LEG)
 KEY_STRIDE = 40  # > 3 * NE
 MAX_TOI_EVENTS = 16  # per step; Box2D allows 9 per contact, real steps need 0-3
+# Contact solves of at most this many worlds at once put the three bodies' contacts in
+# one kernel per slot (solver.solve_island's merge_bodies).
+MERGE_BODIES_UP_TO = 32
 
 
 class Pairs(NamedTuple):
@@ -324,21 +327,25 @@ def solve_step_batch(world: World, edges, force, velocity_iterations: int, posit
     island = jax.vmap(_island_inputs)(world, pairs, force)
     touching = jnp.any(island[2].active, axis=(1, 2))
 
-    def solve(contacts):
+    def solve(contacts, merge_bodies=False):
         return lambda *a: S.solve_island(
-            *a, velocity_iterations, position_iterations, G.world_points, contacts
+            *a, velocity_iterations, position_iterations, G.world_points, contacts,
+            merge_bodies,
         )
 
     n = touching.shape[0]
-    if lanes.default_capacity(n) >= n:
+    capacity = lanes.default_capacity(n)
+    # Small (sub-)batches are latency-bound: fewer, fatter kernels win there.
+    merge = capacity <= MERGE_BODIES_UP_TO
+    if capacity >= n:
         # A small batch: one solve with contacts (a no-op for the others) has the
-        # fewest kernels, and at this size each step's latency is its kernel count.
-        solved = jax.vmap(solve(True))(*island[:5])
+        # fewest kernels.
+        solved = jax.vmap(solve(True, merge))(*island[:5])
     else:
         # Every world gets the joints-only solve at once; the few that touch the
         # terrain get the full one, `capacity` at a time.
         free = jax.vmap(solve(False))(*island[:5])
-        solved = lanes.where_lanes(touching, solve(True), island[:5], free)
+        solved = lanes.where_lanes(touching, solve(True, merge), island[:5], free, capacity)
     return jax.vmap(_after_island)(world, edges, pairs, leg_contact, game_over, island, solved)
 
 
