@@ -496,9 +496,9 @@ def world_step_batch(
 ):
     """`world_step` for a batch of worlds (leading axis N on every leaf).
 
-    The TOI loop, which only worlds about to hit the terrain need, runs on those
-    worlds alone (`lanes.while_lanes`); the result of each world is the one
-    `world_step` gives it.
+    The expensive parts run only where they are needed (`solve_step_batch`,
+    `toi_loop_batch`); the result of each world is the one `world_step` gives it,
+    bit for bit (tested).
     """
     toi_state, rest = solve_step_batch(world, edges, force, velocity_iterations, position_iterations)
     toi_state = toi_loop_batch(toi_state, velocity_iterations, capacity)
