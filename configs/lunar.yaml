@@ -7,9 +7,9 @@
 # paper's curves reach ~10,000 episodes; raise total_steps to get there).
 # Cost: 100 runs x 1M = 100M env steps plus the greedy evaluation. Measured at this
 # config's shape (100 runs, 2 CPU cores, benchmarks/lunar_sweep_speed.py, first 60k
-# steps of each run): 8.5k env-steps/s summed with evaluation, i.e. about 3.3 hours for
-# the whole config (estimated from that rate; not yet run to the end). Compile + first
-# chunk of 20k steps: ~5 min. For a first look (12 runs x 200k steps):
+# steps of each run): 8.3-8.5k env-steps/s summed with evaluation, i.e. about 3.3-3.4
+# hours for the whole config (estimated from that rate; not yet run to the end).
+# Compile + first chunk of 20k steps: 5-5.5 min. For a first look (12 runs x 200k steps):
 #   python -m vbdsqn_jax.sweep configs/lunar.yaml --set seeds=4 total_steps=200000 "tau_sweep=[]"
 # and `eval_episodes=10` cuts the evaluation's work 5x (at the cost of noisier points).
 name: lunar
