@@ -56,7 +56,7 @@ ALGORITHMS: dict[str, Algorithm] = {
     )
 }
 
-INITS = ("flax", "torch", "tensorflow")  # networks.INITS, without importing flax here
+INITS = ("flax", "torch", "tensorflow")  # dense-layer initialisers (networks._initializers)
 MATMUL_DTYPES = ("float32", "bfloat16")
 
 

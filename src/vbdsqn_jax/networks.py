@@ -9,6 +9,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from vbdsqn_jax.config import INITS
+
 
 class QNetwork(nn.Module):
     """Maps observations [..., obs_dim] to Q-values [..., num_actions].
@@ -72,8 +74,6 @@ def _initializers(init: str, fan_in: int):
         return _torch_kernel, partial(_torch_uniform, fan_in=fan_in)
     raise ValueError(f"unknown init {init!r}; valid: {', '.join(INITS)}")
 
-
-INITS = ("flax", "torch", "tensorflow")
 
 
 def _accumulate_in_float32(lhs, rhs, dimension_numbers, precision=None, preferred_element_type=None):

@@ -561,11 +561,11 @@ class Program:
         used = jnp.arange(n_slots)[None, :] < slots.count[:, None]
         alive = flat(jnp.broadcast_to(used[:, :, None], (n_runs, n_slots, n_eps)))
         reset = lambda k: self.env.reset(k, self.env_params)  # noqa: E731
+        reset_keys = flat(split_per_episode(k_reset))
         blank = jax.tree.map(
-            lambda x: jnp.zeros(x.shape, x.dtype),
-            jax.eval_shape(jax.vmap(reset), flat(split_per_episode(k_reset))),
+            lambda x: jnp.zeros(x.shape, x.dtype), jax.eval_shape(jax.vmap(reset), reset_keys)
         )
-        obs, env_state = lanes.where_lanes(alive, reset, (flat(split_per_episode(k_reset)),), blank)
+        obs, env_state = lanes.where_lanes(alive, reset, (reset_keys,), blank)
         policy = jax.vmap(jax.vmap(self.network.apply))  # [run, slots]: [eps, obs] -> [eps, A]
         greedy = jax.vmap(jax.vmap(epsilon_greedy, in_axes=(0, 0, None)))
 

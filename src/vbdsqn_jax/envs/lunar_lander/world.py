@@ -449,11 +449,6 @@ def toi_pending(st) -> jax.Array:
     return ~st["done"] & (st["events"] < MAX_TOI_EVENTS)
 
 
-def toi_event(st, velocity_iterations: int):
-    """One turn of the TOI loop (see `_toi_event`), a function of the carry alone."""
-    return _toi_event(st, st["edges"], st["edge_fat"], velocity_iterations)
-
-
 def finish_step(toi_state, rest) -> World:
     """The World after the TOI loop has run on `toi_state`."""
     sw = toi_state["sweep"]
@@ -621,8 +616,10 @@ def _all_tois(st, idx):
     return state, t
 
 
-def _toi_event(st, edges, edge_fat, velocity_iterations):
-    """One turn of b2World::SolveTOI's loop: find the earliest TOI and resolve it."""
+def toi_event(st, velocity_iterations: int):
+    """One turn of b2World::SolveTOI's loop: find the earliest TOI and resolve it.
+
+    A function of the carry alone (it holds the world's edges)."""
     idx, ok, need = _toi_candidates(st)
     toi_state, toi_t = _all_tois(st, idx)
     return _toi_resolve(st, idx, ok, need, toi_state, toi_t, velocity_iterations)
