@@ -60,3 +60,9 @@ def test_inits_differ_and_config_rejects_unknown():
     assert Config(init="torch").init == "torch"
     with pytest.raises(ConfigError, match="init"):
         Config(init="keras")
+
+
+def test_default_is_the_papers_framework():
+    # The paper used TensorFlow, so a config that names no `init` trains with its
+    # dense-layer default.
+    assert Config().init == "tensorflow"

@@ -77,10 +77,10 @@ class Config:
     total_steps: int = 100_000
     # Agent (paper, Section 3).
     hidden: tuple[int, ...] = (100, 100)
-    # Dense-layer initialisation as each framework's default: flax (LeCun-normal,
-    # zero biases), torch (weights and biases U(±1/sqrt(fan_in))), tensorflow
-    # (Glorot-uniform, zero biases; the paper's framework).
-    init: str = "flax"
+    # Dense-layer initialisation as each framework's default: tensorflow
+    # (Glorot-uniform, zero biases; the paper's framework, so our default), flax
+    # (LeCun-normal, zero biases), torch (weights and biases U(±1/sqrt(fan_in))).
+    init: str = "tensorflow"
     lr: float = 1e-4
     adam_b1: float = 0.95
     adam_b2: float = 0.999

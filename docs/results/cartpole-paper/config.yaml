@@ -10,6 +10,7 @@ total_steps: 500000
 hidden:
 - 100
 - 100
+init: flax
 lr: 0.0001
 adam_b1: 0.95
 adam_b2: 0.999
