@@ -1,0 +1,37 @@
+name: cartpole
+env: CartPole-v1
+algorithms:
+- dqn
+seeds: 12
+seed: 0
+total_steps: 200000
+hidden:
+- 100
+- 100
+init: flax
+lr: 0.0001
+adam_b1: 0.95
+adam_b2: 0.999
+adam_eps: 1.0e-08
+max_grad_norm: 10.0
+gamma: 0.99
+tau: 5.0
+tau_sweep: []
+fixed_beta: 0.5
+eps_start: 0.5
+eps_end: 0.01
+eps_decay_steps: null
+buffer_size: 10000
+batch_size: 32
+learning_starts: 1000
+target_period: 300
+eval_every_episodes: 100
+eval_episodes: 10
+eval_every_steps: 0
+eval_final: true
+eval_epsilon: 0.0
+chunk_steps: 25000
+eval_slots: 4
+episode_slots: 256
+matmul_dtype: float32
+devices: 2
