@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from vbdsqn_jax.envs.lunar_lander import constants as C
-from vbdsqn_jax.envs.lunar_lander import geometry as G
+from vbdsqn_jax.envs.lunar_lander import bodies, collide as G, toi
 
 B2 = pytest.importorskip("Box2D")
 
@@ -112,11 +112,11 @@ def test_time_of_impact_matches_box2d(name):
         sweeps.append(np.float32([*edge, *c0, a0, *c1, a0 + rng.uniform(-0.6, 0.6)]))
     sweeps = np.stack(sweeps)
 
-    def toi(row):
-        sweep = G.Sweep(jnp.asarray(local_center), row[4:6], row[6], row[7:9], row[9], jnp.float32(0.0))
-        return G.time_of_impact(shape, row[:4], sweep)
+    def impact(row):
+        sweep = bodies.Sweep(jnp.asarray(local_center), row[4:6], row[6], row[7:9], row[9], jnp.float32(0.0))
+        return toi.time_of_impact(shape, row[:4], sweep)
 
-    state, t = jax.device_get(jax.jit(jax.vmap(toi))(sweeps))
+    state, t = jax.device_get(jax.jit(jax.vmap(impact))(sweeps))
 
     poly = _b2_polygon(shape)
     fixed = B2.b2Sweep(localCenter=(0, 0), c0=(0, 0), c=(0, 0), a0=0, a=0, alpha0=0)
@@ -130,5 +130,5 @@ def test_time_of_impact_matches_box2d(name):
         assert state[i] == ref_state, f"case {i}: state {state[i]}, Box2D {ref_state}"
         assert abs(t[i] - ref_t) <= 1e-5, f"case {i}: t {t[i]}, Box2D {ref_t}"
     # Touching (a hit at t in [0, 1]), separated and overlapped all occur.
-    for s in (G.TOI_TOUCHING, G.TOI_SEPARATED, G.TOI_OVERLAPPED):
+    for s in (toi.TOI_TOUCHING, toi.TOI_SEPARATED, toi.TOI_OVERLAPPED):
         assert seen.get(s, 0) >= 5, seen

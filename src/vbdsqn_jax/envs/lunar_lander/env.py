@@ -6,7 +6,7 @@ observation, the shaping reward and the termination rules. `reset` draws the ter
 and the initial random force and, as gymnasium does through `self.step(0)`, performs
 the world's first step (so it also draws two, unused, dispersion values).
 
-The Box2D part lives in `world.py`/`solver.py`/`geometry.py`; see their docstrings.
+The Box2D part starts at `world.py`, whose docstring maps its modules.
 """
 
 from __future__ import annotations
@@ -21,9 +21,11 @@ from gymnax.environments import environment, spaces
 
 from vbdsqn_jax import lanes
 from vbdsqn_jax.envs.lunar_lander import constants as C
-from vbdsqn_jax.envs.lunar_lander import geometry as G
-from vbdsqn_jax.envs.lunar_lander import solver as S
+from vbdsqn_jax.envs.lunar_lander import bodies as B
+from vbdsqn_jax.envs.lunar_lander import joint as J
+from vbdsqn_jax.envs.lunar_lander import pairs as P
 from vbdsqn_jax.envs.lunar_lander import world as Wd
+from vbdsqn_jax.envs.lunar_lander.math2d import mul_xf
 
 OUTCOME_RUNNING, OUTCOME_LANDED, OUTCOME_CRASHED, OUTCOME_OUT_OF_BOUNDS = 0, 1, 2, 3
 OUTCOME_NAMES = ("running", "landed asleep", "crashed", "out of bounds")
@@ -94,18 +96,18 @@ def _initial_world() -> Wd.World:
     cs, fats = [], []
     for b, (x, y, a) in enumerate(pos):
         s, c = jnp.sin(f32(a)), jnp.cos(f32(a))
-        lc = S.LOCAL_CENTER[b]
-        cs.append(jnp.stack(G.mul_xf(s, c, f32(x), f32(y), lc[0], lc[1])))
-        fats.append(Wd.initial_fat(b, s, c, f32(x), f32(y)))
-    bodies = S.Bodies(
+        lc = B.LOCAL_CENTER[b]
+        cs.append(jnp.stack(mul_xf(s, c, f32(x), f32(y), lc[0], lc[1])))
+        fats.append(P.initial_fat(b, s, c, f32(x), f32(y)))
+    bodies = B.Bodies(
         c=jnp.stack(cs), a=jnp.array([p[2] for p in pos], f32),
         v=jnp.zeros((3, 2), f32), w=jnp.zeros(3, f32),
     )
-    joints = S.Joints(
+    joints = J.Joints(
         impulse=jnp.zeros((2, 3), f32), motor=jnp.zeros(2, f32), limit=jnp.zeros(2, jnp.int32)
     )
     return Wd.World(
-        bodies=bodies, joints=joints, pairs=Wd.empty_pairs(), fat=jnp.stack(fats),
+        bodies=bodies, joints=joints, pairs=P.empty_pairs(), fat=jnp.stack(fats),
         sleep_time=jnp.zeros(3, f32), awake=jnp.ones((), bool),
         leg_contact=jnp.zeros(2, bool), game_over=jnp.zeros((), bool),
         key_counter=jnp.zeros((), jnp.int32), stepped=jnp.zeros((), bool),
@@ -114,7 +116,7 @@ def _initial_world() -> Wd.World:
 
 def hull_origin(world: Wd.World):
     """lander.position (the body origin, not the centre of mass): (x, y)."""
-    _, _, px, py = S.origin(S.HULL, world.bodies.c[0, 0], world.bodies.c[0, 1], world.bodies.a[0])
+    _, _, px, py = B.origin(B.HULL, world.bodies.c[0, 0], world.bodies.c[0, 1], world.bodies.a[0])
     return px, py
 
 

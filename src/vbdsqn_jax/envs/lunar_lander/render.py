@@ -18,8 +18,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from vbdsqn_jax.envs.lunar_lander import constants as C
-from vbdsqn_jax.envs.lunar_lander import geometry as G
-from vbdsqn_jax.envs.lunar_lander import solver as S
+from vbdsqn_jax.envs.lunar_lander import bodies as B
+from vbdsqn_jax.envs.lunar_lander import collide as G
+from vbdsqn_jax.envs.lunar_lander.math2d import mul_xf
 
 HULL_FILL = np.array([128, 102, 230], np.float32)
 HULL_EDGE = np.array([77, 77, 128], np.float32)
@@ -77,7 +78,7 @@ def render(state, params=None, scale: float = 1.0) -> jax.Array:
 
     # Flame at the engine that fired (drawn under the bodies).
     w = state.world
-    s, c, ox, oy = S.origin(S.HULL, w.bodies.c[0, 0], w.bodies.c[0, 1], w.bodies.a[0])
+    s, c, ox, oy = B.origin(B.HULL, w.bodies.c[0, 0], w.bodies.c[0, 1], w.bodies.a[0])
     act = state.last_action
     down = jnp.stack([s, -c])  # the hull's "down" axis
     side = jnp.stack([c, s])
@@ -99,9 +100,9 @@ def render(state, params=None, scale: float = 1.0) -> jax.Array:
     img = jnp.where((core & fired)[..., None], FLAME_CORE, img)
 
     # Legs, then the hull on top, each filled with a darker outline.
-    for b, shape in ((S.LEG0, G.LEG), (S.LEG1, G.LEG), (S.HULL, G.HULL)):
-        sb, cb, bx, by = S.origin(b, w.bodies.c[b, 0], w.bodies.c[b, 1], w.bodies.a[b])
-        vx, vy = G.mul_xf(sb, cb, bx, by, jnp.asarray(shape.verts[:, 0]), jnp.asarray(shape.verts[:, 1]))
+    for b, shape in ((B.LEG0, G.LEG), (B.LEG1, G.LEG), (B.HULL, G.HULL)):
+        sb, cb, bx, by = B.origin(b, w.bodies.c[b, 0], w.bodies.c[b, 1], w.bodies.a[b])
+        vx, vy = mul_xf(sb, cb, bx, by, jnp.asarray(shape.verts[:, 0]), jnp.asarray(shape.verts[:, 1]))
         fill = _inside_convex(px, py, vx, vy)
         edge = _near_outline(px, py, vx, vy, 1.0 / ppm)
         img = jnp.where(fill[..., None], HULL_FILL, img)
