@@ -39,6 +39,23 @@ def test_while_lanes_matches_vmapped_while_loop(capacity):
     assert int(got["n"].sum()) == 0
 
 
+def test_while_lanes_batched_body_sees_the_busy_mask():
+    """A batched body gets the sub-batch and which of its lanes are busy; what it
+    does to the others is dropped."""
+    carry = _carry(200)
+    want = jax.jit(jax.vmap(lambda c: jax.lax.while_loop(_cond, _body, c)))(carry)
+
+    def body(sub, busy):
+        assert busy.shape == (16,) and busy.dtype == jnp.bool_
+        out = jax.vmap(_body)(sub)
+        # Garbage in the lanes that are not busy must not leak out.
+        return jax.tree.map(lambda x: jnp.where(busy.reshape((-1,) + (1,) * (x.ndim - 1)), x, x * 0 + 7), out)
+
+    got = jax.jit(lambda c: lanes.while_lanes(_cond, body, c, 16, batched_body=True))(carry)
+    for k in want:
+        np.testing.assert_array_equal(np.asarray(got[k]), np.asarray(want[k]))
+
+
 def test_while_lanes_all_busy_and_all_idle():
     busy = _carry(64)
     busy["n"] = jnp.full((64,), 5, jnp.int32)

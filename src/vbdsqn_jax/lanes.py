@@ -14,7 +14,7 @@ depends on which other lanes share its batch (tests check this bit for bit).
 
 from __future__ import annotations
 
-from typing import Any, Callable, Sequence
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -101,9 +101,11 @@ def where_lanes(
 
 def while_lanes(
     cond: Callable[[Tree], jax.Array],
-    body: Callable[[Tree], Tree],
+    body: Callable[..., Tree],
     carry: Tree,
     capacity: int | None = None,
+    *,
+    batched_body: bool = False,
 ) -> Tree:
     """`jax.vmap(lambda c: lax.while_loop(cond, body, c))(carry)`, paying for busy lanes.
 
@@ -117,15 +119,20 @@ def while_lanes(
     Args:
       cond: one lane's carry -> bool [] (keep going). Evaluated on every lane each
         outer turn, so it should be cheap (read a flag).
-      body: one lane's carry -> carry.
+      body: one lane's carry -> carry; or, with `batched_body`, (sub-batch of
+        `capacity` carries, busy bool [capacity]) -> sub-batch, for a body that is
+        cheaper written for the batch (it may skip the work of lanes that are not
+        busy: their results are dropped).
       carry: batched pytree, leading axis N.
       capacity: static sub-batch size (default `default_capacity(N)`).
+      batched_body: static, see body.
     Returns:
       The batched carry after every lane's loop has ended.
     """
     n = _size(carry)
     capacity = capacity or default_capacity(n)
-    vcond, vbody = jax.vmap(cond), jax.vmap(body)
+    vcond = jax.vmap(cond)
+    vbody = body if batched_body else lambda sub, busy: jax.vmap(body)(sub)
 
     def turn(c):
         busy = vcond(c)
@@ -140,7 +147,8 @@ def while_lanes(
 
         def inner_body(state):
             sub, _ = state
-            return _select(vcond(sub) & valid, vbody(sub), sub), jnp.zeros((), bool)
+            busy = vcond(sub) & valid
+            return _select(busy, vbody(sub, busy), sub), jnp.zeros((), bool)
 
         sub, _ = jax.lax.while_loop(
             inner_cond, inner_body, (_gather(c, idx), jnp.ones((), bool))

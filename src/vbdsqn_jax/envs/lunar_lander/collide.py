@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from vbdsqn_jax import lanes
 from vbdsqn_jax.envs.lunar_lander import constants as C
 from vbdsqn_jax.envs.lunar_lander.math2d import first_argmax, first_argmin, mul_t_xf, mul_xf, normalize, take
 from vbdsqn_jax.envs.lunar_lander.xla_cpu import fuse_tree
@@ -38,6 +39,7 @@ class Shape(NamedTuple):
 HULL = Shape(C.HULL_VERTS, C.HULL_NORMALS, C.HULL_CENTROID)
 LEG = Shape(C.LEG_VERTS, C.LEG_NORMALS, C.LEG_CENTROID)
 BODY_SHAPES = (HULL, LEG, LEG)  # by body index (bodies.HULL, LEG0, LEG1)
+_SHAPE_BODIES = ((HULL, (0,)), (LEG, (1, 2)))  # each shape and the bodies that have it
 
 MANIFOLD_FACE_A = 1
 MANIFOLD_FACE_B = 2
@@ -240,3 +242,28 @@ def world_points(m: Manifold, s, c, px, py):
     normal = jnp.where(is_a, jnp.stack([nax, nay]), jnp.stack([-nbx, -nby]))
     points = jnp.where(is_a, jnp.stack([pax, pay], -1), jnp.stack([pbx, pby], -1))
     return normal, points
+
+
+def slot_pools(fn, pred, args, default):
+    """fn(shape, *args) for the (world, body, slot) entries where pred holds, each
+    shape's entries pooled into one batch of lanes (`lanes.where_lanes`), so the two
+    legs share the leg's compiled code and idle entries cost nothing.
+
+    Args:
+      fn: (Shape, *per-entry args) -> per-entry pytree.
+      pred: bool [N, N_BODIES, 2].
+      args: tuple of pytrees with leaves [N, N_BODIES, 2, ...].
+      default: m -> the result of m unselected entries (leaves [m, ...]).
+    Returns:
+      fn's pytree with leaves [N, N_BODIES, 2, ...].
+    """
+    n = pred.shape[0]
+    out = []
+    for shape, bodies in _SHAPE_BODIES:
+        m = n * len(bodies) * 2
+        flat = lambda x, bodies=bodies, m=m: x[:, list(bodies)].reshape((m,) + x.shape[3:])  # noqa: E731
+        res = lanes.where_lanes(
+            flat(pred), lambda *a, shape=shape: fn(shape, *a), jax.tree.map(flat, args), default(m)
+        )
+        out.append(jax.tree.map(lambda x, k=len(bodies): x.reshape((n, k, 2) + x.shape[1:]), res))
+    return jax.tree.map(lambda *x: jnp.concatenate(x, axis=1), *out)

@@ -20,8 +20,8 @@ import numpy as np
 
 from vbdsqn_jax import lanes
 from vbdsqn_jax.envs.lunar_lander import constants as C
-from vbdsqn_jax.envs.lunar_lander.bodies import HULL, LEG0, LEG1, N_BODIES, Sweeps, body_sweep, origin
-from vbdsqn_jax.envs.lunar_lander.collide import BODY_SHAPES, HULL as HULL_SHAPE, LEG as LEG_SHAPE, collide_edge_polygon
+from vbdsqn_jax.envs.lunar_lander.bodies import HULL, LEG0, LOCAL_CENTER, N_BODIES, Sweep, Sweeps, body_sweep, origin
+from vbdsqn_jax.envs.lunar_lander.collide import BODY_SHAPES, HULL as HULL_SHAPE, LEG as LEG_SHAPE, collide_edge_polygon, slot_pools
 from vbdsqn_jax.envs.lunar_lander.contact import Slots
 from vbdsqn_jax.envs.lunar_lander.island import solve_toi
 from vbdsqn_jax.envs.lunar_lander.pairs import (
@@ -273,48 +273,31 @@ def toi_resolve(st: ToiLoop, idx, ok, need, toi_state, toi_t, velocity_iteration
 def toi_loop_batch(st: ToiLoop, velocity_iterations: int, capacity=None) -> ToiLoop:
     """The TOI loop of a batch of worlds (leading axis N), paying for busy ones.
 
-    Each turn gathers up to `capacity` worlds whose loop goes on, computes the times
-    of impact their turn needs (only the uncached ones, pair by pair, on a pool of
-    pairs: `lanes.where_lanes`), resolves the turn of each, and scatters them back.
-    Every world goes through the same turns as in `toi_event`'s loop.
+    The worlds whose loop goes on are gathered, up to `capacity` at a time
+    (`lanes.while_lanes`); each turn computes the times of impact the busy ones need
+    (only the uncached ones, pair by pair, on a pool of pairs: `lanes.where_lanes`) and
+    resolves their turn. Every world goes through the same turns as in `toi_event`'s
+    loop.
     """
     n = jax.tree.leaves(st)[0].shape[0]
     kw = capacity or lanes.default_capacity(n)
 
-    def shape_tois(shape, sub: ToiLoop, idx, need, bodies):
-        # Flatten (world, body, slot) for the bodies sharing `shape`.
-        nb = len(bodies)
-        e = sub.edges[jnp.arange(kw)[:, None, None], idx[:, bodies]]  # [kw, nb, 2, 4]
-        sw = jax.vmap(lambda s: jax.tree.map(
-            lambda *x: jnp.repeat(jnp.stack(x), 2, axis=0),
-            *[body_sweep(s, b) for b in bodies]))(sub.sweep)
-        flat = lambda x: x.reshape((kw * nb * 2,) + x.shape[2:])  # noqa: E731
-        default = (
-            jnp.full((kw * nb * 2,), TOI_SEPARATED, jnp.int32),
-            jnp.ones((kw * nb * 2,), jnp.float32),
-        )
-        state, t = lanes.where_lanes(
-            need[:, bodies].reshape(-1),
-            lambda ed, swp: time_of_impact(shape, ed, swp),
-            (e.reshape(-1, 4), jax.tree.map(flat, sw)),
-            default,
-        )
-        return state.reshape(kw, nb, 2), t.reshape(kw, nb, 2)
+    lc = jnp.asarray(np.stack(LOCAL_CENTER))  # [NB, 2]
 
-    def turn(st):
-        pending = jax.vmap(toi_pending)(st)
-        idx_w, valid_w = lanes._compact(pending, kw)
-        sub = lanes._gather(st, idx_w)
-        busy = jax.vmap(toi_pending)(sub) & valid_w
+    def slot_tois(sub: ToiLoop, idx, need):
+        # Each (world, body, slot) entry: the slot's edge and the body's sweep.
+        per_slot = lambda x: jnp.broadcast_to(x[:, :, None], x.shape[:2] + (2,) + x.shape[2:])  # noqa: E731
+        e = sub.edges[jnp.arange(kw)[:, None, None], idx]  # [kw, NB, 2, 4]
+        sw = Sweep(per_slot(jnp.broadcast_to(lc, (kw, NB, 2))), *map(per_slot, sub.sweep))
+        return slot_pools(
+            lambda shape, ed, swp: time_of_impact(shape, ed, swp), need, (e, sw),
+            lambda m: (jnp.full((m,), TOI_SEPARATED, jnp.int32), jnp.ones((m,), jnp.float32)),
+        )
+
+    def turn(sub: ToiLoop, busy):
         idx, ok, need = jax.vmap(toi_candidates)(sub)
         need = need & busy[:, None, None]
-        hull_s, hull_t = shape_tois(HULL_SHAPE, sub, idx, need, [HULL])
-        legs_s, legs_t = shape_tois(LEG_SHAPE, sub, idx, need, [LEG0, LEG1])
-        toi_s = jnp.concatenate([hull_s, legs_s], axis=1)
-        toi_t = jnp.concatenate([hull_t, legs_t], axis=1)
-        new = jax.vmap(
-            lambda *a: toi_resolve(*a, velocity_iterations)
-        )(sub, idx, ok, need, toi_s, toi_t)
-        return lanes._scatter(st, idx_w, lanes._select(busy, new, sub))
+        toi_s, toi_t = slot_tois(sub, idx, need)
+        return jax.vmap(lambda *a: toi_resolve(*a, velocity_iterations))(sub, idx, ok, need, toi_s, toi_t)
 
-    return jax.lax.while_loop(lambda st: jnp.any(jax.vmap(toi_pending)(st)), turn, st)
+    return lanes.while_lanes(toi_pending, turn, st, kw, batched_body=True)

@@ -31,8 +31,15 @@ import numpy as np
 
 from vbdsqn_jax import lanes
 from vbdsqn_jax.envs.lunar_lander import constants as C
-from vbdsqn_jax.envs.lunar_lander.bodies import HULL, LEG0, LEG1, N_BODIES, Bodies, Sweeps, origin
-from vbdsqn_jax.envs.lunar_lander.collide import HULL as HULL_SHAPE, LEG as LEG_SHAPE, Manifold, collide_edge_polygon, empty_manifold
+from vbdsqn_jax.envs.lunar_lander.bodies import N_BODIES, Bodies, Sweeps, origin
+from vbdsqn_jax.envs.lunar_lander.collide import (
+    HULL as HULL_SHAPE,
+    LEG as LEG_SHAPE,
+    Manifold,
+    collide_edge_polygon,
+    empty_manifold,
+    slot_pools,
+)
 from vbdsqn_jax.envs.lunar_lander.continuous import ToiLoop, start_toi_loop, toi_event, toi_loop_batch, toi_pending
 from vbdsqn_jax.envs.lunar_lander.island import solve_island
 from vbdsqn_jax.envs.lunar_lander.joint import Joints
@@ -106,21 +113,12 @@ def _slot_manifolds_batch(bodies: Bodies, edges, idx, ok) -> Manifold:
     s, c, px, py = jax.vmap(jax.vmap(origin))(
         jnp.broadcast_to(jnp.arange(NB), (n, NB)), bodies.c[..., 0], bodies.c[..., 1], bodies.a
     )
-    xf = jnp.stack([s, c, px, py], -1)  # [N, NB, 4]
+    xf = jnp.broadcast_to(jnp.stack([s, c, px, py], -1)[:, :, None], (n, NB, 2, 4))
     e = edges[jnp.arange(n)[:, None, None], idx]  # [N, NB, 2, 4]
-    out = []
-    for shape, bodies_ in ((HULL_SHAPE, [HULL]), (LEG_SHAPE, [LEG0, LEG1])):
-        nb = len(bodies_)
-        flat_e = e[:, bodies_].reshape(-1, 4)
-        flat_xf = jnp.repeat(xf[:, bodies_], 2, axis=1).reshape(-1, 4)
-        m = lanes.where_lanes(
-            ok[:, bodies_].reshape(-1),
-            lambda ed, x, shape=shape: collide_edge_polygon(shape, ed, x[0], x[1], x[2], x[3]),
-            (flat_e, flat_xf),
-            empty_manifold((n * nb * 2,)),
-        )
-        out.append(jax.tree.map(lambda x, nb=nb: x.reshape((n, nb, 2) + x.shape[1:]), m))
-    return jax.tree.map(lambda h, l: jnp.concatenate([h, l], axis=1), *out)
+    return slot_pools(
+        lambda shape, ed, x: collide_edge_polygon(shape, ed, x[0], x[1], x[2], x[3]),
+        ok, (e, xf), lambda m: empty_manifold((m,)),
+    )
 
 
 def _collide_begin(world: World, edges):

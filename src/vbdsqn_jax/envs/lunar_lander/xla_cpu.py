@@ -17,21 +17,20 @@ BARRIER = jax.lax.optimization_barrier
 
 
 def fused_outputs(*outs):
-    """Materialize several f32 values computed from shared work in one XLA:CPU loop.
+    """Materialize several values computed from shared work in one XLA:CPU loop.
 
-    XLA:CPU gives every output of a computation its own loop (separate fusions, or one
-    loop per operand of a concatenate) and recomputes the shared producers in each: a
-    contact solve with 7 outputs ran ~45x slower than with one. A variadic reduce over
-    a dummy axis of size 2 (each value paired with 0) is a single loop with several
-    outputs, and its element cache computes the shared chain once. x + 0 == x exactly.
+    A variadic reduce over a dummy axis of size 2 (each value paired with 0) is a
+    single loop with several outputs, and its element cache computes the shared chain
+    once. x + 0 == x exactly (f32, int32).
     """
     ops = tuple(jnp.stack([o, jnp.zeros_like(o)]) for o in outs)
-    zeros = tuple(jnp.zeros((), jnp.float32) for _ in outs)
+    zeros = tuple(jnp.zeros((), o.dtype) for o in outs)
     return jax.lax.reduce(ops, zeros, lambda a, b: tuple(x + y for x, y in zip(a, b)), (0,))
 
 
 def fuse_tree(tree):
-    """fused_outputs for a pytree of small arrays (any shapes, f32/int32/bool)."""
+    """`fused_outputs` for a pytree of small arrays (any shapes, f32/int32/bool): every
+    element becomes one output of the same loop."""
     leaves, treedef = jax.tree.flatten(tree)
     scalars, meta = [], []
     for leaf in leaves:
@@ -41,9 +40,7 @@ def fuse_tree(tree):
         flat = flat.reshape(-1)
         meta.append((leaf.shape, dt, flat.shape[0]))
         scalars.extend(flat[i] for i in range(flat.shape[0]))
-    ops = tuple(jnp.stack([x, jnp.zeros_like(x)]) for x in scalars)
-    zeros = tuple(jnp.zeros((), x.dtype) for x in scalars)
-    red = jax.lax.reduce(ops, zeros, lambda a, b: tuple(x + y for x, y in zip(a, b)), (0,))
+    red = fused_outputs(*scalars)
     out, i = [], 0
     for shape, dt, n in meta:
         v = jnp.stack(red[i : i + n]).reshape(shape) if n else jnp.zeros(shape, dt)
