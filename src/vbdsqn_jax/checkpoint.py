@@ -1,15 +1,22 @@
 """Checkpoints: the full training state and the records gathered so far, in one file.
 
-Written atomically: to a temporary name in the same directory, flushed and fsynced,
-then renamed over the old one, so a crash mid-write leaves the previous checkpoint
-intact. Restoring rebuilds the pytree from the experiment's own structure, so a
-checkpoint from another config is refused instead of silently misread.
+Written atomically: to a unique temporary name in the same directory, flushed and
+fsynced, then renamed over the old one, whose previous version is kept beside it
+(`checkpoint.prev.npz`), so neither a crash mid-write nor a file damaged later leaves
+a run without a readable checkpoint. Restoring rebuilds the pytree from the
+experiment's own structure, so a checkpoint from another config is refused instead of
+silently misread; the config it was written with is stored too, so a resume can say
+what was edited since.
 """
 
 from __future__ import annotations
 
 import os
+import secrets
+import zipfile
 from pathlib import Path
+
+import yaml
 
 import jax
 import jax.numpy as jnp
@@ -25,6 +32,20 @@ FORMAT_VERSION = 1
 
 class CheckpointError(ValueError):
     """A checkpoint is missing, unreadable or does not belong to this experiment."""
+
+
+class CorruptCheckpoint(CheckpointError):
+    """The checkpoint file cannot be read (truncated, empty, not a checkpoint)."""
+
+    def __init__(self, path: Path, reason: str):
+        self.path, self.reason = path, reason
+        super().__init__(f"{path}: the checkpoint cannot be read ({reason}).")
+
+
+def previous(path: str | Path) -> Path:
+    """Where the checkpoint before `path`'s latest write is kept."""
+    path = Path(path)
+    return path.with_name(f"{path.stem}.prev{path.suffix}")
 
 
 def _is_key(x) -> bool:
@@ -43,17 +64,39 @@ def save(path: str | Path, runner: Runner) -> None:
         arrays[f"records/{name}"] = value
     arrays["meta/format"] = np.asarray(FORMAT_VERSION)
     arrays["meta/env_step"] = np.asarray(runner.env_step)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    arrays["meta/config"] = np.asarray(yaml.safe_dump(runner.config.to_dict(), sort_keys=False))
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}")
     try:
         with open(tmp, "wb") as f:
             np.savez(f, **arrays)
             f.flush()
             os.fsync(f.fileno())
+        if path.exists():
+            os.replace(path, previous(path))
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
     _fsync_dir(path.parent)
+
+
+def _read(path: Path) -> dict[str, np.ndarray]:
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            arrays = {k: data[k] for k in data.files}
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as err:
+        raise CorruptCheckpoint(path, f"{type(err).__name__}: {err}") from None
+    if int(arrays.get("meta/format", -1)) != FORMAT_VERSION:
+        raise CorruptCheckpoint(path, "unsupported checkpoint format")
+    return arrays
+
+
+def saved_config(path: str | Path) -> dict | None:
+    """The config (as a dict) the checkpoint at `path` was written with; None for a
+    checkpoint from before configs were stored in it."""
+    arrays = _read(Path(path))
+    text = arrays.get("meta/config")
+    return None if text is None else yaml.safe_load(str(text))
 
 
 def _fsync_dir(directory: Path) -> None:
@@ -74,13 +117,7 @@ def restore(path: str | Path, config: Config) -> Runner:
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"{path}: no checkpoint file.")
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            arrays = {k: data[k] for k in data.files}
-    except (OSError, ValueError) as err:
-        raise CheckpointError(f"{path}: the checkpoint cannot be read ({err}).") from None
-    if int(arrays.get("meta/format", -1)) != FORMAT_VERSION:
-        raise CheckpointError(f"{path}: unsupported checkpoint format.")
+    arrays = _read(path)
 
     experiment = Experiment(config)
     template = jax.eval_shape(experiment.init)
@@ -103,3 +140,26 @@ def restore(path: str | Path, config: Config) -> Runner:
     state = experiment.place(jax.tree.unflatten(treedef, leaves))
     records = Records.from_dict({k.split("/", 1)[1]: v for k, v in arrays.items() if k.startswith("records/")})
     return Runner(config, state=state, records=records, experiment=experiment)
+
+
+def restore_latest(path: str | Path, config: Config) -> tuple[Runner, Path, str | None]:
+    """Restores from `path`, or from the previous checkpoint if `path` cannot be read.
+
+    Returns (runner, the file used, a sentence about the fallback or None). Raises
+    CheckpointError when neither file gives a checkpoint of this config.
+    """
+    path = Path(path)
+    try:
+        return restore(path, config), path, None
+    except CorruptCheckpoint as err:
+        prev = previous(path)
+        if not prev.is_file():
+            raise CheckpointError(f"{path}: the checkpoint cannot be read ({err.reason}) and there is no "
+                                  "previous one to fall back to; rerun with --force to start the run over.") from None
+        runner = restore(prev, config)
+        # Set the damaged file aside, so the next save does not keep it as "previous".
+        aside = path.with_name(f"{path.stem}.corrupt{path.suffix}")
+        os.replace(path, aside)
+        note = (f"{path.name} cannot be read ({err.reason}) and was moved to {aside.name}; continuing from "
+                f"the previous checkpoint, {prev.name}, one chunk earlier.")
+        return runner, prev, note

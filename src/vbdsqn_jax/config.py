@@ -139,8 +139,26 @@ FIELDS: dict[str, dataclasses.Field] = {f.name: f for f in dataclasses.fields(Co
 _HINTS = typing.get_type_hints(Config)
 
 
+INT32_MAX = 2**31 - 1  # integer keys become int32 leaves or array dimensions
+_INT_FIELDS = tuple(
+    name for name, hint in _HINTS.items()
+    if hint is int or typing.get_args(hint) in ((int, type(None)), (int, ...))
+)
+
+
 def _fail(source: str, message: str) -> typing.NoReturn:
     raise ConfigError(f"{source}: {message}")
+
+
+def cut(text: str, limit: int = 60) -> str:
+    """text, cut to `limit` characters: error messages echo what a user wrote, never a
+    whole 100 kB string."""
+    return text if len(text) <= limit else f"{text[: limit - 1]}…"
+
+
+def show(value: Any, limit: int = 60) -> str:
+    """repr(value), cut to `limit` characters."""
+    return cut(repr(value), limit)
 
 
 def validate(config: Config, source: str = "config") -> None:
@@ -149,14 +167,21 @@ def validate(config: Config, source: str = "config") -> None:
 
     def need(ok: bool, key: str, allowed: str) -> None:
         if not ok:
-            _fail(source, f"`{key}` is {getattr(c, key)!r}, but it must be {allowed}.")
+            _fail(source, f"`{key}` is {show(getattr(c, key))}, but it must be {allowed}.")
 
+    # Every integer is held as an int32 (a traced counter or an array dimension): a
+    # larger value would wrap silently.
+    for key in _INT_FIELDS:
+        values = getattr(c, key)
+        for v in values if isinstance(values, tuple) else (values,):
+            if v is not None and not -INT32_MAX <= v <= INT32_MAX:
+                _fail(source, f"`{key}` is {show(v)}, but it must be at most {INT32_MAX:,} in size (it is stored as a 32-bit integer).")
     if c.env not in envs.names():
-        _fail(source, f"unknown env {c.env!r}; valid envs are: {', '.join(envs.names())}.")
+        _fail(source, f"unknown env {show(c.env)}; valid envs are: {', '.join(envs.names())}.")
     need(len(c.algorithms) > 0, "algorithms", "a non-empty list")
     for name in c.algorithms:
         if name not in ALGORITHMS:
-            _fail(source, f"unknown algorithm {name!r} in `algorithms`; valid algorithms are: {', '.join(ALGORITHMS)}.")
+            _fail(source, f"unknown algorithm {show(name)} in `algorithms`; valid algorithms are: {', '.join(ALGORITHMS)}.")
     need(len(set(c.algorithms)) == len(c.algorithms), "algorithms", "a list without repeats")
     need(c.seeds >= 1, "seeds", "at least 1")
     need(c.seed >= 0, "seed", "a non-negative integer")
@@ -190,6 +215,21 @@ def validate(config: Config, source: str = "config") -> None:
     need(c.matmul_dtype in MATMUL_DTYPES, "matmul_dtype", f"one of {', '.join(MATMUL_DTYPES)}")
     need(c.init in INITS, "init", f"one of {', '.join(INITS)}")
     need(c.devices >= 0, "devices", "a non-negative integer (0 = every local device)")
+    if c.eval_every_episodes == 0 and c.eval_every_steps == 0 and not c.eval_final:
+        _fail(source, "every evaluation is off (eval_every_episodes: 0, eval_every_steps: 0, eval_final: false); "
+                      "turn at least one on, the results are the evaluations.")
+
+
+def warnings_for(config: Config) -> list[str]:
+    """Settings that are valid but rarely meant, as sentences for the user."""
+    c = config
+    out = []
+    if c.total_steps <= c.learning_starts:
+        out.append(f"total_steps ({c.total_steps:,}) is not above learning_starts ({c.learning_starts:,}): "
+                   "the runs will never update their networks.")
+    if c.eps_start < c.eps_end:
+        out.append(f"eps_start ({c.eps_start}) is below eps_end ({c.eps_end}): exploration will grow during training.")
+    return out
 
 
 # ---------------------------------------------------------------------------------
@@ -224,12 +264,12 @@ def _coerce(key: str, value: Any, hint: Any, source: str) -> Any:
         if isinstance(value, str) and item is str:
             value = [value]
         if not isinstance(value, (list, tuple)):
-            _fail(source, f"`{key}` must be a list of {item.__name__}, not {value!r}.")
+            _fail(source, f"`{key}` must be a list of {item.__name__}, not {show(value)}.")
         return tuple(_coerce(f"{key}[{i}]", v, item, source) for i, v in enumerate(value))
     if hint is bool:
         if isinstance(value, bool):
             return value
-        _fail(source, f"`{key}` must be true or false, not {value!r}.")
+        _fail(source, f"`{key}` must be true or false, not {show(value)}.")
     if hint is int:
         if isinstance(value, str) and _is_number_string(value):
             value = float(value)
@@ -237,17 +277,17 @@ def _coerce(key: str, value: Any, hint: Any, source: str) -> Any:
             value = int(value)
         if isinstance(value, int) and not isinstance(value, bool):
             return value
-        _fail(source, f"`{key}` must be an integer, not {value!r}.")
+        _fail(source, f"`{key}` must be an integer, not {show(value)}.")
     if hint is float:
         if isinstance(value, str) and _is_number_string(value):
             value = float(value)
         if isinstance(value, (int, float)) and not isinstance(value, bool):
             return float(value)
-        _fail(source, f"`{key}` must be a number, not {value!r}.")
+        _fail(source, f"`{key}` must be a number, not {show(value)}.")
     if hint is str:
         if isinstance(value, str):
             return value
-        _fail(source, f"`{key}` must be a string, not {value!r}.")
+        _fail(source, f"`{key}` must be a string, not {show(value)}.")
     raise TypeError(f"unsupported field type {hint!r} for {key}")
 
 
@@ -281,13 +321,13 @@ def parse_overrides(pairs: Sequence[str]) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for pair in pairs:
         if "=" not in pair:
-            _fail("--set", f"`{pair}` is not of the form key=value.")
+            _fail("--set", f"`{cut(pair)}` is not of the form key=value.")
         key, text = pair.split("=", 1)
         key = key.strip()
         try:
             out[key] = yaml.safe_load(text) if text.strip() else None
         except yaml.YAMLError:
-            _fail("--set", f"the value of `{key}` is not valid YAML: {text!r}.")
+            _fail("--set", f"the value of `{key}` is not valid YAML: {show(text)}.")
     return out
 
 
@@ -301,12 +341,14 @@ def load(path: str | Path, overrides: Sequence[str] = ()) -> Config:
     if not path.is_file():
         _fail(source, "no such config file.")
     try:
-        values = yaml.safe_load(path.read_text()) or {}
+        values = yaml.safe_load(path.read_text())
     except yaml.YAMLError as err:
         mark = getattr(err, "problem_mark", None)
         where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
         problem = getattr(err, "problem", None) or "cannot be parsed"
         _fail(source, f"malformed YAML{where}: {problem}.")
+    if values is None or (isinstance(values, Mapping) and not values):
+        _fail(source, "the file has no keys; a config names at least its `env` (see configs/).")
     if isinstance(values, Mapping) and "name" not in values:
         values = {"name": path.stem, **values}
     config = from_dict(values, source)

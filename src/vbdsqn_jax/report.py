@@ -304,7 +304,7 @@ class _Report:
             colors = _tau_colors(self.taus)
             for tau in sorted(self.taus):
                 rows = vb[np.isclose(vb["tau"], tau)]
-                x, values, _ = stats.align_on(rows, "env_step", "beta")
+                x, values = stats.align_on_chunks(rows, "beta")
                 if values.shape[1]:
                     _plot(ax, Curve(x, values, self.ci, self.rng()), colors[tau], f"τ = {tau:g}")
                     ax.plot(x, values.mean(0), "o", color=colors[tau], ms=3)
@@ -319,7 +319,7 @@ class _Report:
         main = _main_runs(self.c, d)
         for algo in self.algorithms:
             rows = main[main["algorithm"] == algo]
-            x, values, _ = stats.align_on(rows, "env_step", "q")
+            x, values = stats.align_on_chunks(rows, "q")
             if values.shape[1]:
                 _plot(ax2, Curve(x, values, self.ci, self.rng()), COLORS.get(algo, "gray"), _legend(self.c, algo))
         ax2.set_xlabel("env steps")
@@ -328,7 +328,10 @@ class _Report:
         ax2.legend(fontsize=9)
         ax2.grid(alpha=0.3)
         name = _finish(fig, self.dir / FIGURES / "diagnostics.png")
-        return [(name, f"Per chunk of {self.c.chunk_steps} env steps, averaged over the chunk's updates; {_band_text(self.ci)}.")]
+        return [(name, "One point per compiled chunk (at most "
+                       f"{self.c.chunk_steps:,} env steps; a chunk ends early when evaluations are due), "
+                       "averaged over the chunk's updates and placed at the chunk's mean env step over the "
+                       f"seeds; {_band_text(self.ci)}.")]
 
     def training_returns(self) -> list[tuple[str, str]]:
         ep = _main_runs(self.c, self.t.episodes)

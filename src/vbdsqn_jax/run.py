@@ -11,6 +11,7 @@ metrics, updates the progress bar and (in `vbdsqn_jax.sweep`) writes checkpoints
 
 from __future__ import annotations
 
+import os
 import time
 from typing import Callable
 
@@ -21,6 +22,40 @@ from tqdm.auto import tqdm
 from vbdsqn_jax.config import ALGORITHMS, Config
 from vbdsqn_jax.results import Records, Results
 from vbdsqn_jax.train import ChunkMetrics, Experiment, TrainState
+
+
+def _nbytes(tree) -> int:
+    total = 0
+    for leaf in jax.tree.leaves(tree):
+        if jax.dtypes.issubdtype(leaf.dtype, jax.dtypes.prng_key):
+            total += int(np.prod(leaf.shape)) * 8  # a threefry key is 2 x uint32
+        else:
+            total += int(np.prod(leaf.shape)) * np.dtype(leaf.dtype).itemsize
+    return total
+
+
+def estimate_memory(experiment: Experiment) -> int:
+    """Bytes the experiment holds while it trains, estimated without allocating.
+
+    The training state (replay buffers, parameters, optimizer and target networks,
+    evaluation snapshots, logs) plus the evaluation's lanes (environment state and
+    observation of every (run, slot, episode), three copies: the loop carry, its next
+    value and the sub-batch being stepped). XLA's temporaries come on top; they are
+    small next to the buffers.
+    """
+    c = experiment.config
+    state = _nbytes(jax.eval_shape(experiment.init))
+    lane = _nbytes(jax.eval_shape(lambda k: experiment.env.reset(k, experiment.env_params), jax.random.key(0)))
+    lanes = experiment.num_runs * c.eval_slots * c.eval_episodes
+    return state + 3 * lanes * lane
+
+
+def machine_memory() -> int | None:
+    """Physical memory in bytes, or None where the OS does not say."""
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return None
 
 
 class Runner:

@@ -255,6 +255,21 @@ def align_on(table: pd.DataFrame, x: str, y: str) -> tuple[np.ndarray, np.ndarra
     return wide_c.columns.to_numpy(dtype=float), wide_c.to_numpy(dtype=float), int((~complete).sum())
 
 
+def align_on_chunks(table: pd.DataFrame, y: str) -> tuple[np.ndarray, np.ndarray]:
+    """Pivots one group's per-chunk rows (one per run and chunk) to [seed, chunk].
+
+    Runs split over devices end their chunks at different env steps, so rows are
+    matched by chunk index (the k-th row of each run, in env-step order), and each
+    chunk is placed at its mean env step over the seeds.
+
+    Returns: xs [chunk] mean env steps, values [seed, chunk] (chunks every seed has).
+    """
+    t = table.sort_values(["seed", "env_step"]).assign(chunk=lambda d: d.groupby("seed").cumcount())
+    chunks, values, _ = align_on(t, "chunk", y)
+    xs = t.groupby("chunk")["env_step"].mean().reindex(chunks.astype(int)).to_numpy(dtype=float)
+    return xs, values
+
+
 def hold_last(steps, values, grid) -> np.ndarray:
     """Value of the latest evaluation at or before each grid step (NaN before the first).
 
