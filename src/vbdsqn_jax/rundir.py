@@ -33,6 +33,7 @@ EVALUATIONS = "evaluations.parquet"
 EPISODES = "episodes.parquet"
 DIAGNOSTICS = "diagnostics.parquet"
 TABLE_FILES = (EVALUATIONS, EPISODES, DIAGNOSTICS)
+POLICIES = "policies.npz"  # the final Q-network of every run (numpy), for re-scoring
 
 RUN_COLUMNS = ["run", "algorithm", "label", "tau", "seed"]
 COLUMNS = {
@@ -90,6 +91,36 @@ def save_tables(results, run_dir: str | Path) -> Path:
         frame = _to_arrow_ready(frame)
         _atomic_write(run_dir / name, lambda p, f=frame: f.to_parquet(p, index=False))
     return run_dir
+
+
+def save_policies(run_dir: str | Path, layers: list[tuple[np.ndarray, np.ndarray]]) -> Path:
+    """Writes the runs' final Q-networks: `layers` as from `networks.dense_layers` with
+    a leading [run] axis (kernel [run, in, out], bias [run, out]), input layer first."""
+    path = Path(run_dir) / POLICIES
+    arrays = {}
+    for i, (kernel, bias) in enumerate(layers):
+        arrays[f"layer{i}/kernel"] = np.asarray(kernel, np.float32)
+        arrays[f"layer{i}/bias"] = np.asarray(bias, np.float32)
+
+    def write(p: Path) -> None:
+        with open(p, "wb") as f:  # a file object: np.savez would append ".npz" to the name
+            np.savez(f, **arrays)
+
+    _atomic_write(path, write)
+    return path
+
+
+def load_policies(run_dir: str | Path) -> list[tuple[np.ndarray, np.ndarray]] | None:
+    """The layers `save_policies` wrote, or None when the run directory has none."""
+    path = Path(run_dir) / POLICIES
+    if not path.is_file():
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            n = len({k.split("/")[0] for k in data.files})
+            return [(data[f"layer{i}/kernel"], data[f"layer{i}/bias"]) for i in range(n)]
+    except (OSError, ValueError, KeyError, EOFError) as err:
+        raise RunDirError(f"{path}: cannot be read ({err}).") from None
 
 
 def load_tables(run_dir: str | Path) -> RunTables:

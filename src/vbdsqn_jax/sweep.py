@@ -28,13 +28,15 @@ from pathlib import Path
 from typing import IO, Sequence
 
 import jax
+import numpy as np
 import yaml
 
 from vbdsqn_jax import checkpoint
 from vbdsqn_jax.config import Config, ConfigError, load, warnings_for
 from vbdsqn_jax.run import Progress, Runner, estimate_memory, machine_memory
 from vbdsqn_jax.train import DeviceError, Experiment, use_cpu_cores
-from vbdsqn_jax.rundir import save_tables
+from vbdsqn_jax.networks import dense_layers
+from vbdsqn_jax.rundir import save_policies, save_tables
 
 CONFIG_FILE = "config.yaml"
 CHECKPOINT_FILE = "checkpoint.npz"
@@ -217,8 +219,16 @@ def _prepare(args) -> tuple[Config, Path, Runner | None, IO]:
     return config, run_dir, None, lock
 
 
+def final_policies(runner: Runner) -> list:
+    """The runs' final online Q-networks as numpy (kernel [run, in, out], bias [run, out])."""
+    n = runner.experiment.num_runs  # without the padding runs
+    params = jax.device_get(runner.state.params)
+    return [(np.asarray(k)[:n], np.asarray(b)[:n]) for k, b in dense_layers(params)]
+
+
 def _finish(run_dir: Path, runner: Runner, write_report: bool) -> None:
     save_tables(runner.results(), run_dir)
+    save_policies(run_dir, final_policies(runner))
     if write_report:
         from vbdsqn_jax import report  # matplotlib only when a report is wanted
 
