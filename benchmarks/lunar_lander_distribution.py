@@ -3,7 +3,7 @@
     python benchmarks/lunar_lander_distribution.py              # 2000 episodes a side
     python benchmarks/lunar_lander_distribution.py --episodes 400
 
-Issue 2's check 3 compares mean returns over 200 independent episodes a side; returns
+Fidelity check 3 compares mean returns over 200 independent episodes a side; returns
 have a standard deviation near 100, so the difference of two such means has a standard
 error near 10 and +-5 cannot be resolved there. This script runs the same comparison
 (our env from our own draws, gymnasium from `reset(seed=...)`, gymnasium's heuristic

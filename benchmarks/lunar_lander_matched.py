@@ -2,7 +2,7 @@
 
     python benchmarks/lunar_lander_matched.py     # ~5 minutes on 2 cores
 
-Issue 2's check 2 at 6x its size, on fresh draws (keys fold_in(777, batch)): gymnasium
+Fidelity check 2 at 6x its size, on fresh draws (keys fold_in(777, batch)): gymnasium
 is fed our terrain, initial force and dispersion draws, both envs run gymnasium's
 heuristic, and the script prints the (ours, gymnasium) outcome pairs (0 running,
 1 landed asleep, 2 crashed, 3 out of bounds, 4 time limit) and every episode whose

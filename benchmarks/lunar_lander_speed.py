@@ -103,7 +103,7 @@ def ours_speed(env, n_envs: int, steps: int, devices: int = 1, warmup: int = 300
 
 
 def fidelity(env, gym_cache: dict) -> dict:
-    """Issue 2's checks 1-3 for one env setting (same draws as the tests)."""
+    """The fidelity checks 1-3 for one env setting (same draws as the tests)."""
     roll = R.Rollout(env, chunk=100)
     res = {}
     # 1. free flight

@@ -1,4 +1,4 @@
-"""The trainer's fast paths compute what the plain paths compute (issue 5)."""
+"""The trainer's fast paths compute what the plain paths compute."""
 
 import chex
 import jax

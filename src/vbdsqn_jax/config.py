@@ -1,6 +1,6 @@
 """Experiment configuration: one frozen dataclass, loaded from YAML and validated.
 
-Defaults follow the paper (Section 3) where it speaks and `DESIGN.md` where it is
+Defaults follow the paper (Section 3) where it speaks and `docs/readings.md` where it is
 silent. Every user mistake raises `ConfigError` with one sentence that names the
 source, the key and what is allowed; the command-line tools print it and exit 2.
 """
@@ -26,7 +26,7 @@ class ConfigError(ValueError):
 
 @dataclasses.dataclass(frozen=True)
 class Algorithm:
-    """How one algorithm sets the shared mixed target (DESIGN.md's table).
+    """How one algorithm sets the shared mixed target (docs/readings.md's table).
 
     `y_off = max_weight · y_max + (1 − max_weight) · y_double`;
     `β = beta_dynamic · β_value_difference + (1 − beta_dynamic) · beta_constant`.

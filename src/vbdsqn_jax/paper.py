@@ -2,7 +2,7 @@
 
 Nothing here is measured by this library. The paper's LunarLander-v2 row is the
 reference for our LunarLander-v3 (gymnasium renamed the task; see
-`LUNAR_LANDER_NOTES.md`).
+`docs/readings.md`).
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """The trainer: every run of an experiment in one jit-compiled, vmapped program.
 
-Shape of the program (DESIGN.md):
+Shape of the program:
 
   Config ─► Static (shapes, loop lengths, env id, Python branches): jit's static arg
          └► HParams (traced leaves with a leading [run] axis: algorithm coefficients,
@@ -45,7 +45,7 @@ from vbdsqn_jax import envs, lanes, losses
 from vbdsqn_jax.config import ALGORITHMS, Config
 from vbdsqn_jax.networks import QNetwork, online_pair
 
-# Fast paths (benchmarks/README.md, issue 5). Read when a program is traced, so a
+# Fast paths (benchmarks/README.md). Read when a program is traced, so a
 # benchmark can A/B them; each computes what the plain path computes.
 # FUSED_ONLINE_PASS: Q(s; θ) and Q(s'; θ) in one forward pass over 2B rows, backward
 #   over the B rows of Q(s; θ) only (`networks.online_pair`).

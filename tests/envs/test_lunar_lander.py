@@ -1,6 +1,6 @@
 """LunarLander-v3: fidelity against gymnasium's Box2D env, API, robustness.
 
-The fidelity checks are issue 2's:
+The fidelity checks:
 1. free flight: |obs difference| <= 1e-4 over the first 100 steps (contact-free steps)
    for 20 seeds with random actions, same terrain / force / dispersion draws;
 2. through contact: gymnasium's heuristic on 100 matched episodes, outcome agrees on
@@ -138,7 +138,7 @@ def test_heuristic_matched_episodes(heuristic_run):
 def _compare_means(ours, gym, label):
     """Check 3's statistic. Returns have a standard deviation of ~100 (heuristic:
     land/crash mixture; random: crash speed), so with 200 independent episodes a side
-    the difference of means has a standard error of ~10: the issue's +-5 is inside the
+    the difference of means has a standard error of ~10: a fixed +-5 is inside the
     sampling noise and a faithful port misses it about half the time. The test asserts
     the difference is within 3 standard errors (a 99.7% test of equal means) and
     reports whether +-5 held; the draws themselves are checked exactly below, and
