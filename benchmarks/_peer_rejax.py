@@ -1,6 +1,6 @@
 """rejax 0.1.3 DQN, run by peers.py inside its own venv (rejax needs gymnax 0.0.9).
 
-Set up as the issue asks: `DQN.create`, then the 64x64 swish agent swapped for the
+Set up for a like-for-like comparison: `DQN.create`, then the 64x64 swish agent swapped for the
 paper's 2x100 ReLU, vanilla DQN target (ddqn=False), hard target copy every 300 steps
 (polyak=0 with target_update_freq=300), runs vmapped with `jax.vmap(algo.train)`.
 rejax's `max_grad_norm` feeds `optax.clip`, which clips each gradient *element* at 10;
