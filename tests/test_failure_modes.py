@@ -52,10 +52,12 @@ def test_an_out_of_range_seed_exits_2_and_leaves_no_directory(tmp_path, capsys):
 # -- 2. a config that cannot produce results ----------------------------------------
 
 
-def test_all_evaluation_off_is_refused_up_front():
-    with pytest.raises(ConfigError, match="every evaluation is off"):
-        Config(eval_every_episodes=0, eval_every_steps=0, eval_final=False)
-    Config(eval_every_episodes=0, eval_every_steps=0, eval_final=True)  # a final evaluation is enough
+def test_all_evaluation_off_is_refused_up_front(tmp_path, capsys):
+    out = tmp_path / "run"
+    code, err = run_cli([SMOKE, "--set", "eval_every_episodes=0", "eval_final=false", "--out", out], capsys)
+    assert code == 2 and "every evaluation is off" in err and not out.exists()
+    # The library still trains without evaluations (benchmarks do); the sweep needs them.
+    Config(eval_every_episodes=0, eval_every_steps=0, eval_final=False)
 
 
 # -- 3. checkpoints -----------------------------------------------------------------

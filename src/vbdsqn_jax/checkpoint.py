@@ -52,18 +52,28 @@ def _is_key(x) -> bool:
     return hasattr(x, "dtype") and jnp.issubdtype(x.dtype, jax.dtypes.prng_key)
 
 
+def _local(x) -> np.ndarray:
+    """This process's part of a state leaf: all of it in a single process; with
+    `jax.distributed`, the runs on this process's devices, in run order."""
+    x = jax.random.key_data(x) if _is_key(x) else x
+    if x.is_fully_addressable:
+        return np.asarray(jax.device_get(x))
+    shards = sorted(x.addressable_shards, key=lambda sh: sh.index[0].start or 0)
+    return np.concatenate([np.asarray(sh.data) for sh in shards])
+
+
 def save(path: str | Path, runner: Runner) -> None:
-    """Writes the runner's state and records to `path` atomically."""
+    """Writes the runner's state and records to `path` atomically. With several
+    processes each writes its own file, holding the runs of its devices."""
     path = Path(path)
     leaves = jax.tree.leaves(runner.state)
-    arrays = {
-        f"state/{i:05d}": np.asarray(jax.random.key_data(x) if _is_key(x) else x)
-        for i, x in enumerate(jax.device_get(leaves))
-    }
+    arrays = {f"state/{i:05d}": _local(x) for i, x in enumerate(leaves)}
     for name, value in runner.records.to_dict().items():
         arrays[f"records/{name}"] = value
     arrays["meta/format"] = np.asarray(FORMAT_VERSION)
     arrays["meta/env_step"] = np.asarray(runner.env_step)
+    # Env steps of all runs together: the same in every process's file at the same chunk.
+    arrays["meta/progress"] = np.asarray(int(runner.env_steps.sum()), np.int64)
     arrays["meta/config"] = np.asarray(yaml.safe_dump(runner.config.to_dict(), sort_keys=False))
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}")
     try:
@@ -91,6 +101,16 @@ def _read(path: Path) -> dict[str, np.ndarray]:
     return arrays
 
 
+def progress(path: str | Path) -> int | None:
+    """How far the checkpoint at `path` is (env steps of all runs), None if it cannot
+    be read; with several processes, files at the same chunk give the same number."""
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            return int(data["meta/progress"]) if "meta/progress" in data.files else None
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile):
+        return None
+
+
 def saved_config(path: str | Path) -> dict | None:
     """The config (as a dict) the checkpoint at `path` was written with; None for a
     checkpoint from before configs were stored in it."""
@@ -113,7 +133,8 @@ def _fsync_dir(directory: Path) -> None:
 
 
 def restore(path: str | Path, config: Config) -> Runner:
-    """A Runner for `config` continuing from the checkpoint at `path`."""
+    """A Runner for `config` continuing from the checkpoint at `path` (with
+    `jax.distributed`, this process's file)."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"{path}: no checkpoint file.")
@@ -125,18 +146,20 @@ def restore(path: str | Path, config: Config) -> Runner:
     stored = sorted(k for k in arrays if k.startswith("state/"))
     if len(stored) != len(template_leaves):
         raise CheckpointError(f"{path}: the checkpoint does not match this config's training state.")
+    processes = jax.process_count()
     leaves = []
     for name, spec in zip(stored, template_leaves):
         value = arrays[name]
+        want = (spec.shape[0] // processes, *spec.shape[1:])  # this process's runs
         if _is_key(spec):
-            leaf = jax.random.wrap_key_data(jnp.asarray(value))
-            ok = leaf.shape == spec.shape
+            ok = value.shape[: len(want)] == want
         else:
-            leaf = jnp.asarray(value)
-            ok = leaf.shape == spec.shape and leaf.dtype == spec.dtype
+            ok = value.shape == want and value.dtype == spec.dtype
         if not ok:
             raise CheckpointError(f"{path}: the checkpoint does not match this config's training state.")
-        leaves.append(leaf)
+        if processes > 1:  # this process's runs become its part of the global array
+            value = jax.make_array_from_process_local_data(experiment.sharding, value, (spec.shape[0], *value.shape[1:]))
+        leaves.append(jax.random.wrap_key_data(value) if _is_key(spec) else jnp.asarray(value) if processes == 1 else value)
     state = experiment.place(jax.tree.unflatten(treedef, leaves))
     records = Records.from_dict({k.split("/", 1)[1]: v for k, v in arrays.items() if k.startswith("records/")})
     return Runner(config, state=state, records=records, experiment=experiment)

@@ -215,9 +215,12 @@ def validate(config: Config, source: str = "config") -> None:
     need(c.matmul_dtype in MATMUL_DTYPES, "matmul_dtype", f"one of {', '.join(MATMUL_DTYPES)}")
     need(c.init in INITS, "init", f"one of {', '.join(INITS)}")
     need(c.devices >= 0, "devices", "a non-negative integer (0 = every local device)")
-    if c.eval_every_episodes == 0 and c.eval_every_steps == 0 and not c.eval_final:
-        _fail(source, "every evaluation is off (eval_every_episodes: 0, eval_every_steps: 0, eval_final: false); "
-                      "turn at least one on, the results are the evaluations.")
+
+
+def evaluates(config: Config) -> bool:
+    """Whether the config evaluates at all (the sweep's tables and report need it;
+    training alone, e.g. for a benchmark, does not)."""
+    return bool(config.eval_every_episodes or config.eval_every_steps or config.eval_final)
 
 
 def warnings_for(config: Config) -> list[str]:

@@ -160,7 +160,7 @@ class Results:
         frame["loss"] = np.asarray(r.diag_loss, dtype=float)
         frame["beta"] = np.asarray(r.diag_beta, dtype=float)
         frame["q"] = np.asarray(r.diag_q, dtype=float)
-        return frame
+        return frame.sort_values(["run", "env_step"], kind="stable").reset_index(drop=True)
 
     # -- padded arrays ----------------------------------------------------------------
 

@@ -21,7 +21,7 @@ from tqdm.auto import tqdm
 
 from vbdsqn_jax.config import ALGORITHMS, Config
 from vbdsqn_jax.results import Records, Results
-from vbdsqn_jax.train import ChunkMetrics, Experiment, TrainState
+from vbdsqn_jax.train import ChunkMetrics, Experiment, TrainState, to_host
 
 
 def _nbytes(tree) -> int:
@@ -73,12 +73,14 @@ class Runner:
         self.state = self.experiment.init() if state is None else state
         self.records = Records() if records is None else records
         self.compile_seconds: float | None = None
+        self._env_steps = self.experiment.env_steps(self.state)
 
     @property
     def env_steps(self) -> np.ndarray:
         """[run] env steps done by each run (runs on different devices may differ
-        between chunks; all reach total_steps)."""
-        return self.experiment.env_steps(self.state)
+        between chunks; all reach total_steps). Read once per chunk, so with several
+        processes reading it involves no communication."""
+        return self._env_steps
 
     @property
     def env_step(self) -> int:
@@ -95,9 +97,10 @@ class Runner:
         start = time.perf_counter()
         self.state, metrics = self.experiment.run_chunk(self.state)
         n = self.experiment.num_runs  # drop the padding runs, if any
-        metrics = jax.tree.map(lambda x: np.asarray(x)[:n], jax.device_get(metrics))
+        metrics = jax.tree.map(lambda x: np.asarray(x)[:n], to_host(metrics))
         if first:
             self.compile_seconds = time.perf_counter() - start
+        self._env_steps = self.experiment.env_steps(self.state)
         self.records.add_chunk(metrics, self.env_steps)
         return metrics
 

@@ -93,10 +93,10 @@ def save_tables(results, run_dir: str | Path) -> Path:
     return run_dir
 
 
-def save_policies(run_dir: str | Path, layers: list[tuple[np.ndarray, np.ndarray]]) -> Path:
+def save_policies(run_dir: str | Path, layers: list[tuple[np.ndarray, np.ndarray]], name: str = POLICIES) -> Path:
     """Writes the runs' final Q-networks: `layers` as from `networks.dense_layers` with
     a leading [run] axis (kernel [run, in, out], bias [run, out]), input layer first."""
-    path = Path(run_dir) / POLICIES
+    path = Path(run_dir) / name
     arrays = {}
     for i, (kernel, bias) in enumerate(layers):
         arrays[f"layer{i}/kernel"] = np.asarray(kernel, np.float32)
@@ -110,9 +110,9 @@ def save_policies(run_dir: str | Path, layers: list[tuple[np.ndarray, np.ndarray
     return path
 
 
-def load_policies(run_dir: str | Path) -> list[tuple[np.ndarray, np.ndarray]] | None:
+def load_policies(run_dir: str | Path, name: str = POLICIES) -> list[tuple[np.ndarray, np.ndarray]] | None:
     """The layers `save_policies` wrote, or None when the run directory has none."""
-    path = Path(run_dir) / POLICIES
+    path = Path(run_dir) / name
     if not path.is_file():
         return None
     try:

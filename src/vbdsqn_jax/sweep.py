@@ -17,6 +17,7 @@ continues bit-identically to an uninterrupted run.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import fcntl
 import json
 import os
@@ -32,9 +33,9 @@ import numpy as np
 import yaml
 
 from vbdsqn_jax import checkpoint
-from vbdsqn_jax.config import Config, ConfigError, load, warnings_for
+from vbdsqn_jax.config import Config, ConfigError, evaluates, load, warnings_for
 from vbdsqn_jax.run import Progress, Runner, estimate_memory, machine_memory
-from vbdsqn_jax.train import DeviceError, Experiment, use_cpu_cores
+from vbdsqn_jax.train import DeviceError, Experiment, to_host, use_cpu_cores
 from vbdsqn_jax.networks import dense_layers
 from vbdsqn_jax.rundir import save_policies, save_tables
 
@@ -70,9 +71,39 @@ def build_parser() -> argparse.ArgumentParser:
                    help="overwrite an existing run directory; start an experiment larger than the memory check allows")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--no-report", action="store_true", help="write the tables but not report.md and figures")
+    p.add_argument("--distributed", action="store_true",
+                   help="one of several processes (jax.distributed: JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES, "
+                        "JAX_PROCESS_ID, or SLURM / Open MPI); each trains its block of runs, process 0 writes the results")
     # For tests: behave as if Ctrl-C arrived after this many chunks.
     p.add_argument("--stop-after-chunks", type=int, default=None, help=argparse.SUPPRESS)
     return p
+
+
+@dataclasses.dataclass(frozen=True)
+class Layout:
+    """Which process this is and the run-directory files it owns: a single process
+    owns checkpoint.npz and .lock, process i of several checkpoint.p{i}.npz and
+    .lock.p{i}; process 0 writes everything else."""
+
+    index: int = 0
+    count: int = 1
+
+    def _name(self, name: str) -> str:
+        if self.count == 1:
+            return name
+        stem, dot, ext = name.partition(".") if not name.startswith(".") else (name, "", "")
+        return f"{stem}.p{self.index}{dot}{ext}"
+
+    @property
+    def checkpoint(self) -> str:
+        return self._name(CHECKPOINT_FILE)
+
+    @property
+    def lock(self) -> str:
+        return self._name(LOCK_FILE)
+
+
+SINGLE = Layout()
 
 
 def _write_status(run_dir: Path, runner: Runner, chunks: int, elapsed: float, complete: bool) -> None:
@@ -116,10 +147,11 @@ def _split_config_argument(args) -> None:
             args.overrides = [o for o in args.overrides if "=" in o]
 
 
-def _lock(run_dir: Path) -> IO:
-    """An exclusive OS lock on the run directory for the life of this process (the OS
-    releases it when the process ends, even by kill -9)."""
-    handle = open(run_dir / LOCK_FILE, "a+")
+def _lock(run_dir: Path, name: str = LOCK_FILE) -> IO:
+    """An exclusive OS lock on the run directory (or, with several processes, on this
+    process's part of it) for the life of this process (the OS releases it when the
+    process ends, even by kill -9)."""
+    handle = open(run_dir / name, "a+")
     try:
         fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except OSError:
@@ -139,12 +171,12 @@ def _create_run_dir(run_dir: Path, force: bool) -> IO:
     one sentence and nothing left behind."""
     if run_dir.exists() and not run_dir.is_dir():
         raise UsageError(f"--out {run_dir} is a file, not a directory; give a directory path")
-    if run_dir.is_dir() and any(p.name != LOCK_FILE for p in run_dir.iterdir()):
+    if run_dir.is_dir() and any(not p.name.startswith(LOCK_FILE) for p in run_dir.iterdir()):
         if not force:
             raise UsageError(f"run directory {run_dir} already exists; use --resume {run_dir} to continue it or --force to overwrite it")
         lock = _lock(run_dir)  # never empty a directory another sweep is writing
         for p in run_dir.iterdir():
-            if p.name != LOCK_FILE:
+            if not p.name.startswith(LOCK_FILE):
                 shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink()
         return lock
     missing = [d for d in (run_dir, *run_dir.parents) if not d.exists()]
@@ -186,49 +218,114 @@ def _describe_changes(saved: dict | None, config: Config) -> str | None:
     return ", ".join(changed) or None
 
 
-def _prepare(args) -> tuple[Config, Path, Runner | None, IO]:
+def _start_distributed(config: Config) -> tuple[Config, Layout]:
+    """Starts JAX's distributed runtime (before JAX runs anything) and records the
+    global device count in the config: `devices` devices over all processes, one per
+    process by default."""
+    hint = int(os.environ.get("JAX_NUM_PROCESSES") or os.environ.get("SLURM_NTASKS")
+               or os.environ.get("OMPI_COMM_WORLD_SIZE") or 1)
+    local = max(1, config.devices // hint) if config.devices else 1
+    jax.config.update("jax_num_cpu_devices", local)  # CPU only; a GPU process keeps its GPUs
+    kwargs = {k: int(os.environ[v]) for k, v in (("num_processes", "JAX_NUM_PROCESSES"), ("process_id", "JAX_PROCESS_ID"))
+              if os.environ.get(v)}
+    try:
+        jax.distributed.initialize(**kwargs)  # JAX reads JAX_COORDINATOR_ADDRESS, detects SLURM / Open MPI
+    except (ValueError, RuntimeError) as err:
+        raise UsageError(f"--distributed could not start JAX's distributed runtime ({err}); set "
+                         "JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES and JAX_PROCESS_ID, or run under SLURM or Open MPI") from None
+    layout = Layout(jax.process_index(), jax.process_count())
+    return (config if config.devices else config.replace(devices=len(jax.devices()))), layout
+
+
+def _restore_common(ckpt: Path, config: Config, layout: Layout) -> tuple[Runner, Path, str | None]:
+    """With several processes, every process restores the same chunk: a process killed
+    while the others were writing a newer checkpoint leaves them one chunk ahead, and
+    they go back to their previous checkpoint."""
+    from jax.experimental import multihost_utils
+
+    files = {p: checkpoint.progress(p) for p in (ckpt, checkpoint.previous(ckpt))}
+    latest = files[ckpt] if files[ckpt] is not None else files[checkpoint.previous(ckpt)]
+    everyone = multihost_utils.process_allgather(np.asarray(-1 if latest is None else latest, np.int64))
+    common = int(np.min(everyone))
+    chosen = [p for p, at in files.items() if at == common]
+    if common < 0 or not chosen:
+        raise UsageError(f"the processes' checkpoints in {ckpt.parent} are not at a common chunk "
+                         f"(env steps {sorted(set(everyone.tolist()))}); rerun with --force to start over")
+    note = None if chosen[0] == ckpt else f"{ckpt.name} was ahead of another process's; continuing from {chosen[0].name}"
+    return checkpoint.restore(chosen[0], config), chosen[0], note
+
+
+def _barrier(layout: Layout, name: str) -> None:
+    if layout.count > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices(name)
+
+
+def _prepare(args) -> tuple[Config, Path, Runner | None, IO, Layout]:
     """Resolves the config and run directory, locks it; restores the runner when
-    resuming."""
+    resuming. With --distributed, process 0 creates the directory."""
+    layout = SINGLE
     if args.resume:
         if args.config or args.overrides or args.out or args.force:
             raise UsageError("--resume takes only the run directory: a resumed run keeps its saved config")
         run_dir = Path(args.resume)
         if not (run_dir / CONFIG_FILE).is_file():
             raise UsageError(f"{run_dir} is not a run directory (it has no {CONFIG_FILE})")
-        lock = _lock(run_dir)
-        config = _with_devices(load(run_dir / CONFIG_FILE))
-        ckpt = run_dir / CHECKPOINT_FILE
+        config = load(run_dir / CONFIG_FILE)
+        if args.distributed:
+            config, layout = _start_distributed(config)
+        else:
+            config = _with_devices(config)
+        lock = _lock(run_dir, layout.lock)
+        ckpt = run_dir / layout.checkpoint
         if not ckpt.is_file() and not checkpoint.previous(ckpt).is_file():
-            return config, run_dir, None, lock  # interrupted before the first checkpoint: start over
-        runner, used, note = checkpoint.restore_latest(ckpt, config)
+            return config, run_dir, None, lock, layout  # interrupted before the first checkpoint: start over
+        if layout.count > 1:
+            runner, used, note = _restore_common(ckpt, config, layout)
+        else:
+            runner, used, note = checkpoint.restore_latest(ckpt, config)
         if note:
             print(f"warning: {note}", file=sys.stderr)
         changes = _describe_changes(checkpoint.saved_config(used), config)
         if changes:
             print(f"note: {run_dir / CONFIG_FILE} was edited since the checkpoint ({changes}); "
                   "the run continues with the edited values", file=sys.stderr)
-        return config, run_dir, runner, lock
+        return config, run_dir, runner, lock, layout
     _split_config_argument(args)
     if not args.config:
         raise UsageError("give a config file (e.g. configs/cartpole.yaml) or --resume RUN_DIR")
-    config = _with_devices(load(args.config, args.overrides))
+    config = load(args.config, args.overrides)
+    if not evaluates(config):
+        raise UsageError("every evaluation is off (eval_every_episodes: 0, eval_every_steps: 0, eval_final: false); "
+                         "the sweep's results are its evaluations, so turn at least one on")
+    if args.distributed:
+        if not args.out:
+            raise UsageError("--distributed needs --out: every process must name the same run directory")
+        config, layout = _start_distributed(config)
+    else:
+        config = _with_devices(config)
     _check_memory(config, args.force)
     run_dir = Path(args.out) if args.out else Path("runs") / f"{config.name}-{time.strftime('%Y%m%d-%H%M%S')}"
-    lock = _create_run_dir(run_dir, args.force)
-    (run_dir / CONFIG_FILE).write_text(yaml.safe_dump(config.to_dict(), sort_keys=False))
-    return config, run_dir, None, lock
+    if layout.index == 0:
+        lock = _create_run_dir(run_dir, args.force)
+        (run_dir / CONFIG_FILE).write_text(yaml.safe_dump(config.to_dict(), sort_keys=False))
+    _barrier(layout, "run directory ready")
+    if layout.index != 0:
+        lock = _lock(run_dir, layout.lock)
+    return config, run_dir, None, lock, layout
 
 
 def final_policies(runner: Runner) -> list:
     """The runs' final online Q-networks as numpy (kernel [run, in, out], bias [run, out])."""
     n = runner.experiment.num_runs  # without the padding runs
-    params = jax.device_get(runner.state.params)
+    params = to_host(runner.state.params)
     return [(np.asarray(k)[:n], np.asarray(b)[:n]) for k, b in dense_layers(params)]
 
 
-def _finish(run_dir: Path, runner: Runner, write_report: bool) -> None:
+def _finish(run_dir: Path, runner: Runner, policies: list, write_report: bool) -> None:
     save_tables(runner.results(), run_dir)
-    save_policies(run_dir, final_policies(runner))
+    save_policies(run_dir, policies)
     if write_report:
         from vbdsqn_jax import report  # matplotlib only when a report is wanted
 
@@ -247,8 +344,19 @@ def _enable_compilation_cache() -> None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
+def _check_layout(run_dir: Path, layout: Layout) -> None:
+    """A run trained by several processes resumes with --distributed, and the other way round."""
+    parts = sorted(p.name for p in run_dir.glob("checkpoint.p*.npz") if ".prev." not in p.name and ".corrupt." not in p.name)
+    if layout.count == 1 and parts:
+        raise UsageError(f"{run_dir} was trained by {len(parts)} processes; resume it with --distributed on as many")
+    if layout.count > 1 and (run_dir / CHECKPOINT_FILE).is_file():
+        raise UsageError(f"{run_dir} was trained by one process; resume it without --distributed")
+
+
 def run(args) -> int:
-    config, run_dir, runner, _lock_handle = _prepare(args)  # the lock lives as long as this frame
+    config, run_dir, runner, _lock_handle, layout = _prepare(args)  # the lock lives as long as this frame
+    if args.resume:
+        _check_layout(run_dir, layout)
     for warning in warnings_for(config):
         print(f"warning: {warning}", file=sys.stderr)
     _enable_compilation_cache()
@@ -256,8 +364,9 @@ def run(args) -> int:
     exp = runner.experiment
     have = machine_memory()
     memory = f"state ≈ {_size(estimate_memory(exp))}" + (f" of {_size(have)}" if have else "")
+    where = f"process {layout.index} of {layout.count}, " if layout.count > 1 else ""
     print(f"run directory: {run_dir}  ({exp.num_runs} runs: {', '.join(config.algorithms)} × "
-          f"τ {list(config.taus)} × {config.seeds} seeds, on {exp.num_devices} device(s); {memory})", file=sys.stderr)
+          f"τ {list(config.taus)} × {config.seeds} seeds, {where}on {exp.num_devices} device(s); {memory})", file=sys.stderr)
 
     stop = {"requested": False}
 
@@ -278,28 +387,33 @@ def run(args) -> int:
             try:
                 runner.run_chunk()
             except KeyboardInterrupt:  # the second Ctrl-C
-                saved = (run_dir / CHECKPOINT_FILE).is_file()
+                saved = (run_dir / layout.checkpoint).is_file()
                 print("\nstopped; " + (f"the last checkpoint is intact: python -m vbdsqn_jax.sweep --resume {run_dir}"
                                         if saved else "no chunk had finished, so there is no checkpoint"), file=sys.stderr)
                 return EXIT_INTERRUPTED
             chunks += 1
-            checkpoint.save(run_dir / CHECKPOINT_FILE, runner)
-            _write_status(run_dir, runner, chunks, elapsed0 + time.perf_counter() - start, complete=runner.done)
+            checkpoint.save(run_dir / layout.checkpoint, runner)
+            if layout.index == 0:
+                _write_status(run_dir, runner, chunks, elapsed0 + time.perf_counter() - start, runner.done)
             bar.update()
             if args.stop_after_chunks is not None and chunks >= args.stop_after_chunks and not runner.done:
                 stop["requested"] = True
             if stop["requested"] and not runner.done:
                 bar.close()
+                again = " --distributed" if layout.count > 1 else ""
                 print(f"stopped at env step {runner.env_step} of {config.total_steps}; "
-                      f"continue with: python -m vbdsqn_jax.sweep --resume {run_dir}", file=sys.stderr)
+                      f"continue with: python -m vbdsqn_jax.sweep --resume {run_dir}{again}", file=sys.stderr)
                 return EXIT_INTERRUPTED
     finally:
         bar.close()
         signal.signal(signal.SIGINT, previous)
-    _write_status(run_dir, runner, chunks, elapsed0 + time.perf_counter() - start, complete=True)
-    checkpoint.previous(run_dir / CHECKPOINT_FILE).unlink(missing_ok=True)  # only a fallback while training
-    _finish(run_dir, runner, write_report=not args.no_report)
-    print(f"done: {run_dir / 'report.md' if not args.no_report else run_dir}", file=sys.stderr)
+    checkpoint.previous(run_dir / layout.checkpoint).unlink(missing_ok=True)  # only a fallback while training
+    policies = final_policies(runner)  # every process takes part in gathering them
+    if layout.index == 0:  # the results are the same in every process; one writes them
+        _write_status(run_dir, runner, chunks, elapsed0 + time.perf_counter() - start, True)
+        _finish(run_dir, runner, policies, write_report=not args.no_report)
+        print(f"done: {run_dir / 'report.md' if not args.no_report else run_dir}", file=sys.stderr)
+    _barrier(layout, "results written")
     return 0
 
 

@@ -679,12 +679,24 @@ def _sharded(program: Program, devices: tuple) -> tuple[Callable, Callable, Name
     return init, chunk, NamedSharding(mesh, runs)
 
 
+def to_host(tree):
+    """The values of a pytree of arrays as numpy, whole: with several processes
+    (`jax.distributed`) each process holds only its devices' runs, and the pieces are
+    gathered from all of them (every process must call this together)."""
+    if jax.process_count() == 1:
+        return jax.device_get(tree)
+    from jax.experimental import multihost_utils
+
+    return multihost_utils.process_allgather(tree, tiled=True)
+
+
 class DeviceError(ValueError):
     """The config asks for more devices than JAX has; the message says what to do."""
 
 
 def resolve_devices(requested: int) -> int:
-    """Devices to split the runs axis over: `requested`, or every local device for 0."""
+    """Devices to split the runs axis over: `requested`, or every device for 0 (with
+    `jax.distributed`, the devices of every process)."""
     available = len(jax.devices())
     if requested == 0:
         return available
@@ -789,7 +801,7 @@ class Experiment:
 
     def env_steps(self, state: TrainState) -> np.ndarray:
         """[run] env steps done by each (real) run."""
-        return np.asarray(jax.device_get(state.step))[: self.num_runs]
+        return np.asarray(to_host(state.step))[: self.num_runs]
 
     def done(self, state: TrainState) -> bool:
         """Whether every run has reached `total_steps`."""

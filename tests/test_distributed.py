@@ -1,0 +1,105 @@
+"""`--distributed`: the runs axis over the devices of several processes
+(`jax.distributed`), here two local CPU processes with one device each, must give the
+bits of one process with two devices, and survive a killed process."""
+
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import pytest
+
+from vbdsqn_jax import checkpoint
+
+from test_sweep import MANY_CHUNKS, ROOT, SMOKE, assert_same_tables, reference, status  # noqa: F401 (a fixture)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def start(args, processes=2):
+    """The sweep in `processes` local processes sharing a coordinator."""
+    port = _free_port()
+    procs = []
+    for i in range(processes):
+        env = dict(os.environ, JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}", JAX_NUM_PROCESSES=str(processes),
+                   JAX_PROCESS_ID=str(i))
+        procs.append(subprocess.Popen(
+            [sys.executable, "-m", "vbdsqn_jax.sweep", *map(str, args), "--distributed", "--no-progress", "--no-report"],
+            cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        ))
+    return procs
+
+
+def finish(procs, timeout=240):
+    for p in procs:
+        _, err = p.communicate(timeout=timeout)
+        assert p.returncode == 0, err[-2000:]
+
+
+def test_two_processes_give_the_bits_of_one_process_with_two_devices(tmp_path, reference):  # noqa: F811
+    run_dir = tmp_path / "run"
+    finish(start([SMOKE, "--set", *MANY_CHUNKS, "--out", run_dir]))
+    assert_same_tables(reference, run_dir)  # evaluations, episodes, diagnostics
+    assert (run_dir / "checkpoint.p0.npz").is_file() and (run_dir / "checkpoint.p1.npz").is_file()
+    assert not (run_dir / "checkpoint.npz").exists()
+    assert _same_npz(run_dir / "policies.npz", reference / "policies.npz")
+
+
+def _same_npz(a, b) -> bool:
+    import numpy as np
+
+    x, y = np.load(a), np.load(b)
+    return sorted(x.files) == sorted(y.files) and all(np.array_equal(x[k], y[k]) for k in x.files)
+
+
+def test_a_killed_process_then_resume_is_bit_identical(tmp_path, reference):  # noqa: F811
+    run_dir = tmp_path / "run"
+    procs = start([SMOKE, "--set", *MANY_CHUNKS, "--out", run_dir])
+    deadline = time.time() + 180
+    while status(run_dir).get("chunks", 0) < 4:
+        assert time.time() < deadline and all(p.poll() is None for p in procs), "the run made no progress"
+        time.sleep(0.01)
+    procs[1].send_signal(signal.SIGKILL)  # the other one now waits for it: stop it too
+    procs[0].send_signal(signal.SIGKILL)
+    for p in procs:
+        p.communicate(timeout=60)
+    assert status(run_dir)["complete"] is False
+    finish(start(["--resume", run_dir]))
+    assert_same_tables(reference, run_dir)
+
+
+def test_processes_resume_at_their_common_chunk(tmp_path, reference):  # noqa: F811
+    # Process 1 was killed before writing its latest checkpoint: it is one chunk behind.
+    run_dir = tmp_path / "run"
+    procs = start([SMOKE, "--set", *MANY_CHUNKS, "--out", run_dir, "--stop-after-chunks", "3"])
+    for p in procs:
+        p.communicate(timeout=240)
+        assert p.returncode == 130
+    behind = run_dir / "checkpoint.p1.npz"
+    shutil.copy(checkpoint.previous(behind), behind)
+    assert checkpoint.progress(behind) < checkpoint.progress(run_dir / "checkpoint.p0.npz")
+    procs = start(["--resume", run_dir])
+    finish(procs)
+    assert_same_tables(reference, run_dir)
+
+
+def test_a_distributed_run_resumes_only_with_distributed(tmp_path, capsys):
+    from vbdsqn_jax.sweep import main
+
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / "config.yaml").write_text(SMOKE.read_text())
+    (run_dir / "checkpoint.p0.npz").write_bytes(b"")
+    (run_dir / "checkpoint.p1.npz").write_bytes(b"")
+    assert main(["--resume", str(run_dir), "--no-progress"]) == 2
+    assert "--distributed" in capsys.readouterr().err
+
+
+pytestmark = pytest.mark.skipif(sys.platform == "win32", reason="fcntl locks and gloo: Linux and macOS")
