@@ -175,8 +175,11 @@ def test_different_seeds_differ():
     assert not np.array_equal(kernels[1], kernels[2])
     assert not np.array_equal(np.asarray(state.obs[0]), np.asarray(state.obs[1]))
     state, chunks = run_all(exp)
-    first_returns = [tuple(c.episode_returns[r, :5]) for c in chunks[:1] for r in range(3)]
-    assert len(set(first_returns)) == 3
+    # Each seed's first training episodes (over all chunks: a chunk may end inside one).
+    first_returns = [
+        tuple(np.concatenate([c.episode_returns[r, : c.episode_count[r]] for c in chunks])[:2]) for r in range(3)
+    ]
+    assert all(len(f) == 2 for f in first_returns) and len(set(first_returns)) == 3
     # A different root seed changes seed 0 too.
     other = Experiment(tiny(algorithms=("dqn",), seeds=1, seed=1)).init()
     assert not np.array_equal(np.asarray(other.params["params"]["Dense_0"]["kernel"][0]), kernels[0])
