@@ -71,8 +71,10 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     report = dict(
         jax=jax.__version__, cpu=platform.processor() or platform.machine(),
-        devices=[str(d) for d in jax.devices()], args=vars(args), sweeps=[],
+        devices=[str(d) for d in jax.devices()], device_kind=jax.devices()[0].device_kind,
+        args=vars(args), sweeps=[],
     )
+    print(f"devices: {len(jax.devices())} x {jax.devices()[0].device_kind} ({jax.default_backend()})", flush=True)
     for env in args.envs:
         config = load(args.config, [
             f"env={env}", f"seeds={args.seeds}", f"total_steps={args.total_steps}",
