@@ -234,6 +234,9 @@ def _start_distributed(config: Config) -> tuple[Config, Layout]:
         raise UsageError(f"--distributed could not start JAX's distributed runtime ({err}); set "
                          "JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES and JAX_PROCESS_ID, or run under SLURM or Open MPI") from None
     layout = Layout(jax.process_index(), jax.process_count())
+    if config.devices and config.devices % layout.count:
+        raise UsageError(f"`devices` is {config.devices}, which {layout.count} processes cannot share evenly; "
+                         "set it to a multiple of the process count")
     return (config if config.devices else config.replace(devices=len(jax.devices()))), layout
 
 
