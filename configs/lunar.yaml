@@ -9,6 +9,10 @@
 # config's shape (100 runs, 2 CPU cores, benchmarks/lunar_sweep_speed.py, first 60k
 # steps of each run): 8.3-8.5k env-steps/s summed with evaluation, i.e. about 3.3-3.4
 # hours for the whole config (estimated from that rate; not yet run to the end).
+# The full config, run from 2026-12-16 21:02 with other work on the same 2 cores: the
+# first 300k steps of every run (30M env steps) took 6,142 s, 4.9k env-steps/s summed,
+# its first chunk (compile + 50k steps per run) 1,096 s; at that rate the whole config
+# takes ~5.7 h. (Run directory: docs/results/lunar-paper/ once complete.)
 # Compile + first chunk of 20k steps: 5-5.5 min. For a first look (12 runs x 200k steps):
 #   python -m vbdsqn_jax.sweep configs/lunar.yaml --set seeds=4 total_steps=200000 "tau_sweep=[]"
 # and `eval_episodes=10` cuts the evaluation's work 5x (at the cost of noisier points).

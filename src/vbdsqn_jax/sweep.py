@@ -9,6 +9,9 @@ Table 3) are written there.
     python -m vbdsqn_jax.sweep configs/lunar.yaml --set seeds=4 total_steps=200000
     python -m vbdsqn_jax.sweep --resume runs/lunar-20261215-101500
 
+With `--distributed` the sweep is one of several processes (`jax.distributed`; see
+the README) that split the runs over all their devices; process 0 writes the results.
+
 Ctrl-C finishes the chunk in flight, saves a checkpoint and exits (code 130); a
 second Ctrl-C stops at once (the previous checkpoint is intact). `--resume`
 continues bit-identically to an uninterrupted run.
