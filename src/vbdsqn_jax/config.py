@@ -57,6 +57,7 @@ ALGORITHMS: dict[str, Algorithm] = {
 }
 
 INITS = ("flax", "torch", "tensorflow")  # dense-layer initialisers (networks._initializers)
+CLIPS = ("global_norm", "value")  # "gradients were clipped at 10": by global norm, or each element
 MATMUL_DTYPES = ("float32", "bfloat16")
 
 
@@ -86,6 +87,8 @@ class Config:
     adam_b2: float = 0.999
     adam_eps: float = 1e-8
     max_grad_norm: float = 10.0
+    # How `max_grad_norm` clips: the gradient's global norm (default) or each element.
+    clip: str = "global_norm"
     gamma: float = 0.99
     tau: float = 5.0
     tau_sweep: tuple[float, ...] = ()
@@ -214,6 +217,7 @@ def validate(config: Config, source: str = "config") -> None:
     need(c.episode_slots >= 2, "episode_slots", "at least 2")
     need(c.matmul_dtype in MATMUL_DTYPES, "matmul_dtype", f"one of {', '.join(MATMUL_DTYPES)}")
     need(c.init in INITS, "init", f"one of {', '.join(INITS)}")
+    need(c.clip in CLIPS, "clip", f"one of {', '.join(CLIPS)}")
     need(c.devices >= 0, "devices", "a non-negative integer (0 = every local device)")
 
 

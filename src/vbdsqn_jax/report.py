@@ -492,7 +492,7 @@ class _Report:
             f"- **Budget**: {c.total_steps:,} env steps per run; reached {reached:,}"
             + ("" if reached >= c.total_steps else " — **training not finished; this report is provisional**"),
             f"- **Training episodes per run**: {int(episodes.min()) if len(episodes) else 0}–{int(episodes.max()) if len(episodes) else 0}",
-            f"- **Agent**: MLP {list(c.hidden)}, Adam lr {c.lr:g} (b1 {c.adam_b1:g}), grad-norm clip {c.max_grad_norm:g}, γ {c.gamma:g}, "
+            f"- **Agent**: MLP {list(c.hidden)}, Adam lr {c.lr:g} (b1 {c.adam_b1:g}), {'grad-norm' if c.clip == 'global_norm' else 'element-wise'} clip {c.max_grad_norm:g}, γ {c.gamma:g}, "
             f"batch {c.batch_size}, buffer {c.buffer_size:,}, learning starts {c.learning_starts:,}, target copy every {c.target_period} steps",
             f"- **Exploration**: ε {c.eps_start:g} → {c.eps_end:g} linearly over {c.decay_steps:,} steps; main τ = {c.tau:g}",
             f"- **Evaluation**: greedy (ε = {c.eval_epsilon:g}), {c.eval_episodes} episodes"

@@ -267,15 +267,26 @@ def epsilon_greedy(key: jax.Array, q: jax.Array, eps: jax.Array) -> jax.Array:
     return jnp.where(u[..., 0] < eps, random_action, jnp.argmax(q, axis=-1).astype(jnp.int32))
 
 
-def make_optimizer(hp: HParams) -> optax.GradientTransformation:
-    """Adam after global-norm clipping (Section 3), built from traced numbers.
+def clip_transform(max_value, mode: str = "global_norm") -> optax.GradientTransformation:
+    """The paper's "gradients were clipped at 10", in one of two readings: rescale
+    the whole gradient to global norm <= max_value ("global_norm"), or clip every
+    element to [-max_value, max_value] ("value"). mode is static."""
+    if mode == "global_norm":
+        return optax.clip_by_global_norm(max_value)
+    if mode == "value":
+        return optax.clip(max_value)
+    raise ValueError(f"unknown clip mode {mode!r}; valid: global_norm, value")
+
+
+def make_optimizer(hp: HParams, clip: str = "global_norm") -> optax.GradientTransformation:
+    """Adam after gradient clipping (Section 3), built from traced numbers.
 
     `optax.adam(lr)` with the learning rate folded into the chain, so lr, β1, β2 and
-    the clip norm can differ per run inside one vmapped program; the optimizer state
-    does not depend on them.
+    the clip threshold can differ per run inside one vmapped program; the optimizer
+    state does not depend on them. clip: static, see `clip_transform`.
     """
     return optax.chain(
-        optax.clip_by_global_norm(hp.max_grad_norm),
+        clip_transform(hp.max_grad_norm, clip),
         optax.scale_by_adam(b1=hp.adam_b1, b2=hp.adam_b2, eps=hp.adam_eps),
         optax.scale_by_learning_rate(hp.lr),
     )
@@ -305,6 +316,7 @@ class Static:
     hidden: tuple[int, ...]
     matmul_dtype: str
     init: str
+    clip: str
     buffer_size: int
     batch_size: int
     eval_episodes: int
@@ -368,7 +380,7 @@ class Program:
         return TrainState(
             params=params,
             target_params=params,
-            opt_state=make_optimizer(hp).init(params),
+            opt_state=make_optimizer(hp, self.config.clip).init(params),
             buffer=replay.init(c.buffer_size, self.obs_shape),
             env_state=env_state,
             obs=obs.astype(jnp.float32),
@@ -484,7 +496,7 @@ class Program:
         (loss, (beta, q_taken)), grads = jax.value_and_grad(self._loss, has_aux=True)(
             params, target_params, batch, k_next, hp, epsilon(hp, step - 1)
         )
-        updates, opt_state = make_optimizer(hp).update(grads, opt_state, params)
+        updates, opt_state = make_optimizer(hp, self.config.clip).update(grads, opt_state, params)
         params = optax.apply_updates(params, updates)
         d = diagnostics
         diagnostics = Diagnostics(
