@@ -90,11 +90,18 @@ def save(path: str | Path, runner: Runner) -> None:
     _fsync_dir(path.parent)
 
 
-def _read(path: Path) -> dict[str, np.ndarray]:
+# What reading a truncated, empty or foreign file raises.
+_READ_ERRORS = (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile)
+
+
+def _read(path: Path, keys: tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
+    """The arrays of the checkpoint at `path` (only `keys` of them, if given: an npz
+    reads entries on demand, so a few metadata entries cost no reading of the state)."""
     try:
         with np.load(path, allow_pickle=False) as data:
-            arrays = {k: data[k] for k in data.files}
-    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as err:
+            wanted = data.files if keys is None else [k for k in (*keys, "meta/format") if k in data.files]
+            arrays = {k: data[k] for k in wanted}
+    except _READ_ERRORS as err:
         raise CorruptCheckpoint(path, f"{type(err).__name__}: {err}") from None
     if int(arrays.get("meta/format", -1)) != FORMAT_VERSION:
         raise CorruptCheckpoint(path, "unsupported checkpoint format")
@@ -105,17 +112,16 @@ def progress(path: str | Path) -> int | None:
     """How far the checkpoint at `path` is (env steps of all runs), None if it cannot
     be read; with several processes, files at the same chunk give the same number."""
     try:
-        with np.load(path, allow_pickle=False) as data:
-            return int(data["meta/progress"]) if "meta/progress" in data.files else None
-    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile):
+        value = _read(Path(path), ("meta/progress",)).get("meta/progress")
+    except CorruptCheckpoint:
         return None
+    return None if value is None else int(value)
 
 
 def saved_config(path: str | Path) -> dict | None:
     """The config (as a dict) the checkpoint at `path` was written with; None for a
     checkpoint from before configs were stored in it."""
-    arrays = _read(Path(path))
-    text = arrays.get("meta/config")
+    text = _read(Path(path), ("meta/config",)).get("meta/config")
     return None if text is None else yaml.safe_load(str(text))
 
 
@@ -158,8 +164,10 @@ def restore(path: str | Path, config: Config) -> Runner:
         if not ok:
             raise CheckpointError(f"{path}: the checkpoint does not match this config's training state.")
         if processes > 1:  # this process's runs become its part of the global array
-            value = jax.make_array_from_process_local_data(experiment.sharding, value, (spec.shape[0], *value.shape[1:]))
-        leaves.append(jax.random.wrap_key_data(value) if _is_key(spec) else jnp.asarray(value) if processes == 1 else value)
+            leaf = jax.make_array_from_process_local_data(experiment.sharding, value, (spec.shape[0], *value.shape[1:]))
+        else:
+            leaf = jnp.asarray(value)
+        leaves.append(jax.random.wrap_key_data(leaf) if _is_key(spec) else leaf)
     state = experiment.place(jax.tree.unflatten(treedef, leaves))
     records = Records.from_dict({k.split("/", 1)[1]: v for k, v in arrays.items() if k.startswith("records/")})
     return Runner(config, state=state, records=records, experiment=experiment)

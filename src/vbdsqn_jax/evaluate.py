@@ -28,6 +28,7 @@ from tabulate import tabulate
 from vbdsqn_jax import envs, lanes
 from vbdsqn_jax.config import ALGORITHMS, Config, ConfigError, load
 from vbdsqn_jax.rundir import CONFIG, RunDirError, load_policies
+from vbdsqn_jax.train import epsilon_greedy, run_specs
 
 Layers = list[tuple[np.ndarray, np.ndarray]]  # (kernel [run, in, out], bias [run, out])
 GYMNASIUM_IDS = {"CartPole-v1": "CartPole-v1", "MountainCar-v0": "MountainCar-v0",
@@ -75,10 +76,7 @@ def jax_returns(config: Config, layers: Layers, episodes: int, seed: int = 0) ->
             obs, state, key, alive, ret = carry
             key, k_act, k_env = jax.random.split(key, 3)
             q = jax.vmap(_q_values)(jlayers, obs.reshape(n_runs, episodes, -1).astype(jnp.float32))
-            q = q.reshape(n, -1)
-            u = jax.random.uniform(k_act, (n, 2))
-            random_action = jnp.minimum(jnp.floor(u[:, 1] * q.shape[-1]), q.shape[-1] - 1).astype(jnp.int32)
-            action = jnp.where(u[:, 0] < eps, random_action, jnp.argmax(q, -1).astype(jnp.int32))
+            action = epsilon_greedy(k_act, q.reshape(n, -1), eps)
             stay = (obs, state, jnp.zeros((n,), jnp.float32), ~alive)
             obs, state, r, done = lanes.where_lanes(alive, step, (jax.random.split(k_env, n), state, action), stay)
             return obs, state, key, alive & ~done, ret + jnp.where(alive, r, 0.0)
@@ -143,8 +141,6 @@ def rescore(run_dir: Path, episodes: int, gymnasium: bool, seed: int = 0) -> pd.
         raise UsageError(f"{run_dir} is not a run directory (it has no {CONFIG})")
     config = load(run_dir / CONFIG)
     layers = _policies(run_dir, config)
-    from vbdsqn_jax.train import run_specs
-
     runs = run_specs(config)
     if len(runs) != layers[0][0].shape[0]:
         raise UsageError(f"{run_dir}: policies.npz holds {layers[0][0].shape[0]} networks but the config has {len(runs)} runs")

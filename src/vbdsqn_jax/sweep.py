@@ -29,7 +29,7 @@ import signal
 import sys
 import time
 from pathlib import Path
-from typing import IO, Sequence
+from typing import IO, NamedTuple, Sequence
 
 import jax
 import numpy as np
@@ -199,9 +199,9 @@ def _size(n: int) -> str:
     return f"{n / 2**30:.1f} GiB" if n >= 2**30 else f"{n / 2**20:.1f} MiB"
 
 
-def _check_memory(config: Config, force: bool) -> int:
+def _check_memory(experiment: Experiment, force: bool) -> int:
     """The experiment's estimated state in bytes; refuses one that cannot fit."""
-    need = estimate_memory(Experiment(config))
+    need = estimate_memory(experiment)
     have = machine_memory()
     if have and need > MEMORY_FRACTION * have and not force:
         raise UsageError(
@@ -268,7 +268,31 @@ def _barrier(layout: Layout, name: str) -> None:
         multihost_utils.sync_global_devices(name)
 
 
-def _prepare(args) -> tuple[Config, Path, Runner | None, IO, Layout]:
+def _check_layout(run_dir: Path, layout: Layout) -> None:
+    """A run trained by several processes resumes with --distributed, and the other way round."""
+    parts = sorted(p.name for p in run_dir.glob("checkpoint.p*.npz") if ".prev." not in p.name and ".corrupt." not in p.name)
+    if layout.count == 1 and parts:
+        raise UsageError(f"{run_dir} was trained by {len(parts)} processes; resume it with --distributed on as many")
+    if layout.count > 1 and (run_dir / CHECKPOINT_FILE).is_file():
+        raise UsageError(f"{run_dir} was trained by one process; resume it without --distributed")
+
+
+class _Start(NamedTuple):
+    """What `run` starts from: the config, the locked run directory (the lock lives
+    as long as this tuple), this process's layout, and the runner restored from a
+    checkpoint or the experiment a new one trains, with its estimated state bytes
+    (None: not estimated yet)."""
+
+    config: Config
+    run_dir: Path
+    lock: IO
+    layout: Layout
+    runner: Runner | None = None
+    experiment: Experiment | None = None
+    state_bytes: int | None = None
+
+
+def _prepare(args) -> _Start:
     """Resolves the config and run directory, locks it; restores the runner when
     resuming. With --distributed, process 0 creates the directory."""
     layout = SINGLE
@@ -284,9 +308,10 @@ def _prepare(args) -> tuple[Config, Path, Runner | None, IO, Layout]:
         else:
             config = _with_devices(config)
         lock = _lock(run_dir, layout.lock)
+        _check_layout(run_dir, layout)
         ckpt = run_dir / layout.checkpoint
         if not ckpt.is_file() and not checkpoint.previous(ckpt).is_file():
-            return config, run_dir, None, lock, layout  # interrupted before the first checkpoint: start over
+            return _Start(config, run_dir, lock, layout)  # interrupted before the first checkpoint: start over
         if layout.count > 1:
             runner, used, note = _restore_common(ckpt, config, layout)
         else:
@@ -297,7 +322,7 @@ def _prepare(args) -> tuple[Config, Path, Runner | None, IO, Layout]:
         if changes:
             print(f"note: {run_dir / CONFIG_FILE} was edited since the checkpoint ({changes}); "
                   "the run continues with the edited values", file=sys.stderr)
-        return config, run_dir, runner, lock, layout
+        return _Start(config, run_dir, lock, layout, runner=runner)
     _split_config_argument(args)
     if not args.config:
         raise UsageError("give a config file (e.g. configs/cartpole.yaml) or --resume RUN_DIR")
@@ -311,7 +336,8 @@ def _prepare(args) -> tuple[Config, Path, Runner | None, IO, Layout]:
         config, layout = _start_distributed(config)
     else:
         config = _with_devices(config)
-    _check_memory(config, args.force)
+    experiment = Experiment(config)
+    state_bytes = _check_memory(experiment, args.force)
     run_dir = Path(args.out) if args.out else Path("runs") / f"{config.name}-{time.strftime('%Y%m%d-%H%M%S')}"
     if layout.index == 0:
         lock = _create_run_dir(run_dir, args.force)
@@ -319,7 +345,7 @@ def _prepare(args) -> tuple[Config, Path, Runner | None, IO, Layout]:
     _barrier(layout, "run directory ready")
     if layout.index != 0:
         lock = _lock(run_dir, layout.lock)
-    return config, run_dir, None, lock, layout
+    return _Start(config, run_dir, lock, layout, experiment=experiment, state_bytes=state_bytes)
 
 
 def final_policies(runner: Runner) -> list:
@@ -350,26 +376,17 @@ def _enable_compilation_cache() -> None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
-def _check_layout(run_dir: Path, layout: Layout) -> None:
-    """A run trained by several processes resumes with --distributed, and the other way round."""
-    parts = sorted(p.name for p in run_dir.glob("checkpoint.p*.npz") if ".prev." not in p.name and ".corrupt." not in p.name)
-    if layout.count == 1 and parts:
-        raise UsageError(f"{run_dir} was trained by {len(parts)} processes; resume it with --distributed on as many")
-    if layout.count > 1 and (run_dir / CHECKPOINT_FILE).is_file():
-        raise UsageError(f"{run_dir} was trained by one process; resume it without --distributed")
-
-
 def run(args) -> int:
-    config, run_dir, runner, _lock_handle, layout = _prepare(args)  # the lock lives as long as this frame
-    if args.resume:
-        _check_layout(run_dir, layout)
+    start_from = _prepare(args)  # holds the run directory's lock as long as this frame
+    config, run_dir, layout = start_from.config, start_from.run_dir, start_from.layout
     for warning in warnings_for(config):
         print(f"warning: {warning}", file=sys.stderr)
     _enable_compilation_cache()
-    runner = runner or Runner(config)
+    runner = start_from.runner or Runner(config, experiment=start_from.experiment)
     exp = runner.experiment
     have = machine_memory()
-    memory = f"state ≈ {_size(estimate_memory(exp))}" + (f" of {_size(have)}" if have else "")
+    state_bytes = start_from.state_bytes if start_from.state_bytes is not None else estimate_memory(exp)
+    memory = f"state ≈ {_size(state_bytes)}" + (f" of {_size(have)}" if have else "")
     where = f"process {layout.index} of {layout.count}, " if layout.count > 1 else ""
     print(f"run directory: {run_dir}  ({exp.num_runs} runs: {', '.join(config.algorithms)} × "
           f"τ {list(config.taus)} × {config.seeds} seeds, {where}on {exp.num_devices} device(s); {memory})", file=sys.stderr)
