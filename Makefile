@@ -14,6 +14,7 @@ $(BIN)/activate: pyproject.toml
 install: $(BIN)/activate
 
 test: install
+	$(BIN)/ruff check .
 	$(BIN)/python -m pytest
 
 # A real training job: DQN, DSN, VBDSQN × 4 seeds on CartPole-v1, with a report.

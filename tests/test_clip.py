@@ -7,7 +7,8 @@ import optax
 import pytest
 
 from vbdsqn_jax.config import Config, ConfigError
-from vbdsqn_jax.train import Experiment, clip_transform
+from vbdsqn_jax.agent import clip_transform
+from vbdsqn_jax.experiment import Experiment
 
 from test_train import tiny
 

@@ -6,8 +6,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from vbdsqn_jax import train
 from vbdsqn_jax.config import Config
+from vbdsqn_jax.devices import use_unrolled_threefry
+from vbdsqn_jax.experiment import Experiment
 from vbdsqn_jax.networks import QNetwork, online_pair
 
 
@@ -42,37 +43,33 @@ def test_online_pair_drops_the_selector_gradient():
     assert all(float(jnp.max(jnp.abs(x))) == 0.0 for x in jax.tree.leaves(g))
 
 
-SWITCHES = ("FUSED_ONLINE_PASS", "UNROLLED_THREEFRY")
-
-
-def _train(monkeypatch, on: bool):
-    for k in SWITCHES:
-        monkeypatch.setattr(train, k, on)
-    train.use_threefry_lowering(on)
-    jax.clear_caches()  # the switches are read at trace time, and jit caches by Static
+def _train():
     cfg = Config(algorithms=("dqn", "vbdsqn"), seeds=2, total_steps=600, chunk_steps=300, learning_starts=100,
                  batch_size=8, buffer_size=500, hidden=(16, 16), eval_every_episodes=5, eval_episodes=2,
                  eval_slots=8, episode_slots=64, target_period=50)
-    exp = train.Experiment(cfg)
+    exp = Experiment(cfg)
     state = exp.init()
     out = []
     while not exp.done(state):
         state, m = exp.run_chunk(state)
         out.append(jax.tree.map(np.asarray, m))
-    monkeypatch.undo()
-    train.use_threefry_lowering(train.UNROLLED_THREEFRY)
-    jax.clear_caches()
     return jax.tree.map(np.asarray, state.params), out
 
 
-def test_fast_paths_train_like_the_plain_path(monkeypatch):
-    p_fast, m_fast = _train(monkeypatch, True)
-    p_plain, m_plain = _train(monkeypatch, False)
-    for x, y in zip(jax.tree.leaves(p_fast), jax.tree.leaves(p_plain)):
-        np.testing.assert_allclose(x, y, rtol=1e-3, atol=1e-4)
-    for a, b in zip(m_fast, m_plain):
-        np.testing.assert_array_equal(a.eval_count, b.eval_count)
-        np.testing.assert_array_equal(a.eval_episode, b.eval_episode)
-        np.testing.assert_array_equal(a.episode_count, b.episode_count)
-        np.testing.assert_allclose(a.eval_returns, b.eval_returns)
+def test_unrolled_threefry_trains_to_the_same_bits():
+    """The opt-in PRNG lowering is a faster lowering of the same function: a short
+    training gives identical parameters and metrics either way."""
+    try:
+        assert use_unrolled_threefry(True)
+        jax.clear_caches()  # jit caches by Static, not by lowering rule
+        p_fast, m_fast = _train()
+    finally:
+        assert use_unrolled_threefry(False)  # JAX's default again, for the other tests
+        jax.clear_caches()
+    p_plain, m_plain = _train()
+    for x, y in zip(jax.tree.leaves(p_fast), jax.tree.leaves(p_plain), strict=True):
+        np.testing.assert_array_equal(x, y)
+    for a, b in zip(m_fast, m_plain, strict=True):
+        for x, y in zip(a, b, strict=True):
+            np.testing.assert_array_equal(x, y)
         assert np.all(a.eval_count > 0)

@@ -87,11 +87,28 @@ class HandComputedTest(chex.TestCase):
             np.testing.assert_allclose(td, 1.0 - 2.0)
 
 
+RULES = list(losses.BETA_RULES)
+
+
+def coefficients(rule, max_weight=0.0, beta_constant=0.0, tau=2.0):
+    return losses.TargetCoefficients(
+        max_weight=max_weight, beta_weights=jnp.asarray(losses.beta_weights(rule)),
+        beta_constant=beta_constant, tau=tau,
+    )
+
+
+def adaptive_batch(b, c):
+    """`adaptive_td_error` vmapped over a batch, as the trainer does."""
+    fn = jax.vmap(losses.adaptive_td_error, in_axes=(0, 0, 0, 0, 0, 0, 0, None))
+    return jax.jit(fn)(b["q_tm1"], b["a_tm1"], b["r_t"], b["discount_t"], b["q_t_value"], b["q_t_selector"], b["a_t"], c)
+
+
 class ReferenceTest(parameterized.TestCase):
-    """Batched against a NumPy transcription of Table 1, for many random transitions."""
+    """The trainer's TD arithmetic (`adaptive_td_error`, vmapped) against a NumPy
+    transcription of Table 1, for many random transitions."""
 
     @parameterized.parameters(0, 1, 2)
-    def test_mixed_td_errors_match_numpy(self, seed):
+    def test_every_algorithm_of_the_family_matches_numpy(self, seed):
         b = random_batch(seed)
         tau, n = 2.0, len(b["r_t"])
         idx = np.arange(n)
@@ -99,32 +116,89 @@ class ReferenceTest(parameterized.TestCase):
         y_double = b["r_t"] + b["discount_t"] * b["q_t_value"][idx, b["q_t_selector"].argmax(1)]
         y_sarsa = b["r_t"] + b["discount_t"] * b["q_t_value"][idx, b["a_t"]]
         q_taken = b["q_tm1"][idx, b["a_tm1"]]
-        beta = np_beta_paper(q_taken, b["q_t_selector"][idx, b["a_t"]], tau)
+        beta_vd = np_beta_paper(q_taken, b["q_t_selector"][idx, b["a_t"]], tau)
+        beta_td = np.abs(np.tanh((y_double.astype(np.float64) - q_taken) / (2 * tau)))
+        beta_vd_target = np_beta_paper(q_taken, b["q_t_value"][idx, b["a_t"]], tau)
         cases = {
-            # (beta_dynamic, beta_constant, max_weight): expected target
-            "dqn": ((0.0, 0.0, 1.0), y_max),
-            "dsn": ((0.0, 1.0, 0.0), y_sarsa),
-            "ddqn": ((0.0, 0.0, 0.0), y_double),
-            "vbdsqn": ((1.0, 0.0, 0.0), (1 - beta) * y_double + beta * y_sarsa),
-            "mix": ((0.0, 0.3, 0.0), 0.7 * y_double + 0.3 * y_sarsa),
+            # (rule, max_weight, beta_constant): (expected target, expected β)
+            "dqn": (("constant", 1.0, 0.0), y_max, 0.0),
+            "dsn": (("constant", 0.0, 1.0), y_sarsa, 1.0),
+            "ddqn": (("constant", 0.0, 0.0), y_double, 0.0),
+            "vbdsqn": (("value_difference", 0.0, 0.0), (1 - beta_vd) * y_double + beta_vd * y_sarsa, beta_vd),
+            "mix": (("constant", 0.0, 0.3), 0.7 * y_double + 0.3 * y_sarsa, 0.3),
+            "tdsqn": (("td_error", 0.0, 0.0), (1 - beta_td) * y_double + beta_td * y_sarsa, beta_td),
+            "vbdsqn_target": (("value_difference_target", 0.0, 0.0),
+                              (1 - beta_vd_target) * y_double + beta_vd_target * y_sarsa, beta_vd_target),
         }
-        fn = jax.jit(losses.mixed_td_errors)
-        for name, ((dyn, const, w), y) in cases.items():
-            td, used_beta = fn(**b, tau=tau, beta_dynamic=dyn, beta_constant=const, max_weight=w)
+        for name, ((rule, w, const), y, beta) in cases.items():
+            td, used_beta = adaptive_batch(b, coefficients(rule, w, const, tau))
             chex.assert_shape([td, used_beta], [(n,), (n,)])
             np.testing.assert_allclose(td, y - q_taken, rtol=1e-5, atol=1e-5, err_msg=name)
+            np.testing.assert_allclose(used_beta, np.broadcast_to(beta, (n,)), rtol=1e-5, atol=1e-6, err_msg=name)
 
-    def test_per_transition_functions_match_batched(self):
+    def test_named_functions_are_special_cases(self):
         b = random_batch(7)
-        tau = 5.0
-        td_batched, _ = losses.mixed_td_errors(**b, tau=tau, beta_dynamic=1.0, beta_constant=0.0, max_weight=0.0)
-        td_single = jax.vmap(losses.vbdsqn, in_axes=(0, 0, 0, 0, 0, 0, 0, None))(
-            b["q_tm1"], b["a_tm1"], b["r_t"], b["discount_t"], b["q_t_value"], b["q_t_selector"], b["a_t"], tau
+        args = [b[k] for k in ("q_tm1", "a_tm1", "r_t", "discount_t", "q_t_value", "q_t_selector", "a_t")]
+        vbdsqn, _ = adaptive_batch(b, coefficients("value_difference", tau=5.0))
+        np.testing.assert_allclose(vbdsqn, jax.vmap(losses.vbdsqn, in_axes=(0,) * 7 + (None,))(*args, 5.0), rtol=1e-6)
+        dqn, _ = adaptive_batch(b, coefficients("constant", max_weight=1.0))
+        np.testing.assert_allclose(dqn, jax.vmap(losses.q_learning)(*args[:5]), rtol=1e-6)
+        dsn, _ = adaptive_batch(b, coefficients("constant", beta_constant=1.0))
+        np.testing.assert_allclose(dsn, jax.vmap(losses.sarsa)(*args[:5], args[6]), rtol=1e-6)
+
+    def test_gradient_flows_only_through_q_taken(self):
+        b = {k: v[0] for k, v in random_batch(5).items()}
+        for rule in RULES:
+            c = coefficients(rule, beta_constant=0.4)
+
+            def loss(q_tm1, q_t_value, q_t_selector):
+                td, _ = losses.adaptive_td_error(
+                    q_tm1, b["a_tm1"], b["r_t"], b["discount_t"], q_t_value, q_t_selector, b["a_t"], c
+                )
+                return 0.5 * td**2
+
+            g = jax.grad(loss, argnums=(0, 1, 2))(b["q_tm1"], b["q_t_value"], b["q_t_selector"])
+            np.testing.assert_array_equal(g[1], 0.0, err_msg=rule)
+            np.testing.assert_array_equal(g[2], 0.0, err_msg=rule)
+            assert np.count_nonzero(np.asarray(g[0])) <= 1, rule
+
+
+class BetaRuleTest(chex.TestCase):
+    def test_rules_stay_in_unit_interval_and_finite_at_extremes(self):
+        rng = np.random.default_rng(3)
+        n = 400
+        x = losses.BetaInputs(
+            q_taken=jnp.asarray(rng.normal(size=n) * 1e6, jnp.float32),
+            q_next=jnp.asarray(rng.normal(size=n) * 1e6, jnp.float32),
+            q_next_target=jnp.asarray(rng.normal(size=n) * 1e6, jnp.float32),
+            td_off=jnp.asarray(np.concatenate([rng.normal(size=n - 2) * 1e6, [np.inf, -np.inf]]), jnp.float32),
+            tau=jnp.float32(1e-3),
+            constant=jnp.float32(0.25),
         )
-        np.testing.assert_allclose(td_batched, td_single, rtol=1e-6)
-        dqn_batched, _ = losses.mixed_td_errors(**b, tau=tau, beta_dynamic=0.0, beta_constant=0.0, max_weight=1.0)
-        dqn_single = jax.vmap(losses.q_learning)(b["q_tm1"], b["a_tm1"], b["r_t"], b["discount_t"], b["q_t_value"])
-        np.testing.assert_allclose(dqn_batched, dqn_single, rtol=1e-6)
+        for name, rule in losses.BETA_RULES.items():
+            beta = jnp.broadcast_to(rule.fn(x), (n,))
+            assert np.all(np.isfinite(beta)) and np.all((beta >= 0) & (beta <= 1)), name
+
+    def test_td_error_rule(self):
+        # δ_off = 2, τ = 0.5: β = tanh(2) either sign, 0 when the target equals Q.
+        np.testing.assert_allclose(losses.td_error_beta(2.0, 0.5), np.tanh(2.0), rtol=1e-6)
+        np.testing.assert_allclose(losses.td_error_beta(-2.0, 0.5), np.tanh(2.0), rtol=1e-6)
+        assert float(losses.td_error_beta(0.0, 0.5)) == 0.0
+        assert jax.grad(lambda d: losses.td_error_beta(d, 1.0))(0.3) == 0.0
+
+    def test_weights_are_one_hot_in_registry_order(self):
+        for k, name in enumerate(RULES):
+            w = losses.beta_weights(name)
+            assert w[k] == 1.0 and sum(w) == 1.0
+        with pytest.raises(ValueError, match="unknown β rule"):
+            losses.beta_weights("nope")
+
+    def test_every_algorithm_names_a_registered_rule(self):
+        from vbdsqn_jax.config import ALGORITHMS
+
+        for algo in ALGORITHMS.values():
+            assert algo.beta_rule in losses.BETA_RULES, algo.name
+            assert algo.uses_tau == losses.BETA_RULES[algo.beta_rule].uses_tau
 
 
 class BetaTest(chex.TestCase):

@@ -134,12 +134,14 @@ def synthetic_run(tmp_path, scores, *, points=10, schedule="episode", taus=(5.0,
             for i in range(1, 41):
                 ep.append({**base, "episode": i, "return": float(i + seed), "length": i, "end_step": 250 * i})
             for k in range(1, 6):
-                di.append({**base, "env_step": 2000 * k, "updates": 2000, "loss": 0.1, "beta": 0.1 * k / (tau or 1.0) if algo == "vbdsqn" else float(algo == "dsn"), "q": float(k)})
+                beta = 0.1 * k / (tau or 1.0) if algo == "vbdsqn" else float(algo == "dsn")
+                di.append({**base, "env_step": 2000 * k, "updates": 2000, "loss": 0.1, "beta": beta, "q": float(k)})
             run += 1
     results = FakeResults(config, pd.DataFrame(ev), pd.DataFrame(ep), pd.DataFrame(di))
     run_dir = save_tables(results, tmp_path / name)
     rs = np.arange(random_episodes, dtype=float) + 10.0
-    (run_dir / "random_policy.json").write_text(json.dumps(dict(env="CartPole-v1", episodes=random_episodes, seed=0, mean=rs.mean(), std=rs.std(ddof=1), returns=rs.tolist())))
+    random = dict(env="CartPole-v1", episodes=random_episodes, seed=0, mean=rs.mean(), std=rs.std(ddof=1), returns=rs.tolist())
+    (run_dir / "random_policy.json").write_text(json.dumps(random))
     return run_dir
 
 
@@ -270,3 +272,33 @@ def test_cli_regenerates_a_report(tmp_path, capsys):
     assert report.main([str(run_dir), "--ci", "bootstrap", "--window", "0.2", "--random-episodes", "4"]) == 0
     assert capsys.readouterr().out.strip() == str(run_dir / "report.md")
     assert (run_dir / "report.md").is_file()
+
+
+def test_compare_scores_run_directories_against_a_baseline(tmp_path, capsys):
+    from scipy.stats import ttest_ind
+
+    from vbdsqn_jax.report import compare
+
+    base = synthetic_run(tmp_path, {("dqn", None): Q, ("vbdsqn", 5.0): V, ("vbdsqn", 1.0): [1e5, 1e5]},
+                         taus=(5.0, 1.0), name="base")
+    other = synthetic_run(tmp_path, {("dqn", None): S, ("vbdsqn", 5.0): Q}, name="other")
+    scores, tests = compare.compare([base, other])
+    row = scores.set_index(["run_dir", "algorithm"])
+    # Scored at the main τ only (the τ = 1 runs would pull VBDSQN's mean to 1e5).
+    np.testing.assert_allclose(row.loc[("base", "VBDSQN"), "mean"], np.mean(V))
+    np.testing.assert_allclose(row.loc[("other", "DQN"), "diff_vs_baseline"], np.mean(S) - np.mean(Q))
+    np.testing.assert_allclose(row.loc[("other", "DQN"), "p_two_sided"], ttest_ind(S, Q, equal_var=False).pvalue)
+    assert np.isnan(row.loc[("base", "DQN"), "p_two_sided"])  # the baseline is not tested against itself
+    assert row.loc[("base", "DQN"), "paper_mean"] == 907.4
+    t3 = tests.set_index(["run_dir", "hypothesis"])
+    np.testing.assert_allclose(t3.loc[("base", "VBDSQN > DQN"), "p_value"],
+                               ttest_ind(V, Q, equal_var=False, alternative="greater").pvalue)
+    assert compare.main([str(base), str(other), "--out", str(tmp_path / "c.md")]) == 0
+    assert "VBDSQN > DQN" in (tmp_path / "c.md").read_text()
+    assert compare.main([str(tmp_path / "missing")]) == 2
+    assert "error:" in capsys.readouterr().err
+    # The first 60 training episodes: points 0..6, whose last 20 % (2 points) are 0 and 0.
+    early, _ = compare.compare([other], max_episode=60)
+    np.testing.assert_array_equal(early["mean"], 0.0)
+    assert compare.main([str(other), "--episodes", "1000"]) == 2
+    assert "ended before training episode 1,000" in capsys.readouterr().err

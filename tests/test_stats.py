@@ -90,7 +90,9 @@ def test_bootstrap_is_stratified_by_task():
     # Task 0 scores are all 0 and task 1 all 1: resampling runs within each task keeps
     # every resample's mean at 0.5; resampling cells across tasks would not.
     scores = np.stack([np.zeros(6), np.ones(6)], axis=1)  # [run, task]
-    mean = lambda s: s.reshape(s.shape[0], -1).mean(axis=1)
+    def mean(s):
+        return s.reshape(s.shape[0], -1).mean(axis=1)
+
     i = stats.stratified_bootstrap(scores, mean, reps=500, rng=np.random.default_rng(0))
     assert (i.estimate, i.low, i.high) == (0.5, 0.5, 0.5)
 

@@ -8,9 +8,11 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from vbdsqn_jax import Config, envs, run_experiment
-from vbdsqn_jax.run import Runner
-from vbdsqn_jax.train import DeviceError, Experiment, epsilon, make_hparams, run_specs
+from vbdsqn_jax import ALGORITHMS, Config, envs, losses, run_experiment
+from vbdsqn_jax.agent import epsilon
+from vbdsqn_jax.devices import DeviceError
+from vbdsqn_jax.experiment import Experiment
+from vbdsqn_jax.runs import make_hparams, run_specs
 
 # A CartPole whose episodes are cut by the time limit after 6 steps: from the reset
 # state (|θ| < 0.05) the pole cannot fall that fast, so every episode is truncated.
@@ -54,8 +56,10 @@ def run_all(exp: Experiment):
 
 
 def tree_equal(a, b) -> bool:
-    leaves_a = jax.tree.leaves(jax.tree.map(lambda x: np.asarray(jax.random.key_data(x)) if jnp.issubdtype(x.dtype, jax.dtypes.prng_key) else np.asarray(x), a))
-    leaves_b = jax.tree.leaves(jax.tree.map(lambda x: np.asarray(jax.random.key_data(x)) if jnp.issubdtype(x.dtype, jax.dtypes.prng_key) else np.asarray(x), b))
+    def raw(x):
+        return np.asarray(jax.random.key_data(x)) if jnp.issubdtype(x.dtype, jax.dtypes.prng_key) else np.asarray(x)
+
+    leaves_a, leaves_b = jax.tree.leaves(jax.tree.map(raw, a)), jax.tree.leaves(jax.tree.map(raw, b))
     return all(np.array_equal(x, y) for x, y in zip(leaves_a, leaves_b, strict=True))
 
 
@@ -67,9 +71,14 @@ def test_run_axis_is_algorithms_by_taus_by_seeds():
     ]
     assert [s.seed for s in specs] == [0, 1, 2] * 5
     hp = make_hparams(cfg, specs)
-    chex.assert_shape(jax.tree.leaves(hp), (15,))
+    chex.assert_shape([x for x in jax.tree.leaves(hp) if x.ndim == 1], (15,))
     np.testing.assert_array_equal(hp.max_weight[::3], [1, 0, 0, 0, 0])
-    np.testing.assert_array_equal(hp.beta_dynamic[::3], [0, 1, 1, 1, 0])
+    rules = list(losses.BETA_RULES)
+    vd, const = rules.index("value_difference"), rules.index("constant")
+    chex.assert_shape(hp.beta_weights, (15, len(rules)))
+    np.testing.assert_array_equal(hp.beta_weights[::3, vd], [0, 1, 1, 1, 0])
+    np.testing.assert_array_equal(hp.beta_weights[::3, const], [1, 0, 0, 0, 1])
+    np.testing.assert_array_equal(hp.beta_weights.sum(1), 1)
     np.testing.assert_array_equal(hp.beta_constant[::3], [0, 0, 0, 0, 1])
     np.testing.assert_array_equal(hp.tau[3:12:3], [5.0, 0.5, 20.0])
 
@@ -136,7 +145,8 @@ def test_truncation_bootstraps_and_termination_does_not():
     """Every episode of TRUNCATED_ENV is cut by the time limit: the stored rows must
     say `terminated=False` and hold the pre-reset observation as next_obs. A trainer
     that treated truncation as terminal (or stored the reset observation) fails."""
-    exp = Experiment(tiny(env=TRUNCATED_ENV, algorithms=("vbdsqn",), seeds=1, total_steps=60, chunk_steps=60, eval_every_episodes=0, eval_final=False))
+    exp = Experiment(tiny(env=TRUNCATED_ENV, algorithms=("vbdsqn",), seeds=1, total_steps=60, chunk_steps=60,
+                          eval_every_episodes=0, eval_final=False))
     state, chunks = run_all(exp)
     buf = jax.tree.map(lambda x: np.asarray(x[0, :60]), state.buffer)
     assert not buf.terminated.any()
@@ -187,12 +197,16 @@ def test_different_seeds_differ():
 
 def test_vmapped_runs_equal_runs_trained_alone():
     # On one device (on several, XLA:CPU rounds the last bits per layout: README).
-    together = tiny(algorithms=("dqn", "dsn", "vbdsqn", "ddqn", "mix"), tau_sweep=(1.0,), seeds=2, devices=1)
+    # Every registered algorithm, so a new β rule is covered without touching this test.
+    together = tiny(algorithms=tuple(ALGORITHMS), tau_sweep=(1.0,), seeds=2, devices=1)
     state_all, chunks_all = run_all(Experiment(together))
     specs = run_specs(together)
-    pick = lambda tree, k: jax.tree.map(lambda x: x[k], tree)
+
+    def pick(tree, k):
+        return jax.tree.map(lambda x: x[k], tree)
+
     # Each alone-config has 2 runs, so they share one compiled program.
-    for name, tau in [("dqn", 5.0), ("dsn", 5.0), ("vbdsqn", 1.0), ("mix", 5.0)]:
+    for name, tau in [("dqn", 5.0), ("dsn", 5.0), ("vbdsqn", 1.0), ("mix", 5.0), ("tdsqn", 1.0)]:
         alone_cfg = tiny(algorithms=(name,), seeds=2, tau=tau, devices=1)
         state_one, chunks_one = run_all(Experiment(alone_cfg))
         for j, spec in enumerate(run_specs(alone_cfg)):

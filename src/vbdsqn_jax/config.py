@@ -7,6 +7,7 @@ source, the key and what is allowed; the command-line tools print it and exit 2.
 
 from __future__ import annotations
 
+import contextvars
 import dataclasses
 import difflib
 import math
@@ -18,6 +19,7 @@ from typing import Any, Mapping, Sequence
 import yaml
 
 from vbdsqn_jax import envs
+from vbdsqn_jax.losses import BETA_RULES
 
 
 class ConfigError(ValueError):
@@ -28,31 +30,40 @@ class ConfigError(ValueError):
 class Algorithm:
     """How one algorithm sets the shared mixed target (docs/readings.md's table).
 
-    `y_off = max_weight · y_max + (1 − max_weight) · y_double`;
-    `β = beta_dynamic · β_value_difference + (1 − beta_dynamic) · beta_constant`.
-    `beta_constant=None` means "the config's `fixed_beta`".
+    `y_off = max_weight · y_max + (1 − max_weight) · y_double`, and β per transition
+    from the rule `beta_rule` of `losses.BETA_RULES`; for the "constant" rule β is
+    `beta_constant`, or the config's `fixed_beta` when that is None.
     """
 
     name: str
     label: str
     max_weight: float
-    beta_dynamic: float
-    beta_constant: float | None
-    description: str
+    beta_rule: str
+    beta_constant: float | None = 0.0
+    description: str = ""
 
     @property
     def uses_tau(self) -> bool:
-        return self.beta_dynamic > 0
+        return BETA_RULES[self.beta_rule].uses_tau
 
 
 ALGORITHMS: dict[str, Algorithm] = {
     a.name: a
     for a in (
-        Algorithm("dqn", "DQN", 1.0, 0.0, 0.0, "max target, no Sarsa (Eq. 4)"),
-        Algorithm("dsn", "DSN", 0.0, 0.0, 1.0, "Deep Sarsa target only (β = 1)"),
-        Algorithm("vbdsqn", "VBDSQN", 0.0, 1.0, 0.0, "double target mixed with Sarsa by value-difference β (Table 1)"),
-        Algorithm("ddqn", "DDQN", 0.0, 0.0, 0.0, "double-estimator target, no Sarsa"),
-        Algorithm("mix", "Fixed-β mix", 0.0, 0.0, None, "double target mixed with Sarsa by the constant `fixed_beta`"),
+        Algorithm("dqn", "DQN", max_weight=1.0, beta_rule="constant", beta_constant=0.0,
+                  description="max target, no Sarsa (Eq. 4)"),
+        Algorithm("dsn", "DSN", max_weight=0.0, beta_rule="constant", beta_constant=1.0,
+                  description="Deep Sarsa target only (β = 1)"),
+        Algorithm("vbdsqn", "VBDSQN", max_weight=0.0, beta_rule="value_difference",
+                  description="double target mixed with Sarsa by value-difference β (Table 1)"),
+        Algorithm("ddqn", "DDQN", max_weight=0.0, beta_rule="constant", beta_constant=0.0,
+                  description="double-estimator target, no Sarsa"),
+        Algorithm("mix", "Fixed-β mix", max_weight=0.0, beta_rule="constant", beta_constant=None,
+                  description="double target mixed with Sarsa by the constant `fixed_beta`"),
+        Algorithm("tdsqn", "TD-β mix", max_weight=0.0, beta_rule="td_error",
+                  description="double target mixed with Sarsa by β = |tanh(δ_off / 2τ)| of the TD error"),
+        Algorithm("vbdsqn_target", "VBDSQN (β from Q̂)", max_weight=0.0, beta_rule="value_difference_target",
+                  description="VBDSQN with Q(s', a') of β taken from the target network (a reading of Eq. 6)"),
     )
 }
 
@@ -117,7 +128,7 @@ class Config:
     devices: int = 0
 
     def __post_init__(self) -> None:
-        validate(self)
+        validate(self, _SOURCE.get())
 
     @property
     def decay_steps(self) -> int:
@@ -137,6 +148,10 @@ class Config:
         out = dataclasses.asdict(self)
         return {k: list(v) if isinstance(v, tuple) else v for k, v in out.items()}
 
+
+# Where the Config being built comes from, for its validation errors ("config" when
+# built in code; the loader sets the file name or "--set").
+_SOURCE: contextvars.ContextVar[str] = contextvars.ContextVar("config_source", default="config")
 
 FIELDS: dict[str, dataclasses.Field] = {f.name: f for f in dataclasses.fields(Config)}
 _HINTS = typing.get_type_hints(Config)
@@ -314,13 +329,11 @@ def from_dict(values: Mapping[str, Any], source: str = "config", base: Config | 
         key = str(key)
         _check_key(key, source)
         changes[key] = _coerce(key, value, _HINTS[key], source)
-    base = base or Config()
+    token = _SOURCE.set(source)  # so that __post_init__'s validation names this source
     try:
-        return dataclasses.replace(base, **changes)
-    except ConfigError as err:
-        # Re-attribute range errors raised in __post_init__ to this source.
-        message = str(err).split(": ", 1)[1]
-        raise ConfigError(f"{source}: {message}") from None
+        return dataclasses.replace(base or Config(), **changes)
+    finally:
+        _SOURCE.reset(token)
 
 
 def parse_overrides(pairs: Sequence[str]) -> dict[str, Any]:

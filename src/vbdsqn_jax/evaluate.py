@@ -28,7 +28,8 @@ from tabulate import tabulate
 from vbdsqn_jax import envs, lanes
 from vbdsqn_jax.config import ALGORITHMS, Config, ConfigError, load
 from vbdsqn_jax.rundir import CONFIG, RunDirError, load_policies
-from vbdsqn_jax.train import epsilon_greedy, run_specs
+from vbdsqn_jax.agent import epsilon_greedy
+from vbdsqn_jax.runs import run_specs
 
 Layers = list[tuple[np.ndarray, np.ndarray]]  # (kernel [run, in, out], bias [run, out])
 GYMNASIUM_IDS = {"CartPole-v1": "CartPole-v1", "MountainCar-v0": "MountainCar-v0",

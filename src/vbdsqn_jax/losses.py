@@ -1,7 +1,9 @@
 """TD errors of DQN, Double DQN, Deep Sarsa and VBDSQN, in the style of rlax.
 
 Each function takes ONE transition and returns its TD error `y - q_tm1[a_tm1]`;
-batch with `jax.vmap`. Arguments are named by time step:
+batch with `jax.vmap`. The trainer vmaps `adaptive_td_error`, which selects any
+algorithm of the family (DQN, DSN, VBDSQN, …) by traced coefficients and a β rule
+from `BETA_RULES`; the named functions are its special cases. Arguments are named by time step:
 
   q_tm1       [A]  Q(s_j, ·; θ), online network at the sampled state.
   a_tm1       []   a_j, the action stored in the replay buffer.
@@ -20,6 +22,9 @@ Table 1).
 
 from __future__ import annotations
 
+import dataclasses
+from typing import Callable, NamedTuple
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -32,6 +37,15 @@ def _check_transition(q_tm1, a_tm1, r_t, discount_t, *qs_t) -> None:
     chex.assert_rank([q_tm1, a_tm1, r_t, discount_t, *qs_t], [1, 0, 0, 0] + [1] * len(qs_t))
     chex.assert_type([q_tm1, a_tm1, r_t, discount_t], [float, int, float, float])
     chex.assert_equal_shape([q_tm1, *qs_t])
+
+
+def _pick(q: Array, a: Numeric) -> Array:
+    """q[..., a] as a one-hot contraction: [..., A], [...] -> [...].
+
+    Same number as indexing, but its gradient is a product, not the scatter that a
+    gather's transpose lowers to (the slower of the two on CPU, once vmapped).
+    """
+    return jnp.sum(q * jax.nn.one_hot(a, q.shape[-1], dtype=q.dtype), axis=-1)
 
 
 def q_learning_target(r_t: Numeric, discount_t: Numeric, q_t: Array) -> Array:
@@ -92,7 +106,7 @@ def q_learning(
     """
     _check_transition(q_tm1, a_tm1, r_t, discount_t, q_t)
     target = jax.lax.stop_gradient(q_learning_target(r_t, discount_t, q_t))
-    return target - q_tm1[a_tm1]
+    return target - _pick(q_tm1, a_tm1)
 
 
 def double_q_learning(
@@ -118,7 +132,7 @@ def double_q_learning(
     """
     _check_transition(q_tm1, a_tm1, r_t, discount_t, q_t_value, q_t_selector)
     target = double_q_learning_target(r_t, discount_t, q_t_value, q_t_selector)
-    return jax.lax.stop_gradient(target) - q_tm1[a_tm1]
+    return jax.lax.stop_gradient(target) - _pick(q_tm1, a_tm1)
 
 
 def sarsa(
@@ -140,7 +154,17 @@ def sarsa(
     _check_transition(q_tm1, a_tm1, r_t, discount_t, q_t)
     chex.assert_rank(a_t, 0)
     target = sarsa_target(r_t, discount_t, q_t, a_t)
-    return jax.lax.stop_gradient(target) - q_tm1[a_tm1]
+    return jax.lax.stop_gradient(target) - _pick(q_tm1, a_tm1)
+
+
+def off_policy_target(
+    r_t: Numeric, discount_t: Numeric, q_t_value: Array, q_t_selector: Array, max_weight: Numeric
+) -> Array:
+    """`y_off = w · y_max + (1 − w) · y_double`: DQN's max target for w = 1, the
+    double-estimator target of Table 1 (step 10) for w = 0. Shapes: [], [], [A], [A], [] -> []."""
+    y_max = q_learning_target(r_t, discount_t, q_t_value)
+    y_double = double_q_learning_target(r_t, discount_t, q_t_value, q_t_selector)
+    return max_weight * y_max + (1.0 - max_weight) * y_double
 
 
 def mixed_td_error(
@@ -177,12 +201,134 @@ def mixed_td_error(
       [] TD error.
     """
     _check_transition(q_tm1, a_tm1, r_t, discount_t, q_t_value, q_t_selector)
-    y_max = q_learning_target(r_t, discount_t, q_t_value)
-    y_double = double_q_learning_target(r_t, discount_t, q_t_value, q_t_selector)
-    y_off = max_weight * y_max + (1.0 - max_weight) * y_double
+    y_off = off_policy_target(r_t, discount_t, q_t_value, q_t_selector, max_weight)
     y_sarsa = sarsa_target(r_t, discount_t, q_t_value, a_t)
     target = (1.0 - beta) * y_off + beta * y_sarsa
-    return jax.lax.stop_gradient(target) - q_tm1[a_tm1]
+    return jax.lax.stop_gradient(target) - _pick(q_tm1, a_tm1)
+
+
+# -- β rules ------------------------------------------------------------------------
+
+
+class BetaInputs(NamedTuple):
+    """What a β rule may look at, for one transition (all shape [], no gradient).
+
+    q_taken: Q(s_j, a_j; θ).  q_next: Q(s_{j+1}, a_{j+1}; θ), the online network's
+    value of the Sarsa action; q_next_target: the target network's, Q̂(s_{j+1}, a_{j+1}).
+    td_off: y_off − Q(s_j, a_j), the off-policy TD error.
+    tau: the run's τ.  constant: the run's constant β (`fixed_beta`, or the
+    algorithm's own).
+    """
+
+    q_taken: Array
+    q_next: Array
+    q_next_target: Array
+    td_off: Array
+    tau: Array
+    constant: Array
+
+
+@dataclasses.dataclass(frozen=True)
+class BetaRule:
+    """A way to choose β per transition: `fn(BetaInputs) -> β in [0, 1]`."""
+
+    fn: Callable[[BetaInputs], Array]
+    uses_tau: bool
+    description: str
+
+
+def td_error_beta(td_off: Numeric, tau: Numeric) -> Array:
+    """β from the size of the off-policy TD error: `|tanh(δ_off / 2τ)|`.
+
+    The value-difference rule's shape applied to the surprise of the off-policy
+    target instead: where the max/double target disagrees strongly with the current
+    estimate, lean on the (lower-variance) Sarsa target. Shapes as the inputs; no
+    gradient.
+    """
+    return jax.lax.stop_gradient(jnp.abs(jnp.tanh(td_off / (2.0 * tau))))
+
+
+# The β rules of the family, blended per run by traced weights (`beta_weights`, one
+# per rule in this order), so runs of different rules share one program. A new rule
+# is one entry here and one row of `config.ALGORITHMS`.
+BETA_RULES: dict[str, BetaRule] = {
+    "constant": BetaRule(lambda x: x.constant, False, "a constant β"),
+    "value_difference": BetaRule(
+        lambda x: value_difference_beta(x.q_taken, x.q_next, x.tau), True,
+        "|tanh((Q(s,a) − Q(s',a')) / 2τ)|, the paper's Eq. 6",
+    ),
+    # The paper does not say which network gives Q(s', a') in Eq. 6; we read the online
+    # one (as Q(s, a)), and this rule is the other reading (docs/readings.md).
+    "value_difference_target": BetaRule(
+        lambda x: value_difference_beta(x.q_taken, x.q_next_target, x.tau), True,
+        "|tanh((Q(s,a) − Q̂(s',a')) / 2τ)|: Eq. 6 with the target network at s'",
+    ),
+    "td_error": BetaRule(
+        lambda x: td_error_beta(x.td_off, x.tau), True, "|tanh(δ_off / 2τ)| of the off-policy TD error"
+    ),
+}
+
+
+def beta_weights(rule: str) -> tuple[float, ...]:
+    """The one-hot blend weights of `rule` over BETA_RULES, in its order."""
+    if rule not in BETA_RULES:
+        raise ValueError(f"unknown β rule {rule!r}; valid: {', '.join(BETA_RULES)}")
+    return tuple(float(name == rule) for name in BETA_RULES)
+
+
+class TargetCoefficients(NamedTuple):
+    """The traced numbers that select an algorithm of the family (per run, no batch axis).
+
+    max_weight: [] weight of y_max inside y_off.  beta_weights: [len(BETA_RULES)]
+    blend of the β rules.  beta_constant: [] the constant rule's β.  tau: [] τ.
+    """
+
+    max_weight: Numeric
+    beta_weights: Array
+    beta_constant: Numeric
+    tau: Numeric
+
+
+def adaptive_td_error(
+    q_tm1: Array,
+    a_tm1: Numeric,
+    r_t: Numeric,
+    discount_t: Numeric,
+    q_t_value: Array,
+    q_t_selector: Array,
+    a_t: Numeric,
+    coefficients: TargetCoefficients,
+) -> tuple[Array, Array]:
+    """TD error and β of any algorithm of the family, for one transition.
+
+    `β = Σ_k beta_weights[k] · BETA_RULES[k](inputs)`, then `mixed_td_error` with it.
+    This is the function the trainer vmaps over its minibatch.
+
+    Args:
+      q_tm1, a_tm1, r_t, discount_t, q_t_value, q_t_selector, a_t: as `mixed_td_error`.
+      coefficients: TargetCoefficients of the run.
+
+    Returns:
+      (td_error [], beta []).
+    """
+    c = coefficients
+    q_taken = _pick(q_tm1, a_tm1)
+    y_off = off_policy_target(r_t, discount_t, q_t_value, q_t_selector, c.max_weight)
+    inputs = BetaInputs(
+        q_taken=jax.lax.stop_gradient(q_taken),
+        q_next=jax.lax.stop_gradient(_pick(q_t_selector, a_t)),
+        q_next_target=jax.lax.stop_gradient(_pick(q_t_value, a_t)),
+        td_off=jax.lax.stop_gradient(y_off - q_taken),
+        tau=c.tau,
+        constant=c.beta_constant,
+    )
+    chex.assert_shape(c.beta_weights, (len(BETA_RULES),))
+    rules = [rule.fn(inputs) for rule in BETA_RULES.values()]
+    beta = c.beta_weights[0] * rules[0]
+    for k in range(1, len(rules)):
+        beta = beta + c.beta_weights[k] * rules[k]
+    td = mixed_td_error(q_tm1, a_tm1, r_t, discount_t, q_t_value, q_t_selector, a_t, beta, c.max_weight)
+    return td, beta
 
 
 def vbdsqn(
@@ -214,59 +360,10 @@ def vbdsqn(
     Returns:
       [] TD error.
     """
-    beta = value_difference_beta(q_tm1[a_tm1], q_t_selector[a_t], tau)
+    beta = value_difference_beta(_pick(q_tm1, a_tm1), _pick(q_t_selector, a_t), tau)
     return mixed_td_error(
         q_tm1, a_tm1, r_t, discount_t, q_t_value, q_t_selector, a_t, beta, max_weight=0.0
     )
-
-
-def _pick(q: Array, a: Array) -> Array:
-    """q[..., a] as a one-hot contraction: [B, A], [B] -> [B].
-
-    Same numbers as indexing, but its gradient is a product, not the scatter that a
-    gather's transpose lowers to, which is the slower of the two on CPU.
-    """
-    return jnp.sum(q * jax.nn.one_hot(a, q.shape[-1], dtype=q.dtype), axis=-1)
-
-
-def mixed_td_errors(
-    q_tm1: Array,
-    a_tm1: Array,
-    r_t: Array,
-    discount_t: Array,
-    q_t_value: Array,
-    q_t_selector: Array,
-    a_t: Array,
-    tau: Numeric,
-    beta_dynamic: Numeric,
-    beta_constant: Numeric,
-    max_weight: Numeric,
-) -> tuple[Array, Array]:
-    """Batched TD errors for any algorithm of the family, and the β used.
-
-    `β = beta_dynamic · value_difference_beta(...) + (1 − beta_dynamic) · beta_constant`,
-    then the target of `mixed_td_error` for every transition (the same arithmetic,
-    written for a batch).
-
-    Args:
-      q_tm1: [B, A]; a_tm1: [B] int; r_t: [B]; discount_t: [B];
-      q_t_value: [B, A] (target network); q_t_selector: [B, A] (online network);
-      a_t: [B] int next actions; tau, beta_dynamic, beta_constant, max_weight: [] scalars.
-
-    Returns:
-      (td_errors [B], beta [B]).
-    """
-    chex.assert_rank([q_tm1, a_tm1, r_t, discount_t, a_t, q_t_value, q_t_selector], [2, 1, 1, 1, 1, 2, 2])
-    chex.assert_equal_shape([q_tm1, q_t_value, q_t_selector])
-    q_taken = _pick(q_tm1, a_tm1)
-    beta_dyn = value_difference_beta(q_taken, _pick(q_t_selector, a_t), tau)
-    beta = beta_dynamic * beta_dyn + (1.0 - beta_dynamic) * beta_constant
-    y_max = r_t + discount_t * jnp.max(q_t_value, axis=-1)
-    y_double = r_t + discount_t * _pick(q_t_value, jnp.argmax(q_t_selector, axis=-1))
-    y_off = max_weight * y_max + (1.0 - max_weight) * y_double
-    y_sarsa = r_t + discount_t * _pick(q_t_value, a_t)
-    target = (1.0 - beta) * y_off + beta * y_sarsa
-    return jax.lax.stop_gradient(target) - q_taken, beta
 
 
 def mse_loss(td_errors: Array) -> Array:

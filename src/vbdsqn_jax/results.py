@@ -13,7 +13,8 @@ import numpy as np
 import pandas as pd
 
 from vbdsqn_jax.config import ALGORITHMS, Config
-from vbdsqn_jax.train import EVAL_BY_EPISODE, EVAL_BY_STEP, EVAL_FINAL, ChunkMetrics, RunSpec
+from vbdsqn_jax.runs import RunSpec
+from vbdsqn_jax.state import EVAL_BY_EPISODE, EVAL_BY_STEP, EVAL_FINAL, ChunkMetrics
 
 SCHEDULES = {EVAL_BY_EPISODE: "episode", EVAL_BY_STEP: "step", EVAL_FINAL: "final"}
 
@@ -134,7 +135,8 @@ class Results:
             frame["eval_returns"] = list(returns[sel])
             rows.append(frame)
         if not rows:
-            return pd.DataFrame(columns=["run", "algorithm", "label", "tau", "seed", "schedule", "episode", "env_step", "eval_return", "eval_std", "eval_returns"])
+            return pd.DataFrame(columns=["run", "algorithm", "label", "tau", "seed", "schedule", "episode", "env_step",
+                                         "eval_return", "eval_std", "eval_returns"])
         out = pd.concat(rows, ignore_index=True)
         return out.sort_values(["run", "schedule", "env_step"], kind="stable").reset_index(drop=True)
 

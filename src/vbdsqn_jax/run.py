@@ -21,7 +21,9 @@ from tqdm.auto import tqdm
 
 from vbdsqn_jax.config import ALGORITHMS, Config
 from vbdsqn_jax.results import Records, Results
-from vbdsqn_jax.train import ChunkMetrics, Experiment, TrainState, to_host
+from vbdsqn_jax.devices import to_host
+from vbdsqn_jax.experiment import Experiment
+from vbdsqn_jax.state import ChunkMetrics, TrainState
 
 
 def _nbytes(tree) -> int:
@@ -45,7 +47,7 @@ def estimate_memory(experiment: Experiment) -> int:
     """
     c = experiment.config
     state = _nbytes(jax.eval_shape(experiment.init))
-    lane = _nbytes(jax.eval_shape(lambda k: experiment.env.reset(k, experiment.env_params), jax.random.key(0)))
+    lane = _nbytes(jax.eval_shape(lambda k: experiment.program.env.reset(k, experiment.program.env_params), jax.random.key(0)))
     lanes = experiment.num_runs * c.eval_slots * c.eval_episodes
     return state + 3 * lanes * lane
 
@@ -73,23 +75,19 @@ class Runner:
         self.state = self.experiment.init() if state is None else state
         self.records = Records() if records is None else records
         self.compile_seconds: float | None = None
-        self._env_steps = self.experiment.env_steps(self.state)
+        self._count_steps()
 
-    @property
-    def env_steps(self) -> np.ndarray:
-        """[run] env steps done by each run (runs on different devices may differ
-        between chunks; all reach total_steps). Read once per chunk, so with several
-        processes reading it involves no communication."""
-        return self._env_steps
+    def _count_steps(self) -> None:
+        """Reads the runs' step counters, once per chunk (with several processes this
+        gathers from all of them, so it is never read anywhere else).
 
-    @property
-    def env_step(self) -> int:
-        """Env steps done by the run that is furthest behind."""
-        return int(self.env_steps.min())
-
-    @property
-    def done(self) -> bool:
-        return self.env_step >= self.config.total_steps
+        Sets env_steps ([run] env steps done by each run; runs on different devices
+        may differ between chunks, all reach total_steps), env_step (those of the
+        run furthest behind) and done (every run has reached total_steps).
+        """
+        self.env_steps: np.ndarray = self.experiment.env_steps(self.state)
+        self.env_step = int(self.env_steps.min())
+        self.done = self.env_step >= self.config.total_steps
 
     def run_chunk(self) -> ChunkMetrics:
         """Runs one compiled chunk and records its metrics."""
@@ -100,7 +98,7 @@ class Runner:
         metrics = jax.tree.map(lambda x: np.asarray(x)[:n], to_host(metrics))
         if first:
             self.compile_seconds = time.perf_counter() - start
-        self._env_steps = self.experiment.env_steps(self.state)
+        self._count_steps()
         self.records.add_chunk(metrics, self.env_steps)
         return metrics
 

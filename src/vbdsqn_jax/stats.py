@@ -99,20 +99,24 @@ def after_convergence(evaluations: pd.DataFrame, window: float = DEFAULT_WINDOW)
 # Tests and aggregate metrics.
 
 
-def welch_greater(x, y) -> Welch:
-    """Welch's t-test (unequal variances), one-sided, H1: mean(x) > mean(y).
-
-    `scipy.stats.ttest_ind(x, y, equal_var=False, alternative="greater")`; NaN when
-    either sample has fewer than 2 values, or both are constant and equal. (Both
-    constant but different gives scipy's t = ±inf, p = 0 or 1.)
+def welch(x, y, alternative: str = "two-sided") -> Welch:
+    """Welch's t-test (unequal variances): `scipy.stats.ttest_ind(x, y,
+    equal_var=False, alternative=alternative)`; NaN when either sample has fewer than
+    2 values, or both are constant and equal. (Both constant but different gives
+    scipy's t = ±inf, p = 0 or 1.)
     """
     x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
     if x.size < 2 or y.size < 2:
         return Welch(math.nan, math.nan, math.nan)
     with warnings.catch_warnings(), np.errstate(divide="ignore", invalid="ignore"):
         warnings.simplefilter("ignore", RuntimeWarning)  # near-constant samples
-        res = scipy.stats.ttest_ind(x, y, equal_var=False, alternative="greater")
+        res = scipy.stats.ttest_ind(x, y, equal_var=False, alternative=alternative)
     return Welch(float(res.statistic), float(res.df), float(res.pvalue))
+
+
+def welch_greater(x, y) -> Welch:
+    """Welch's t-test, one-sided, H1: mean(x) > mean(y) (the paper's Table 3)."""
+    return welch(x, y, alternative="greater")
 
 
 def iqm(scores, axis=None) -> np.ndarray | float:
@@ -161,7 +165,9 @@ def stratified_bootstrap(
 
 def iqm_interval(scores, *, reps: int = DEFAULT_REPS, confidence: float = CONFIDENCE, rng: np.random.Generator) -> Interval:
     """IQM over all runs and tasks, with a stratified-bootstrap percentile CI."""
-    statistic = lambda s: iqm(s.reshape(s.shape[0], -1), axis=1)
+    def statistic(s):
+        return iqm(s.reshape(s.shape[0], -1), axis=1)
+
     return stratified_bootstrap(scores, statistic, reps=reps, confidence=confidence, rng=rng)
 
 

@@ -37,9 +37,10 @@ import yaml
 
 from vbdsqn_jax import checkpoint
 from vbdsqn_jax.config import Config, ConfigError, evaluates, load, warnings_for
-from vbdsqn_jax.run import Progress, Runner, estimate_memory, machine_memory
-from vbdsqn_jax.train import DeviceError, Experiment, to_host, use_cpu_cores
+from vbdsqn_jax.devices import DeviceError, to_host, use_cpu_cores, use_unrolled_threefry
+from vbdsqn_jax.experiment import Experiment
 from vbdsqn_jax.networks import dense_layers
+from vbdsqn_jax.run import Runner, estimate_memory, machine_memory, run_experiment
 from vbdsqn_jax.rundir import save_policies, save_tables
 
 CONFIG_FILE = "config.yaml"
@@ -376,12 +377,17 @@ def _enable_compilation_cache() -> None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
+class _Stopped(Exception):
+    """Raised after a chunk's checkpoint when the user asked to stop."""
+
+
 def run(args) -> int:
     start_from = _prepare(args)  # holds the run directory's lock as long as this frame
     config, run_dir, layout = start_from.config, start_from.run_dir, start_from.layout
     for warning in warnings_for(config):
         print(f"warning: {warning}", file=sys.stderr)
     _enable_compilation_cache()
+    use_unrolled_threefry()  # this process is the sweep's own: same bits, faster on CPU
     runner = start_from.runner or Runner(config, experiment=start_from.experiment)
     exp = runner.experiment
     have = machine_memory()
@@ -400,35 +406,35 @@ def run(args) -> int:
         print("\ninterrupt: finishing the current chunk, then saving a checkpoint "
               "(Ctrl-C again to stop at once)", file=sys.stderr)
 
-    previous = signal.signal(signal.SIGINT, on_sigint)
-    bar = Progress(runner, enabled=not args.no_progress)
     chunks = int(_read_status(run_dir).get("chunks", 0))
     elapsed0 = float(_read_status(run_dir).get("elapsed_s", 0.0))
     start = time.perf_counter()
+
+    def on_chunk(runner: Runner) -> None:
+        nonlocal chunks
+        chunks += 1
+        checkpoint.save(run_dir / layout.checkpoint, runner)
+        if layout.index == 0:
+            _write_status(run_dir, runner, chunks, elapsed0 + time.perf_counter() - start, runner.done)
+        if args.stop_after_chunks is not None and chunks >= args.stop_after_chunks:
+            stop["requested"] = True
+        if stop["requested"] and not runner.done:
+            raise _Stopped
+
+    previous = signal.signal(signal.SIGINT, on_sigint)
     try:
-        while not runner.done:
-            try:
-                runner.run_chunk()
-            except KeyboardInterrupt:  # the second Ctrl-C
-                saved = (run_dir / layout.checkpoint).is_file()
-                print("\nstopped; " + (f"the last checkpoint is intact: python -m vbdsqn_jax.sweep --resume {run_dir}"
-                                        if saved else "no chunk had finished, so there is no checkpoint"), file=sys.stderr)
-                return EXIT_INTERRUPTED
-            chunks += 1
-            checkpoint.save(run_dir / layout.checkpoint, runner)
-            if layout.index == 0:
-                _write_status(run_dir, runner, chunks, elapsed0 + time.perf_counter() - start, runner.done)
-            bar.update()
-            if args.stop_after_chunks is not None and chunks >= args.stop_after_chunks and not runner.done:
-                stop["requested"] = True
-            if stop["requested"] and not runner.done:
-                bar.close()
-                again = " --distributed" if layout.count > 1 else ""
-                print(f"stopped at env step {runner.env_step} of {config.total_steps}; "
-                      f"continue with: python -m vbdsqn_jax.sweep --resume {run_dir}{again}", file=sys.stderr)
-                return EXIT_INTERRUPTED
+        run_experiment(config, progress=not args.no_progress, on_chunk=on_chunk, runner=runner)
+    except _Stopped:
+        again = " --distributed" if layout.count > 1 else ""
+        print(f"stopped at env step {runner.env_step} of {config.total_steps}; "
+              f"continue with: python -m vbdsqn_jax.sweep --resume {run_dir}{again}", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except KeyboardInterrupt:  # the second Ctrl-C
+        saved = (run_dir / layout.checkpoint).is_file()
+        print("\nstopped; " + (f"the last checkpoint is intact: python -m vbdsqn_jax.sweep --resume {run_dir}"
+                                if saved else "no chunk had finished, so there is no checkpoint"), file=sys.stderr)
+        return EXIT_INTERRUPTED
     finally:
-        bar.close()
         signal.signal(signal.SIGINT, previous)
     checkpoint.previous(run_dir / layout.checkpoint).unlink(missing_ok=True)  # only a fallback while training
     policies = final_policies(runner)  # every process takes part in gathering them

@@ -102,7 +102,7 @@ def _slot_manifolds(bodies: Bodies, edges, idx) -> Manifold:
     )(edges[idx[1:].reshape(-1)], jnp.repeat(s[1:], 2), jnp.repeat(c[1:], 2),
       jnp.repeat(px[1:], 2), jnp.repeat(py[1:], 2))
     return jax.tree.map(
-        lambda h, l: jnp.concatenate([h[None], l.reshape((2, 2) + l.shape[1:])]), hull, legs
+        lambda h, leg: jnp.concatenate([h[None], leg.reshape((2, 2) + leg.shape[1:])]), hull, legs
     )
 
 

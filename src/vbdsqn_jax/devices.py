@@ -1,0 +1,104 @@
+"""Where the runs axis runs: XLA:CPU devices per core, splitting the runs over
+devices (and processes, with `jax.distributed`), and gathering results to the host."""
+
+from __future__ import annotations
+
+import functools
+import os
+from typing import Callable
+
+import jax
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+
+class DeviceError(ValueError):
+    """The config asks for more devices than JAX has; the message says what to do."""
+
+
+def use_cpu_cores(count: int | None = None) -> int:
+    """Makes XLA:CPU expose `count` devices (default: every core) so that one
+    experiment can spread its runs over the cores; returns the device count.
+
+    XLA runs one program's small matmuls on about one core, so runs split over
+    devices are ~1.8-2x faster on 2 cores (benchmarks/README.md). Must be called
+    before JAX runs anything; later it leaves the devices as they are.
+    """
+    count = count or os.cpu_count() or 1
+    try:
+        jax.config.update("jax_num_cpu_devices", count)
+    except RuntimeError:
+        pass  # backends already initialised: keep what they have
+    return len(jax.devices())
+
+
+def use_unrolled_threefry(unrolled: bool = True) -> bool:
+    """Opt-in: lowers JAX's threefry PRNG on CPU without its loop (with False, back
+    to JAX's default). Process-wide; returns False, changing nothing, where JAX's
+    private module has moved.
+
+    XLA:CPU gets a *rolled* threefry by default (a 5-trip while loop per random
+    draw, ~16 per env step); the unrolled lowering (JAX's GPU one) computes the same
+    bits, compiles faster here and runs without the loop overhead (measured in
+    benchmarks/README.md). It changes how every JAX program of the process lowers,
+    so only entry points that own their process call it (the sweep CLI, the
+    benchmarks); a library user opts in by calling it once.
+    """
+    try:
+        from jax._src.interpreters import mlir
+        from jax._src.random import threefry2x32 as tf
+
+        rule = tf._threefry2x32_lowering_rule if unrolled else tf._threefry2x32_cpu_lowering_rule
+        mlir.register_lowering(tf.threefry2x32_p, rule, platform="cpu")
+    except (ImportError, AttributeError):
+        return False
+    return True
+
+
+def resolve_devices(requested: int) -> int:
+    """Devices to split the runs axis over: `requested`, or every device for 0 (with
+    `jax.distributed`, the devices of every process)."""
+    available = len(jax.devices())
+    if requested == 0:
+        return available
+    if requested > available:
+        raise DeviceError(
+            f"the config asks for {requested} devices but JAX has {available}; call "
+            f"vbdsqn_jax.use_cpu_cores({requested}) before JAX runs anything (the sweep CLI does), "
+            "or set devices to at most that"
+        )
+    return requested
+
+
+@functools.lru_cache(maxsize=None)
+def split_runs(init: Callable, run_chunk: Callable, devices: tuple) -> tuple[Callable, Callable, NamedSharding]:
+    """`init(hparams)` and `run_chunk(state, hparams, chunk_steps)`, jitted with the
+    runs axis (the leading axis of state and hparams) split over `devices`.
+
+    Each device trains its block of runs with its own while loop: runs never talk
+    to each other, so no collective is needed, and a device whose block needs an
+    early chunk end does not stop the others. Results are the same as on one device
+    (a run's randomness depends on nothing but itself). init and run_chunk must be
+    hashable (bound methods of a hashable Program are).
+    """
+    mesh = Mesh(np.array(devices), ("runs",))
+    runs = PartitionSpec("runs")
+    sharded_init = jax.jit(jax.shard_map(init, mesh=mesh, in_specs=(runs,), out_specs=runs, check_vma=False))
+    sharded_chunk = jax.jit(
+        jax.shard_map(
+            run_chunk, mesh=mesh, in_specs=(runs, runs, PartitionSpec()), out_specs=(runs, runs), check_vma=False
+        ),
+        donate_argnums=0,
+    )
+    return sharded_init, sharded_chunk, NamedSharding(mesh, runs)
+
+
+def to_host(tree):
+    """The values of a pytree of arrays as numpy, whole: with several processes
+    (`jax.distributed`) each process holds only its devices' runs, and the pieces are
+    gathered from all of them (every process must call this together)."""
+    if jax.process_count() == 1:
+        return jax.device_get(tree)
+    from jax.experimental import multihost_utils
+
+    return multihost_utils.process_allgather(tree, tiled=True)

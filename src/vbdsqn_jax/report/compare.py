@@ -1,0 +1,145 @@
+"""Several run directories side by side: one row per (run directory, algorithm).
+
+    python -m vbdsqn_jax.report.compare RUN_DIR [RUN_DIR ...] [--baseline RUN_DIR]
+        [--window 0.2] [--episodes N] [--out comparison.md]
+
+For studies that change one setting per run directory (a reading of the paper, an
+initialisation, a peer library's runs converted to a run directory): the
+after-convergence score of every run (Table 2's definition, the paper's evaluation
+schedule when present), its mean ± std, IQM with a 95% stratified-bootstrap CI, the
+paper's number, the two-sided Welch test against the same algorithm in the baseline
+directory (default: the first), and Table 3's one-sided tests (the first τ-using
+algorithm against DQN and DSN) within each directory. τ-using algorithms are scored
+at their config's main τ. `--episodes N` scores every run on its first N training
+episodes, as the paper's figures count them (train with enough steps to reach N).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import pandas as pd
+
+from vbdsqn_jax import paper, stats
+from vbdsqn_jax.report.context import _label, _main_runs, _uses_tau, schedules
+from vbdsqn_jax.rundir import RunDirError, load_tables
+
+
+def run_scores(run_dir: str | Path, window: float = stats.DEFAULT_WINDOW,
+               max_episode: int | None = None) -> tuple[pd.DataFrame, str | None]:
+    """Per-run after-convergence scores of a run directory's main runs (τ-using
+    algorithms at the config's τ), and the evaluation schedule they use.
+
+    max_episode: score each run on its evaluations up to this training episode (the
+    paper's budgets are in episodes); a run that did not reach it raises RunDirError.
+    """
+    tables = load_tables(run_dir)
+    ev = tables.evaluations
+    present = schedules(ev)
+    if not present:
+        return pd.DataFrame(columns=["algorithm", "seed", "score"]), None
+    ev = _main_runs(tables.config, ev[ev["schedule"] == present[0]])
+    if max_episode is not None:
+        short = ev.groupby("run")["episode"].max() < max_episode
+        if short.any():
+            raise RunDirError(f"{run_dir}: {int(short.sum())} run(s) ended before training episode {max_episode:,}; "
+                              "score on fewer episodes or train longer.")
+        ev = ev[ev["episode"] <= max_episode]
+    return stats.after_convergence(ev, window), present[0]
+
+
+def compare(run_dirs: Sequence[str | Path], baseline: str | Path | None = None, *, window: float = stats.DEFAULT_WINDOW,
+            max_episode: int | None = None, reps: int = stats.DEFAULT_REPS, seed: int = 0) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """Returns (scores table, Table 3 table) over `run_dirs`.
+
+    Scores: one row per (run directory, algorithm) with runs, mean, std, iqm, ci_low,
+    ci_high, paper_mean, and diff / p_two_sided against the same algorithm in
+    `baseline` (default: the first directory). Table 3: per directory, the tested
+    (first τ-using) algorithm against DQN and DSN, one-sided Welch p. max_episode: as
+    `run_scores`.
+    """
+    run_dirs = [Path(d) for d in run_dirs]
+    baseline = Path(baseline) if baseline is not None else run_dirs[0]
+    scored = {d: run_scores(d, window, max_episode) for d in dict.fromkeys([baseline, *run_dirs])}
+    base_scores = scored[baseline][0]
+    rows, tests = [], []
+    for d in run_dirs:
+        scores, schedule = scored[d]
+        env = paper.paper_env(load_tables(d).config.env)
+        ref = paper.TABLE2.get(env or "", {})
+        by_algo = {a: g.sort_values("seed")["score"].to_numpy() for a, g in scores.groupby("algorithm", sort=False)}
+        for algo, x in by_algo.items():
+            iqm = stats.iqm_interval(x, reps=reps, rng=np.random.default_rng(seed))
+            b = base_scores[base_scores["algorithm"] == algo]["score"].to_numpy()
+            w = stats.welch(x, b) if d != baseline else stats.Welch(math.nan, math.nan, math.nan)
+            rows.append(dict(
+                run_dir=d.name, schedule=schedule, algorithm=_label(algo), runs=len(x), mean=float(x.mean()),
+                std=float(x.std(ddof=1)) if len(x) > 1 else math.nan, iqm=iqm.estimate, ci_low=iqm.low, ci_high=iqm.high,
+                paper_mean=ref.get(_label(algo), (math.nan, None))[0],
+                diff_vs_baseline=float(x.mean() - b.mean()) if len(b) and d != baseline else math.nan,
+                p_two_sided=w.pvalue,
+            ))
+        tested = next((a for a in by_algo if _uses_tau(a)), None)
+        for other in ("dqn", "dsn"):
+            if tested is not None and other in by_algo:
+                w = stats.welch_greater(by_algo[tested], by_algo[other])
+                tests.append(dict(run_dir=d.name, hypothesis=f"{_label(tested)} > {_label(other)}",
+                                  mean_difference=float(by_algo[tested].mean() - by_algo[other].mean()),
+                                  t=w.statistic, df=w.df, p_value=w.pvalue))
+    return pd.DataFrame(rows), pd.DataFrame(tests)
+
+
+def _f(x, spec: str = ".1f") -> str:
+    return "—" if x is None or (isinstance(x, float) and math.isnan(x)) else format(x, spec)
+
+
+def to_markdown(scores: pd.DataFrame, tests: pd.DataFrame, baseline: str) -> str:
+    """The two tables as markdown, numbers formatted for reading."""
+    shown = pd.DataFrame({
+        "run directory": scores["run_dir"], "algorithm": scores["algorithm"], "runs": scores["runs"].astype(str),
+        "mean ± std": [f"{_f(m)} ± {_f(s)}" for m, s in zip(scores["mean"], scores["std"])],
+        "IQM [95% CI]": [f"{_f(i)} [{_f(lo)}, {_f(hi)}]" for i, lo, hi in zip(scores["iqm"], scores["ci_low"], scores["ci_high"])],
+        "paper": scores["paper_mean"].map(_f),
+        f"Δ vs {baseline}": scores["diff_vs_baseline"].map(lambda x: _f(x, "+.1f")),
+        "p (Welch, two-sided)": scores["p_two_sided"].map(lambda x: _f(x, ".3g")),
+    })
+    out = [shown.to_markdown(index=False, disable_numparse=True)]
+    if len(tests):
+        shown = pd.DataFrame({
+            "run directory": tests["run_dir"], "H1": tests["hypothesis"], "mean diff": tests["mean_difference"].map(_f),
+            "Welch t": tests["t"].map(lambda x: _f(x, ".2f")), "p (one-sided)": tests["p_value"].map(lambda x: _f(x, ".3g")),
+        })
+        out += ["", shown.to_markdown(index=False, disable_numparse=True)]
+    return "\n".join(out) + "\n"
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m vbdsqn_jax.report.compare", description=__doc__.split("\n\n")[0])
+    parser.add_argument("run_dirs", nargs="+", help="run directories written by the sweep")
+    parser.add_argument("--baseline", help="the run directory the others are tested against (default: the first)")
+    parser.add_argument("--window", type=float, default=stats.DEFAULT_WINDOW, help="after-convergence window (default 0.2)")
+    parser.add_argument("--episodes", type=int, help="score every run on its evaluations up to this training episode")
+    parser.add_argument("--out", help="also write the tables to this markdown file")
+    args = parser.parse_args(argv)
+    if not 0 < args.window <= 1:
+        print(f"error: --window is {args.window:g}, but it must be a fraction in (0, 1].", file=sys.stderr)
+        return 2
+    try:
+        scores, tests = compare(args.run_dirs, args.baseline, window=args.window, max_episode=args.episodes)
+    except RunDirError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    md = to_markdown(scores, tests, Path(args.baseline or args.run_dirs[0]).name)
+    print(md)
+    if args.out:
+        Path(args.out).write_text(md)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

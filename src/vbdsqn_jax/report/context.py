@@ -1,0 +1,112 @@
+"""What a report is made from: which runs are compared, and the Context that the
+figures and tables read."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+from vbdsqn_jax import paper, stats
+from vbdsqn_jax.config import ALGORITHMS, Config
+from vbdsqn_jax.rundir import RunTables
+
+REPORT = "report.md"
+FIGURES = "figures"
+TABLES = "tables"
+RANDOM_CACHE = "random_policy.json"
+RANDOM_EPISODES = 100
+
+COLORS = {"dqn": "#1f77b4", "dsn": "#ff7f0e", "vbdsqn": "#2ca02c", "ddqn": "#d62728", "mix": "#9467bd",
+          "tdsqn": "#8c564b", "vbdsqn_target": "#17becf"}
+CURVE_GRID = 201
+CURVE_REPS = 2_000
+
+
+# ---------------------------------------------------------------------------------
+# Which runs are compared.
+
+
+def _uses_tau(algorithm: str) -> bool:
+    return ALGORITHMS[algorithm].uses_tau if algorithm in ALGORITHMS else False
+
+
+def _label(algorithm: str) -> str:
+    return ALGORITHMS[algorithm].label if algorithm in ALGORITHMS else algorithm
+
+
+def _algorithms(config: Config, table: pd.DataFrame) -> list[str]:
+    """Algorithms present in `table`, in the config's order."""
+    present = set(table["algorithm"]) if len(table) else set()
+    order = [a for a in config.algorithms if a in present]
+    return order + sorted(present - set(order))
+
+
+def _main_runs(config: Config, table: pd.DataFrame) -> pd.DataFrame:
+    """Rows of τ-free algorithms, and of τ-using ones at τ = config.tau only."""
+    if not len(table):
+        return table
+    uses = table["algorithm"].map(_uses_tau).astype(bool)
+    at_tau = np.isclose(table["tau"].to_numpy(dtype=float), float(config.tau))
+    return table[~uses | at_tau]
+
+
+def _legend(config: Config, algorithm: str) -> str:
+    return f"{_label(algorithm)} (τ = {config.tau:g})" if _uses_tau(algorithm) else _label(algorithm)
+
+
+def _tau_values(config: Config, table: pd.DataFrame) -> list[float]:
+    rows = table[table["algorithm"].map(_uses_tau).astype(bool)] if len(table) else table
+    present = set(np.round(rows["tau"].dropna().astype(float), 12)) if len(rows) else set()
+    return [t for t in config.taus if round(t, 12) in present]
+
+
+def schedules(evaluations: pd.DataFrame) -> list[str]:
+    """The evaluation schedules present, in the order the statistics prefer them: the
+    paper's episode schedule first, then the step schedule, then the final one."""
+    return [s for s in ("episode", "step", "final") if (evaluations["schedule"] == s).any()]
+
+
+def _band_text(ci: str) -> str:
+    return "mean ± 1 std across seeds" if ci == "std" else "mean and 95% bootstrap CI across seeds"
+
+
+# ---------------------------------------------------------------------------------
+
+
+class Context:
+    """What every figure and table of one report reads: the run's tables and
+    config, the evaluation schedule the statistics use, the algorithms and τ values
+    present, the after-convergence scores, and the notes collected on the way."""
+
+    def __init__(self, tables: RunTables, ci: str, window: float, random_episodes: int, reps: int):
+        self.t = tables
+        self.c = tables.config
+        self.ci = ci
+        self.window = window
+        self.random_episodes = random_episodes
+        self.reps = reps
+        self.notes: list[str] = []
+        self.dir = tables.run_dir
+        (self.dir / FIGURES).mkdir(exist_ok=True)
+        (self.dir / TABLES).mkdir(exist_ok=True)
+        self.paper_env = paper.paper_env(self.c.env)
+        self.paper_figs = paper.FIGURES.get(self.paper_env or "", {})
+        ev = tables.evaluations
+        self.schedules = schedules(ev)
+        self.schedule = self.schedules[0] if self.schedules else None
+        self.ev = ev[ev["schedule"] == self.schedule] if self.schedule else ev.iloc[:0]
+        self.algorithms = _algorithms(self.c, tables.evaluations)
+        # τ-using algorithms get the τ figure, the τ table and the β panel; the first
+        # of them (VBDSQN in the paper's configs) is the one Table 3 tests.
+        self.tau_algorithms = [a for a in self.algorithms if _uses_tau(a)]
+        self.tested = self.tau_algorithms[0] if self.tau_algorithms else None
+        self.taus = _tau_values(self.c, self.ev)
+        self.scores = stats.after_convergence(self.ev, window) if len(self.ev) else None
+
+    def rng(self) -> np.random.Generator:
+        """A fresh generator per use, so each number is reproducible on its own."""
+        return np.random.default_rng(self.c.seed)
+
+    def fig_ref(self, kind: str) -> str:
+        n = self.paper_figs.get(kind)
+        return f" (cf. paper Fig. {n})" if n else ""

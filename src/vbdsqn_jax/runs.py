@@ -1,0 +1,109 @@
+"""The runs axis of an experiment and the traced numbers of each run.
+
+An experiment's runs are `algorithms × τ values (τ-using algorithms only) × seeds`
+(`run_specs`). Everything that differs between runs, and everything the compiled
+program should not be specialised on, is a leaf of `HParams` with a leading [run]
+axis (`make_hparams`), so all runs share one program.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from vbdsqn_jax import losses
+from vbdsqn_jax.config import ALGORITHMS, Config
+
+
+@dataclasses.dataclass(frozen=True)
+class RunSpec:
+    """What distinguishes one run; `tau` is None for algorithms that do not use τ."""
+
+    index: int
+    algorithm: str
+    tau: float | None
+    seed: int
+
+
+def run_specs(config: Config) -> tuple[RunSpec, ...]:
+    """The runs axis: algorithms × τ values (τ-using algorithms only) × seeds."""
+    specs = []
+    for name in config.algorithms:
+        taus = config.taus if ALGORITHMS[name].uses_tau else (None,)
+        for tau in taus:
+            for seed in range(config.seeds):
+                specs.append(RunSpec(len(specs), name, tau, seed))
+    return tuple(specs)
+
+
+def _leaf(dtype) -> dataclasses.Field:
+    """A traced HParams field stored as `dtype`."""
+    return struct.field(pytree_node=True, metadata={"dtype": dtype})
+
+
+@struct.dataclass
+class HParams:
+    """Per-run numbers, all traced. Every leaf has shape [] per run ([run] stacked),
+    except `beta_weights` ([len(losses.BETA_RULES)] per run).
+
+    The one declaration of the traced numbers: a field whose name is a Config key
+    takes that key's value (`make_hparams`); the others are derived per run there.
+    """
+
+    root_seed: jax.Array = _leaf(jnp.int32)  # config.seed
+    seed: jax.Array = _leaf(jnp.int32)  # run key = fold_in(key(root_seed), seed)
+    lr: jax.Array = _leaf(jnp.float32)
+    adam_b1: jax.Array = _leaf(jnp.float32)
+    adam_b2: jax.Array = _leaf(jnp.float32)
+    adam_eps: jax.Array = _leaf(jnp.float32)
+    max_grad_norm: jax.Array = _leaf(jnp.float32)
+    gamma: jax.Array = _leaf(jnp.float32)
+    tau: jax.Array = _leaf(jnp.float32)
+    max_weight: jax.Array = _leaf(jnp.float32)  # weight of the DQN max target in y_off
+    beta_weights: jax.Array = _leaf(jnp.float32)  # [rules]: blend of losses.BETA_RULES
+    beta_constant: jax.Array = _leaf(jnp.float32)  # β of the "constant" rule
+    eps_start: jax.Array = _leaf(jnp.float32)
+    eps_end: jax.Array = _leaf(jnp.float32)
+    eps_decay_steps: jax.Array = _leaf(jnp.float32)
+    target_period: jax.Array = _leaf(jnp.int32)
+    total_steps: jax.Array = _leaf(jnp.int32)  # shared by all runs (the loop's budget)
+    learning_starts: jax.Array = _leaf(jnp.int32)  # shared by all runs (it gates the vmapped update)
+    eval_every_episodes: jax.Array = _leaf(jnp.int32)  # 0 = off
+    eval_every_steps: jax.Array = _leaf(jnp.int32)  # 0 = off
+    eval_final: jax.Array = _leaf(jnp.bool_)
+    eval_epsilon: jax.Array = _leaf(jnp.float32)
+
+    def target_coefficients(self) -> losses.TargetCoefficients:
+        """The numbers that select this run's algorithm of the TD family."""
+        return losses.TargetCoefficients(self.max_weight, self.beta_weights, self.beta_constant, self.tau)
+
+
+def _run_values(config: Config, run: RunSpec) -> dict:
+    """The HParams values of one run that are not a Config key of the same name."""
+    algo = ALGORITHMS[run.algorithm]
+    return dict(
+        root_seed=config.seed,
+        seed=run.seed,
+        # τ-free algorithms still get a finite τ: their rules ignore it.
+        tau=config.tau if run.tau is None else run.tau,
+        max_weight=algo.max_weight,
+        beta_weights=losses.beta_weights(algo.beta_rule),
+        beta_constant=config.fixed_beta if algo.beta_constant is None else algo.beta_constant,
+        eps_decay_steps=config.decay_steps,
+    )
+
+
+def make_hparams(config: Config, runs: tuple[RunSpec, ...]) -> HParams:
+    """Stacks the traced numbers of every run: leaves of shape [run] (or [run, rules])."""
+    rows = []
+    for run in runs:
+        row = {f.name: getattr(config, f.name) for f in dataclasses.fields(HParams) if hasattr(config, f.name)}
+        rows.append(row | _run_values(config, run))
+    return HParams(**{
+        f.name: jnp.asarray(np.array([row[f.name] for row in rows]), f.metadata["dtype"])
+        for f in dataclasses.fields(HParams)
+    })
