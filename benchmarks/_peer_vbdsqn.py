@@ -20,12 +20,19 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from vbdsqn_jax import train  # noqa: E402
 from vbdsqn_jax.config import Config  # noqa: E402
 
+try:  # the current layout; the sweep CLI opts in to the unrolled PRNG lowering too
+    from vbdsqn_jax.devices import use_cpu_cores, use_unrolled_threefry
+    from vbdsqn_jax.experiment import Experiment
+
+    if A.get("threefry", "unrolled") == "unrolled":
+        use_unrolled_threefry()
+except ImportError:  # the trainer before its split into modules (it always unrolled)
+    from vbdsqn_jax.train import Experiment, use_cpu_cores
+
 # Devices for the runs axis (0: one per core), created before JAX runs anything.
-# Trainers older than the multi-device one have no use_cpu_cores: one device.
-DEVICES = train.use_cpu_cores(A.get("devices") or None) if hasattr(train, "use_cpu_cores") else 1
+DEVICES = use_cpu_cores(A.get("devices") or None)
 
 
 def main():
@@ -47,22 +54,14 @@ def main():
         # CartPole episodes are >= 8 steps, so this many slots never fill in a chunk.
         episode_slots=chunk // 8 + 2,
         matmul_dtype=A.get("matmul_dtype", "float32"),
-        **({"devices": DEVICES} if "devices" in Config.__dataclass_fields__ else {}),
+        devices=DEVICES,
     )
-    make = getattr(train, "make_experiment", train.Experiment)
-    exp = make(cfg)
+    exp = Experiment(cfg)
     state = exp.init()
     jax.block_until_ready(state)
     t0 = time.perf_counter()
-    if hasattr(exp, "lower"):  # multi-device trainer
-        extra = (exp.hparams, jnp.int32(chunk))
-        compiled = exp.lower(state).compile()
-    elif hasattr(exp, "program"):  # trainer since b06fdf7: one jit over (Program, state, hparams, chunk)
-        extra = (exp.hparams, jnp.int32(chunk))
-        compiled = train._run_chunk.lower(exp.program, state, *extra).compile()
-    else:
-        extra = (exp.hparams,)
-        compiled = exp._chunk.lower(state, *extra).compile()
+    extra = (exp.hparams, jnp.int32(chunk))
+    compiled = exp.lower(state).compile()
     compile_s = time.perf_counter() - t0
     box = {"s": state}
 
@@ -84,6 +83,7 @@ def main():
     steps = done[0]
     rec = {
         "system": "vbdsqn_jax" + ("" if cfg.matmul_dtype == "float32" else f" ({cfg.matmul_dtype})")
+        + (" (rolled threefry)" if A.get("threefry") == "rolled" else "")
         + (f" ({getattr(exp, 'num_devices', 1)} dev)" if runs > 1 else ""),
         "algorithm": A["algorithm"],
         "runs": runs,

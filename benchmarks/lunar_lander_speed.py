@@ -34,7 +34,6 @@ os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
 from _timing import write_json  # noqa: E402
 
 import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from vbdsqn_jax.envs.lunar_lander import LunarLander  # noqa: E402

@@ -27,7 +27,6 @@ from vbdsqn_jax import use_cpu_cores
 use_cpu_cores()
 
 import jax  # noqa: E402
-import numpy as np  # noqa: E402
 
 from vbdsqn_jax.config import load  # noqa: E402
 from vbdsqn_jax.run import Runner  # noqa: E402

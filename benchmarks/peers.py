@@ -51,7 +51,8 @@ ALL_SYSTEMS = ("rejax", "rejax+uniform", "sb3", "sb3x2", "vbdsqn-dqn", "vbdsqn-v
 # Also accepted: "vbdsqn-ALG/N", our trainer on N devices (default --devices), and
 # "REF:vbdsqn-ALG", our trainer as committed at git ref REF (e.g.
 # "main:vbdsqn-vbdsqn"), exported with `git archive` and put first on PYTHONPATH, so
-# a change can be compared with its baseline in the same invocation.
+# a change can be compared with its baseline in the same invocation; "vbdsqn-ALG+rolled"
+# runs it without the opt-in unrolled PRNG lowering (JAX's default on CPU).
 
 
 # ----------------------------------------------------------------------------- venvs
@@ -161,8 +162,10 @@ def run_ours(sysname: str, runs: int, chunk: int, common: dict, a) -> list[dict]
     """Records of our trainer for `[REF:]vbdsqn-ALG[/DEVICES]` at `runs` runs."""
     ref, _, name = sysname.rpartition(":")
     name, _, dev = name.partition("/")  # "vbdsqn-vbdsqn/1": on one device
-    args = {**common, "runs": runs, "chunk": chunk, "algorithm": name.split("-", 1)[1],
-            "matmul_dtype": a.matmul_dtype, "devices": int(dev) if dev else a.devices}
+    rolled = name.endswith("+rolled")  # "vbdsqn-vbdsqn+rolled": JAX's default PRNG lowering
+    args = {**common, "runs": runs, "chunk": chunk, "algorithm": name.removesuffix("+rolled").split("-", 1)[1],
+            "matmul_dtype": a.matmul_dtype, "devices": int(dev) if dev else a.devices,
+            "threefry": "rolled" if rolled else "unrolled"}
     recs = run_worker(Path(sys.executable), "_peer_vbdsqn.py", args, pythonpath=source_at(ref) if ref else None)
     for r in recs:
         if ref and "error" not in r:
