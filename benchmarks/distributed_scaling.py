@@ -64,6 +64,11 @@ def _sweep(config: str, out: Path, variant: str) -> dict:
         _, err = p.communicate()
         if p.returncode != 0:
             raise SystemExit(f"{variant}: the sweep failed:\n{err[-2000:]}")
+    return rate(out, variant)
+
+
+def rate(out: Path, variant: str) -> dict:
+    """The steady rate of a finished run directory, from its status.json."""
     status = json.loads((out / "status.json").read_text())
     import yaml
 
@@ -72,7 +77,7 @@ def _sweep(config: str, out: Path, variant: str) -> dict:
     first = min(cfg["chunk_steps"], cfg["total_steps"])  # a chunk may end early; then this overcounts a little
     steady = runs * (status["total_steps"] - first) / (status["elapsed_s"] - status["compile_s"])
     return dict(variant=variant, runs=runs, elapsed_s=status["elapsed_s"], first_chunk_s=status["compile_s"],
-                env_steps_per_s=steady, load=os.getloadavg())
+                env_steps_per_s=steady, load=os.getloadavg())  # the load at the end of the run
 
 
 def main() -> None:
