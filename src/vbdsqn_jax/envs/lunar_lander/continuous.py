@@ -99,6 +99,12 @@ def any_toi_candidate(pairs: Pairs, sweep: Sweeps, edges) -> jax.Array:
     return jnp.any(pairs.exists & reach)
 
 
+def _eligible(st: ToiLoop):
+    """bool [NB, NE]: pairs that may still get a TOI event this step (existing,
+    enabled, and under Box2D's limit of sub-steps per contact)."""
+    return st.pairs.exists & st.enabled & (st.count <= C.MAX_SUB_STEPS)
+
+
 def toi_candidates(st: ToiLoop):
     """Which contacts of this world take part in the next TOI turn.
 
@@ -107,7 +113,7 @@ def toi_candidates(st: ToiLoop):
     impact is not cached yet.
     """
     pairs = st.pairs
-    eligible = pairs.exists & st.enabled & (st.count <= C.MAX_SUB_STEPS)
+    eligible = _eligible(st)
     # Only pairs the body can reach during its sweep can have a time of impact: the
     # TOI target (0.005 m between cores) lies inside both skins, so the swept AABB must
     # meet the edge's AABB. Box2D also visits existing pairs that fail this test (their
@@ -147,7 +153,7 @@ def toi_resolve(st: ToiLoop, idx, ok, need, toi_state, toi_t, velocity_iteration
     pairs = st.pairs
     sweep = st.sweep
     edges, edge_fat = st.edges, st.edge_fat
-    eligible = pairs.exists & st.enabled & (st.count <= C.MAX_SUB_STEPS)
+    eligible = _eligible(st)
     alpha0 = sweep.alpha0[:, None]
     alphas = jnp.where(
         toi_state == TOI_TOUCHING, jnp.minimum(alpha0 + (1.0 - alpha0) * toi_t, 1.0), 1.0

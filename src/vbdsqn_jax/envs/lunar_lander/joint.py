@@ -97,22 +97,25 @@ def init_joint(j, impulse, motor, limit, aa, ab, dt_ratio, warm):
     return cons, impulse, motor, new_limit
 
 
+def _apply_impulse(j, cons: JointConstraint, va, vb, px, py, spins=()):
+    """The velocities after the point impulse (px, py) at the anchors, plus the
+    angular impulses `spins` (added, in order, to both bodies' lever terms): the hull
+    (va) gets −P, the leg (vb) +P. va, vb: (vx, vy, w). Returns the new (va, vb)."""
+    ma, ia = INV_MASS[HULL], INV_I[HULL]
+    mb, ib = INV_MASS[j + 1], INV_I[j + 1]
+    (vax, vay, wa), (vbx, vby, wb) = va, vb
+    lever_a = cons.rax * py - cons.ray * px
+    lever_b = cons.rbx * py - cons.rby * px
+    for spin in spins:
+        lever_a, lever_b = lever_a + spin, lever_b + spin
+    return (vax - ma * px, vay - ma * py, wa - ia * lever_a), (vbx + mb * px, vby + mb * py, wb + ib * lever_b)
+
+
 def warm_joint(j, cons: JointConstraint, impulse, motor, va, vb):
     """The warm-start half of InitVelocityConstraints: apply stored impulses.
 
     va, vb: (vx, vy, w) of the hull and the leg. Returns the new (va, vb)."""
-    b = j + 1
-    ma, ia = INV_MASS[HULL], INV_I[HULL]
-    mb, ib = INV_MASS[b], INV_I[b]
-    (vax, vay, wa), (vbx, vby, wb) = va, vb
-    px, py = impulse[0], impulse[1]
-    vax = vax - ma * px
-    vay = vay - ma * py
-    wa = wa - ia * ((cons.rax * py - cons.ray * px) + motor + impulse[2])
-    vbx = vbx + mb * px
-    vby = vby + mb * py
-    wb = wb + ib * ((cons.rbx * py - cons.rby * px) + motor + impulse[2])
-    return (vax, vay, wa), (vbx, vby, wb)
+    return _apply_impulse(j, cons, va, vb, impulse[0], impulse[1], spins=(motor, impulse[2]))
 
 
 def solve33(k: JointConstraint, bx, by, bz):
@@ -150,9 +153,7 @@ def solve_joint(j, cons: JointConstraint, impulse, motor, va, vb, dt):
     """b2RevoluteJoint::SolveVelocityConstraints: motor, then limit or point.
 
     Returns (impulse f32 [3], motor, va, vb)."""
-    b = j + 1
-    ma, ia = INV_MASS[HULL], INV_I[HULL]
-    mb, ib = INV_MASS[b], INV_I[b]
+    ia, ib = INV_I[HULL], INV_I[j + 1]
     (vax, vay, wa), (vbx, vby, wb) = va, vb
     # Motor (enabled; limits never equal; rotation never fixed).
     cdot = wb - wa - C.JOINT_MOTOR_SPEED[j]
@@ -186,27 +187,17 @@ def solve_joint(j, cons: JointConstraint, impulse, motor, va, vb, dt):
         jnp.stack([impulse[0] + redx, impulse[1] + redy, jnp.zeros((), impulse.dtype)]),
         impulse + jnp.stack([ix, iy, iz]),
     )
-    l_vax = vax - ma * l_ix
-    l_vay = vay - ma * l_iy
-    l_wa = wa - ia * ((rax * l_iy - ray * l_ix) + l_iz)
-    l_vbx = vbx + mb * l_ix
-    l_vby = vby + mb * l_iy
-    l_wb = wb + ib * ((rbx * l_iy - rby * l_ix) + l_iz)
+    l_va, l_vb = _apply_impulse(j, cons, (vax, vay, wa), (vbx, vby, wb), l_ix, l_iy, spins=(l_iz,))
 
     # Limit inactive: point-to-point only.
     px, py = solve22(cons.exx, cons.eyx, cons.eyx, cons.eyy, -c1x, -c1y)
     p_imp = impulse + jnp.stack([px, py, jnp.zeros((), impulse.dtype)])
-    p_vax = vax - ma * px
-    p_vay = vay - ma * py
-    p_wa = wa - ia * (rax * py - ray * px)
-    p_vbx = vbx + mb * px
-    p_vby = vby + mb * py
-    p_wb = wb + ib * (rbx * py - rby * px)
+    p_va, p_vb = _apply_impulse(j, cons, (vax, vay, wa), (vbx, vby, wb), px, py)
 
     on = limit != LIMIT_INACTIVE
     impulse = jnp.where(on, l_imp, p_imp)
-    va = tuple(jnp.where(on, x, y) for x, y in ((l_vax, p_vax), (l_vay, p_vay), (l_wa, p_wa)))
-    vb = tuple(jnp.where(on, x, y) for x, y in ((l_vbx, p_vbx), (l_vby, p_vby), (l_wb, p_wb)))
+    va = tuple(jnp.where(on, x, y) for x, y in zip(l_va, p_va))
+    vb = tuple(jnp.where(on, x, y) for x, y in zip(l_vb, p_vb))
     return impulse, motor, va, vb
 
 
