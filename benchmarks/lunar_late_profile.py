@@ -1,0 +1,151 @@
+"""Where a late LunarLander chunk spends its time: acting, learning, evaluating.
+
+    python benchmarks/lunar_late_profile.py RUN_DIR [--steps 2000] [--repeats 3]
+
+RUN_DIR is a LunarLander run directory with a checkpoint (e.g. `configs/lunar.yaml`
+stopped part-way): its landers have learned to fly, so episodes are long and contacts
+common, which a fresh sweep's first chunks never show. From that state, on one XLA
+device, each measured call advances every run by `--steps` env steps:
+
+- chunk: the sweep's compiled chunk as configured (training, then the evaluation of
+  the snapshots those steps took);
+- training: the same chunk with evaluation switched off (no snapshots);
+- acting: the env step and ε-greedy policy of every run, without the update;
+- one evaluation: the greedy evaluation of one snapshot per run (`eval_episodes`
+  episodes each), the work one evaluation point costs.
+
+learning = training − acting. The evaluation share of the config follows from the
+run's own episode lengths: one evaluation per run every `eval_every_episodes` training
+episodes. Reports medians of `--repeats` calls (after one compiling call) and writes
+benchmarks/results/lunar_late_profile.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from _timing import write_json
+
+from vbdsqn_jax import use_cpu_cores, use_unrolled_threefry
+
+use_cpu_cores()  # as the sweep: one XLA device per core (this script uses the first)
+use_unrolled_threefry()
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+
+from vbdsqn_jax import checkpoint  # noqa: E402
+from vbdsqn_jax.config import load  # noqa: E402
+from vbdsqn_jax.experiment import Experiment  # noqa: E402
+from vbdsqn_jax.rundir import CONFIG  # noqa: E402
+
+
+def timed(fn, repeats: int) -> tuple[float, list[float]]:
+    """(compile + first call s, [s of each later call]); fn() returns arrays to block on."""
+    t = time.perf_counter()
+    jax.block_until_ready(fn())
+    first = time.perf_counter() - t
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(fn())
+        times.append(time.perf_counter() - t)
+    return first, times
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("run_dir", type=Path)
+    ap.add_argument("--steps", type=int, default=2000, help="env steps per run in each timed call")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--out", default="benchmarks/results/lunar_late_profile.json")
+    args = ap.parse_args(argv)
+
+    # Restored on the devices it was saved from, then moved (without any padding
+    # runs) to one device.
+    runner = checkpoint.restore(args.run_dir / "checkpoint.npz", load(args.run_dir / CONFIG))
+    config = load(args.run_dir / CONFIG, [f"chunk_steps={args.steps}", "devices=1"])
+    experiment = Experiment(config)
+    program, hparams = experiment.program, experiment.hparams
+    n_runs = experiment.num_runs
+    start = jax.tree.map(lambda x: jax.device_put(x[:n_runs], jax.devices()[0]), runner.state)
+    at_step = int(runner.env_step)
+    if at_step + args.steps > config.total_steps:
+        sys.exit(f"{args.run_dir} is at env step {at_step:,} of {config.total_steps:,}: fewer than --steps "
+                 f"{args.steps} steps are left to time; use a checkpoint from earlier in the run")
+    print(f"{args.run_dir}: {n_runs} runs at env step {at_step:,}; {args.steps} steps per run per call", flush=True)
+
+    def copy(state):
+        """A fresh copy of `state` (the chunk donates its input)."""
+        def leaf(x):
+            if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
+                return jax.random.wrap_key_data(jnp.copy(jax.random.key_data(x)))
+            return jnp.copy(x)
+        return jax.tree.map(leaf, state)
+
+    results = {}
+
+    # The sweep's chunk, as configured, and with evaluation off (same compiled program:
+    # the schedule is traced).
+    chunk = experiment._chunk
+    n = jnp.int32(args.steps)
+    results["chunk"] = timed(lambda: chunk(copy(start), hparams, n)[0].step, args.repeats)
+    quiet = hparams.replace(eval_every_episodes=jnp.zeros_like(hparams.eval_every_episodes),
+                            eval_every_steps=jnp.zeros_like(hparams.eval_every_steps),
+                            eval_final=jnp.zeros_like(hparams.eval_final))
+    results["training"] = timed(lambda: chunk(copy(start), quiet, n)[0].step, args.repeats)
+
+    @jax.jit
+    def act(state, hp):
+        def body(s, _):
+            s, *_ = jax.vmap(program._act)(s, hp)
+            return s, None
+        return jax.lax.scan(body, state, None, length=args.steps)[0].step
+
+    results["acting"] = timed(lambda: act(copy(start), hparams), args.repeats)
+
+    slots = start.eval_slots
+    one = slots.replace(count=jnp.ones_like(slots.count),
+                        params=jax.tree.map(lambda s, p: s.at[:, 0].set(p), slots.params, start.params))
+    evaluate = jax.jit(program._evaluate)
+    results["one evaluation"] = timed(lambda: evaluate(one, start.eval_key, hparams), args.repeats)
+
+    med = {k: float(np.median(t)) for k, (_, t) in results.items()}
+    steps = n_runs * args.steps
+    lengths = np.asarray(runner.records.ep_length, float)
+    recent = lengths[-min(len(lengths), 20 * n_runs):]
+    per_eval_steps = float(recent.mean()) * config.eval_every_episodes  # training steps per evaluation, per run
+    eval_per_train_s = med["one evaluation"] / (med["training"] / args.steps * per_eval_steps)
+    learning = med["training"] - med["acting"]
+    summary = {
+        "env_steps_per_s_chunk": steps / med["chunk"],
+        "env_steps_per_s_training": steps / med["training"],
+        "env_steps_per_s_acting": steps / med["acting"],
+        "share_acting_of_training": med["acting"] / med["training"],
+        "share_learning_of_training": learning / med["training"],
+        "mean_recent_training_episode_length": float(recent.mean()),
+        "evaluation_s_per_training_s": eval_per_train_s,
+        "env_steps_per_s_with_paper_evaluation": steps / (med["training"] * (1 + eval_per_train_s)),
+    }
+    report = dict(
+        jax=jax.__version__, cpu=platform.processor() or platform.machine(), load=os.getloadavg(),
+        run_dir=str(args.run_dir), at_env_step=at_step, runs=n_runs, args={k: str(v) for k, v in vars(args).items()},
+        compile_and_first_s={k: f for k, (f, _) in results.items()},
+        repeat_s={k: t for k, (_, t) in results.items()}, median_s=med, summary=summary,
+    )
+    for k, v in med.items():
+        print(f"{k:>15}: {v:7.2f} s  ({steps / v:,.0f} env-steps/s)" if k != "one evaluation" else f"{k:>15}: {v:7.2f} s")
+    for k, v in summary.items():
+        print(f"{k}: {v:,.3f}")
+    write_json(report, args.out)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
