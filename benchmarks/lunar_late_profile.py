@@ -10,7 +10,8 @@ device, each measured call advances every run by `--steps` env steps:
 - chunk: the sweep's compiled chunk as configured (training, then the evaluation of
   the snapshots those steps took);
 - training: the same chunk with evaluation switched off (no snapshots);
-- acting: the env step and ε-greedy policy of every run, without the update;
+- acting: the env step and ε-greedy policy of every run, without the update (and
+  the same from the runs' initial state, for the early-training cost);
 - one evaluation: the greedy evaluation of one snapshot per run (`eval_episodes`
   episodes each), the work one evaluation point costs.
 
@@ -46,7 +47,10 @@ from vbdsqn_jax.experiment import Experiment  # noqa: E402
 from vbdsqn_jax.rundir import CONFIG  # noqa: E402
 
 
-def timed(fn, repeats: int) -> tuple[float, list[float]]:
+PARTS = ("chunk", "training", "acting", "acting from step 0", "one evaluation")
+
+
+def timed(name: str, fn, repeats: int) -> tuple[float, list[float]]:
     """(compile + first call s, [s of each later call]); fn() returns arrays to block on."""
     t = time.perf_counter()
     jax.block_until_ready(fn())
@@ -56,6 +60,7 @@ def timed(fn, repeats: int) -> tuple[float, list[float]]:
         t = time.perf_counter()
         jax.block_until_ready(fn())
         times.append(time.perf_counter() - t)
+    print(f"{name:>15}: compile + first {first:7.1f} s, then {', '.join(f'{x:.2f}' for x in times)} s", flush=True)
     return first, times
 
 
@@ -64,6 +69,7 @@ def main(argv=None) -> int:
     ap.add_argument("run_dir", type=Path)
     ap.add_argument("--steps", type=int, default=2000, help="env steps per run in each timed call")
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--parts", nargs="+", default=list(PARTS), choices=PARTS, help="what to time (default: all)")
     ap.add_argument("--out", default="benchmarks/results/lunar_late_profile.json")
     args = ap.parse_args(argv)
 
@@ -95,52 +101,56 @@ def main(argv=None) -> int:
     # the schedule is traced).
     chunk = experiment._chunk
     n = jnp.int32(args.steps)
-    results["chunk"] = timed(lambda: chunk(copy(start), hparams, n)[0].step, args.repeats)
+    if "chunk" in args.parts:
+        results["chunk"] = timed("chunk", lambda: chunk(copy(start), hparams, n)[0].step, args.repeats)
     quiet = hparams.replace(eval_every_episodes=jnp.zeros_like(hparams.eval_every_episodes),
                             eval_every_steps=jnp.zeros_like(hparams.eval_every_steps),
                             eval_final=jnp.zeros_like(hparams.eval_final))
-    results["training"] = timed(lambda: chunk(copy(start), quiet, n)[0].step, args.repeats)
+    if "training" in args.parts:
+        results["training"] = timed("training", lambda: chunk(copy(start), quiet, n)[0].step, args.repeats)
 
     @jax.jit
     def act(state, hp):
         def body(s, _):
             s, *_ = jax.vmap(program._act)(s, hp)
             return s, None
-        return jax.lax.scan(body, state, None, length=args.steps)[0].step
+        # Return what the env computed, or XLA drops the env step as dead code.
+        out = jax.lax.scan(body, state, None, length=args.steps)[0]
+        return out.step, out.obs, out.episode_return
 
-    results["acting"] = timed(lambda: act(copy(start), hparams), args.repeats)
+    if "acting" in args.parts:
+        results["acting"] = timed("acting", lambda: act(copy(start), hparams), args.repeats)
+    if "acting from step 0" in args.parts:  # the same, from the runs' initial state (short, untrained episodes)
+        fresh = experiment.init()
+        results["acting from step 0"] = timed("acting from step 0", lambda: act(copy(fresh), hparams), args.repeats)
 
     slots = start.eval_slots
     one = slots.replace(count=jnp.ones_like(slots.count),
                         params=jax.tree.map(lambda s, p: s.at[:, 0].set(p), slots.params, start.params))
     evaluate = jax.jit(program._evaluate)
-    results["one evaluation"] = timed(lambda: evaluate(one, start.eval_key, hparams), args.repeats)
+    if "one evaluation" in args.parts:
+        results["one evaluation"] = timed("one evaluation", lambda: evaluate(one, start.eval_key, hparams), args.repeats)
 
     med = {k: float(np.median(t)) for k, (_, t) in results.items()}
     steps = n_runs * args.steps
-    lengths = np.asarray(runner.records.ep_length, float)
-    recent = lengths[-min(len(lengths), 20 * n_runs):]
-    per_eval_steps = float(recent.mean()) * config.eval_every_episodes  # training steps per evaluation, per run
-    eval_per_train_s = med["one evaluation"] / (med["training"] / args.steps * per_eval_steps)
-    learning = med["training"] - med["acting"]
-    summary = {
-        "env_steps_per_s_chunk": steps / med["chunk"],
-        "env_steps_per_s_training": steps / med["training"],
-        "env_steps_per_s_acting": steps / med["acting"],
-        "share_acting_of_training": med["acting"] / med["training"],
-        "share_learning_of_training": learning / med["training"],
-        "mean_recent_training_episode_length": float(recent.mean()),
-        "evaluation_s_per_training_s": eval_per_train_s,
-        "env_steps_per_s_with_paper_evaluation": steps / (med["training"] * (1 + eval_per_train_s)),
-    }
+    summary = {f"env_steps_per_s_{k}": steps / med[k] for k in PARTS[:-1] if k in med}
+    if {"training", "acting"} <= med.keys():
+        summary["share_acting_of_training"] = med["acting"] / med["training"]
+        summary["share_learning_of_training"] = 1 - med["acting"] / med["training"]
+    if {"training", "one evaluation"} <= med.keys():
+        lengths = np.asarray(runner.records.ep_length, float)
+        recent = lengths[-min(len(lengths), 20 * n_runs):]
+        per_eval_steps = float(recent.mean()) * config.eval_every_episodes  # training steps per evaluation, per run
+        eval_per_train_s = med["one evaluation"] / (med["training"] / args.steps * per_eval_steps)
+        summary["mean_recent_training_episode_length"] = float(recent.mean())
+        summary["evaluation_s_per_training_s"] = eval_per_train_s
+        summary["env_steps_per_s_with_paper_evaluation"] = steps / (med["training"] * (1 + eval_per_train_s))
     report = dict(
         jax=jax.__version__, cpu=platform.processor() or platform.machine(), load=os.getloadavg(),
         run_dir=str(args.run_dir), at_env_step=at_step, runs=n_runs, args={k: str(v) for k, v in vars(args).items()},
         compile_and_first_s={k: f for k, (f, _) in results.items()},
         repeat_s={k: t for k, (_, t) in results.items()}, median_s=med, summary=summary,
     )
-    for k, v in med.items():
-        print(f"{k:>15}: {v:7.2f} s  ({steps / v:,.0f} env-steps/s)" if k != "one evaluation" else f"{k:>15}: {v:7.2f} s")
     for k, v in summary.items():
         print(f"{k}: {v:,.3f}")
     write_json(report, args.out)
