@@ -124,11 +124,11 @@ def main(argv=None) -> int:
         fresh = experiment.init()
         results["acting from step 0"] = timed("acting from step 0", lambda: act(copy(fresh), hparams), args.repeats)
 
-    slots = start.eval_slots
-    one = slots.replace(count=jnp.ones_like(slots.count),
-                        params=jax.tree.map(lambda s, p: s.at[:, 0].set(p), slots.params, start.params))
-    evaluate = jax.jit(program._evaluate)
-    if "one evaluation" in args.parts:
+    if "one evaluation" in args.parts:  # slot 0 of every run holds its current network
+        slots = start.eval_slots
+        one = slots.replace(count=jnp.ones_like(slots.count),
+                            params=jax.tree.map(lambda s, p: s.at[:, 0].set(p), slots.params, start.params))
+        evaluate = jax.jit(program._evaluate)
         results["one evaluation"] = timed("one evaluation", lambda: evaluate(one, start.eval_key, hparams), args.repeats)
 
     med = {k: float(np.median(t)) for k, (_, t) in results.items()}
