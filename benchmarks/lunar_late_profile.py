@@ -1,19 +1,24 @@
 """Where a late LunarLander chunk spends its time: acting, learning, evaluating.
 
-    python benchmarks/lunar_late_profile.py RUN_DIR [--steps 2000] [--repeats 3]
+    python benchmarks/lunar_late_profile.py RUN_DIR [--steps 2000] [--repeats 3] [--runs N]
 
 RUN_DIR is a LunarLander run directory with a checkpoint (e.g. `configs/lunar.yaml`
 stopped part-way): its landers have learned to fly, so episodes are long and contacts
-common, which a fresh sweep's first chunks never show. From that state, on one XLA
-device, each measured call advances every run by `--steps` env steps:
+common, which a fresh sweep's first chunks never show. From that state, on `--devices`
+XLA devices (the sweep uses one per core, each running its share of the runs), each
+measured call advances every run by `--steps` env steps:
 
 - chunk: the sweep's compiled chunk as configured (training, then the evaluation of
   the snapshots those steps took);
 - training: the same chunk with evaluation switched off (no snapshots);
 - acting: the env step and ε-greedy policy of every run, without the update (and
   the same from the runs' initial state, for the early-training cost);
+- cartpole training: the same-shaped program on CartPole-v1 without evaluation, whose
+  env is nearly free: what the update alone costs at this shape;
 - one evaluation: the greedy evaluation of one snapshot per run (`eval_episodes`
-  episodes each), the work one evaluation point costs.
+  episodes each), the work one evaluation point costs;
+- sparse evaluation: the same for every 25th run only, as at a chunk end where few
+  runs' snapshots are due: it should cost ~1/25 of one evaluation.
 
 learning = training − acting. The evaluation share of the config follows from the
 run's own episode lengths: one evaluation per run every `eval_every_episodes` training
@@ -35,11 +40,12 @@ from _timing import write_json
 
 from vbdsqn_jax import use_cpu_cores, use_unrolled_threefry
 
-use_cpu_cores()  # as the sweep: one XLA device per core (this script uses the first)
+use_cpu_cores()  # as the sweep: one XLA device per core (--devices says how many to use)
 use_unrolled_threefry()
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
+from jax.sharding import Mesh, NamedSharding, PartitionSpec  # noqa: E402
 
 from vbdsqn_jax import checkpoint  # noqa: E402
 from vbdsqn_jax.config import load  # noqa: E402
@@ -47,7 +53,8 @@ from vbdsqn_jax.experiment import Experiment  # noqa: E402
 from vbdsqn_jax.rundir import CONFIG  # noqa: E402
 
 
-PARTS = ("chunk", "training", "acting", "acting from step 0", "one evaluation")
+PARTS = ("chunk", "training", "acting", "acting from step 0", "cartpole training", "one evaluation",
+         "sparse evaluation")
 
 
 def timed(name: str, fn, repeats: int) -> tuple[float, list[float]]:
@@ -69,22 +76,39 @@ def main(argv=None) -> int:
     ap.add_argument("run_dir", type=Path)
     ap.add_argument("--steps", type=int, default=2000, help="env steps per run in each timed call")
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--runs", type=int, default=0,
+                    help="time only the first RUNS runs of the checkpoint (default: all); the sweep "
+                         "puts runs/devices on each core, so e.g. 50 of 100 is what one core of two does")
+    ap.add_argument("--devices", type=int, default=1,
+                    help="XLA devices (one per core) to split the runs over, as the sweep does (default 1)")
     ap.add_argument("--parts", nargs="+", default=list(PARTS), choices=PARTS, help="what to time (default: all)")
     ap.add_argument("--out", default="benchmarks/results/lunar_late_profile.json")
     args = ap.parse_args(argv)
 
     # Restored on the devices it was saved from, then moved (without any padding
-    # runs) to one device.
+    # runs) to the --devices devices, split over them as the sweep splits its runs.
     runner = checkpoint.restore(args.run_dir / "checkpoint.npz", load(args.run_dir / CONFIG))
-    config = load(args.run_dir / CONFIG, [f"chunk_steps={args.steps}", "devices=1"])
+    config = load(args.run_dir / CONFIG, [f"chunk_steps={args.steps}", f"devices={args.devices}"])
     experiment = Experiment(config)
     program, hparams = experiment.program, experiment.hparams
-    n_runs = experiment.num_runs
-    start = jax.tree.map(lambda x: jax.device_put(x[:n_runs], jax.devices()[0]), runner.state)
+    n_runs = args.runs or experiment.num_runs
+    if not 1 <= n_runs <= experiment.num_runs or n_runs % args.devices:
+        sys.exit(f"--runs must be between 1 and the run directory's {experiment.num_runs} runs and a multiple "
+                 f"of --devices {args.devices}")
+    mesh = Mesh(np.array(jax.devices()[: args.devices]), ("runs",))
+    per_run = NamedSharding(mesh, PartitionSpec("runs"))
+    first = lambda tree: jax.tree.map(lambda x: jax.device_put(x[:n_runs], per_run), tree)  # noqa: E731
+    start, hparams = first(runner.state), first(hparams)
+
+    def on_devices(fn, n_args):
+        """fn(*args with leading [run] axes), each device running its own runs."""
+        runs = (PartitionSpec("runs"),) * n_args
+        return jax.jit(jax.shard_map(fn, mesh=mesh, in_specs=runs, out_specs=PartitionSpec("runs"),
+                                     check_vma=False))
     at_step = int(runner.env_step)
-    if at_step + args.steps > config.total_steps:
-        sys.exit(f"{args.run_dir} is at env step {at_step:,} of {config.total_steps:,}: fewer than --steps "
-                 f"{args.steps} steps are left to time; use a checkpoint from earlier in the run")
+    if at_step + (args.repeats + 1) * args.steps > config.total_steps:
+        sys.exit(f"{args.run_dir} is at env step {at_step:,} of {config.total_steps:,}: fewer than (--repeats + 1) x "
+                 f"--steps steps are left to time; use a checkpoint from earlier in the run")
     print(f"{args.run_dir}: {n_runs} runs at env step {at_step:,}; {args.steps} steps per run per call", flush=True)
 
     def copy(state):
@@ -95,6 +119,16 @@ def main(argv=None) -> int:
             return jnp.copy(x)
         return jax.tree.map(leaf, state)
 
+    def chained(advance, state):
+        """A call that advances a copy of `state` on from where the last call left it,
+        as the sweep's chunks do (its input is donated, so the copy keeps `start`)."""
+        box = [copy(state)]
+
+        def call():
+            box[0] = advance(box[0])
+            return box[0].step
+        return call
+
     results = {}
 
     # The sweep's chunk, as configured, and with evaluation off (same compiled program:
@@ -102,15 +136,14 @@ def main(argv=None) -> int:
     chunk = experiment._chunk
     n = jnp.int32(args.steps)
     if "chunk" in args.parts:
-        results["chunk"] = timed("chunk", lambda: chunk(copy(start), hparams, n)[0].step, args.repeats)
+        results["chunk"] = timed("chunk", chained(lambda s: chunk(s, hparams, n)[0], start), args.repeats)
     quiet = hparams.replace(eval_every_episodes=jnp.zeros_like(hparams.eval_every_episodes),
                             eval_every_steps=jnp.zeros_like(hparams.eval_every_steps),
                             eval_final=jnp.zeros_like(hparams.eval_final))
     if "training" in args.parts:
-        results["training"] = timed("training", lambda: chunk(copy(start), quiet, n)[0].step, args.repeats)
+        results["training"] = timed("training", chained(lambda s: chunk(s, quiet, n)[0], start), args.repeats)
 
-    @jax.jit
-    def act(state, hp):
+    def act_steps(state, hp):
         def body(s, _):
             s, *_ = jax.vmap(program._act)(s, hp)
             return s, None
@@ -118,25 +151,48 @@ def main(argv=None) -> int:
         out = jax.lax.scan(body, state, None, length=args.steps)[0]
         return out.step, out.obs, out.episode_return
 
+    act = on_devices(act_steps, 2)
+
     if "acting" in args.parts:
         results["acting"] = timed("acting", lambda: act(copy(start), hparams), args.repeats)
     if "acting from step 0" in args.parts:  # the same, from the runs' initial state (short, untrained episodes)
-        fresh = experiment.init()
+        fresh = first(experiment.init())
         results["acting from step 0"] = timed("acting from step 0", lambda: act(copy(fresh), hparams), args.repeats)
 
+    if "cartpole training" in args.parts:
+        # The same-shaped program on CartPole-v1 (learning starts at once): its env is
+        # nearly free, so this is what the update costs at this shape.
+        cp = Experiment(load(args.run_dir / CONFIG, [f"chunk_steps={args.steps}", f"devices={args.devices}", "env=CartPole-v1",
+                                                      "learning_starts=1"]))
+        cp_state, cp_quiet = first(cp.init()), first(cp.hparams)
+        cp_quiet = cp_quiet.replace(eval_every_episodes=jnp.zeros_like(cp_quiet.eval_every_episodes),
+                                    eval_every_steps=jnp.zeros_like(cp_quiet.eval_every_steps),
+                                    eval_final=jnp.zeros_like(cp_quiet.eval_final))
+        results["cartpole training"] = timed(
+            "cartpole training", chained(lambda s: cp._chunk(s, cp_quiet, n)[0], cp_state), args.repeats)
+
+    evaluate = on_devices(program._evaluate, 3)
+    slots = start.eval_slots
+    one = slots.replace(count=jnp.ones_like(slots.count),
+                        params=jax.tree.map(lambda s, p: s.at[:, 0].set(p), slots.params, start.params))
     if "one evaluation" in args.parts:  # slot 0 of every run holds its current network
-        slots = start.eval_slots
-        one = slots.replace(count=jnp.ones_like(slots.count),
-                            params=jax.tree.map(lambda s, p: s.at[:, 0].set(p), slots.params, start.params))
-        evaluate = jax.jit(program._evaluate)
         results["one evaluation"] = timed("one evaluation", lambda: evaluate(one, start.eval_key, hparams), args.repeats)
+    if "sparse evaluation" in args.parts:  # the same for every 25th run only: what a chunk end with few due costs
+        sparse = one.replace(count=(jnp.arange(n_runs) % 25 == 0).astype(jnp.int32))
+        results["sparse evaluation"] = timed(
+            "sparse evaluation", lambda: evaluate(sparse, start.eval_key, hparams), args.repeats)
 
     med = {k: float(np.median(t)) for k, (_, t) in results.items()}
     steps = n_runs * args.steps
-    summary = {f"env_steps_per_s_{k}": steps / med[k] for k in PARTS[:-1] if k in med}
+    summary = {f"env_steps_per_s_{k}": steps / med[k] for k in PARTS[:5] if k in med}
     if {"training", "acting"} <= med.keys():
         summary["share_acting_of_training"] = med["acting"] / med["training"]
         summary["share_learning_of_training"] = 1 - med["acting"] / med["training"]
+    if {"training", "acting", "cartpole training"} <= med.keys():
+        summary["learning_over_cartpole_training"] = (med["training"] - med["acting"]) / med["cartpole training"]
+        summary["training_ratio_lunar_to_cartpole"] = med["cartpole training"] / med["training"]
+    if {"one evaluation", "sparse evaluation"} <= med.keys():
+        summary["sparse_over_one_evaluation"] = med["sparse evaluation"] / med["one evaluation"]
     if {"training", "one evaluation"} <= med.keys():
         lengths = np.asarray(runner.records.ep_length, float)
         recent = lengths[-min(len(lengths), 20 * n_runs):]

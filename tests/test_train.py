@@ -297,3 +297,34 @@ def test_smoke_two_seeds_three_algorithms():
     diag = results.diagnostics()
     beta = diag.groupby("algorithm").beta.mean()
     assert beta["dqn"] == 0 and beta["dsn"] == 1 and 0 < beta["vbdsqn"] < 1
+
+
+def test_evaluation_waves_do_not_change_returns():
+    """The used snapshots are evaluated `wave` at a time; a snapshot's returns must
+    not depend on the wave size or on which other slots are filled, and unused
+    slots score 0."""
+    exp = Experiment(tiny(eval_every_episodes=0, eval_final=False, eval_episodes=3))
+    program = exp.program
+    state = exp.init()
+    runs, n_slots = state.step.shape[0], exp.config.eval_slots
+    # Distinct parameters per (run, slot), and a different number of used slots per run.
+    noise = jax.random.split(jax.random.key(7), runs * n_slots).reshape(runs, n_slots)
+    params = jax.tree.map(
+        lambda s, p: p[:, None] + 0.3 * jax.vmap(jax.vmap(lambda k: jax.random.normal(k, p.shape[1:])))(noise),
+        state.eval_slots.params, state.params,
+    )
+    counts = jnp.arange(runs, dtype=jnp.int32) % (n_slots + 1)
+    slots = state.eval_slots.replace(
+        params=params, count=counts, env_step=jnp.broadcast_to(jnp.arange(n_slots, dtype=jnp.int32) * 11, (runs, n_slots))
+    )
+    evaluate = jax.jit(program._evaluate, static_argnums=3)
+    reference = np.asarray(evaluate(slots, state.eval_key, exp.hparams, 1))
+    for wave in (None, 3, 7, runs * n_slots):  # 7 divides neither the jobs nor the used ones
+        np.testing.assert_array_equal(np.asarray(evaluate(slots, state.eval_key, exp.hparams, wave)), reference)
+    used = np.arange(n_slots)[None, :] < np.asarray(counts)[:, None]
+    assert (reference[~used] == 0).all() and (reference[used] != 0).all()
+    # A run evaluated alone scores what it scores among the others (all slots used).
+    full = slots.replace(count=jnp.full_like(counts, n_slots))
+    run_2 = jax.tree.map(lambda x: x[2:3], (full, state.eval_key, exp.hparams))
+    pooled = np.asarray(evaluate(full, state.eval_key, exp.hparams, None))
+    np.testing.assert_array_equal(np.asarray(evaluate(*run_2, None))[0], pooled[2])

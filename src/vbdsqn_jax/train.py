@@ -287,41 +287,51 @@ class Program:
             diagnostics=diagnostics,
         )
 
-    def _evaluate(self, slots: EvalSlots, eval_key: jax.Array, hp: HParams) -> jax.Array:
+    def _evaluate(
+        self, slots: EvalSlots, eval_key: jax.Array, hp: HParams, wave: int | None = None
+    ) -> jax.Array:
         """Returns of `eval_episodes` greedy episodes per snapshot slot of every run.
 
-        Args: slots, eval_key, hp with leading [run] axes. Returns f32
-        [run, slots, eval_episodes]; unused slots (index >= count) score 0.
+        Args: slots, eval_key, hp with leading [run] axes; wave (static): snapshots
+        evaluated together (default: one per run). Returns f32 [run, slots,
+        eval_episodes]; unused slots (index >= count) score 0.
 
-        The episodes of all runs and slots are one flat batch of lanes. The policy
-        runs per (run, slot) on its lanes; the environment steps only the lanes whose
-        episode is still running (`lanes.where_lanes`), so evaluation costs what the
-        used slots' episodes cost, and a finished or unused lane does no physics.
-        Every episode ends by the env's time limit, so the loop is bounded.
+        The used (run, slot) snapshots are packed into a queue and evaluated `wave`
+        at a time, so a chunk that took one snapshot per run costs one wave whatever
+        `eval_slots` is. A wave's episodes are one flat batch of lanes: the policy
+        runs per snapshot on its lanes, and the environment steps only the lanes
+        whose episode is still running (`lanes.where_lanes`), in sub-batches of the
+        env's `lane_capacity` (where it has one), so a few long episodes do not pay
+        for a whole pool. Every episode ends by the env's time limit, so each loop
+        is bounded. A snapshot's returns depend on nothing but its run's key, its
+        step and its parameters: not on the other snapshots of its wave.
         """
         c = self.config
         n_runs = eval_key.shape[0]
         n_slots, n_eps = c.eval_slots, c.eval_episodes
-        n_lanes = n_runs * n_slots * n_eps
-        flat = lambda x: x.reshape((n_lanes,) + x.shape[3:])  # noqa: E731
-        grouped = lambda x: x.reshape((n_runs, n_slots, n_eps) + x.shape[1:])  # noqa: E731
-        split_per_episode = jax.vmap(jax.vmap(lambda k: jax.random.split(k, n_eps)))
+        n_jobs = n_runs * n_slots
+        wave = min(wave or n_runs, n_jobs)
+        n_lanes = wave * n_eps
+        flat = lambda x: x.reshape((n_lanes,) + x.shape[2:])  # noqa: E731
+        grouped = lambda x: x.reshape((wave, n_eps) + x.shape[1:])  # noqa: E731
+        jobs = lambda x: x.reshape((n_jobs,) + x.shape[2:])  # noqa: E731  [run, slots, ...] -> [job, ...]
+        split_per_episode = jax.vmap(lambda k: jax.random.split(k, n_eps))
+        capacity = getattr(self.env, "lane_capacity", None)
+        capacity = min(capacity, n_lanes) if capacity else None
 
         # A snapshot's randomness is a function of the run and the step it was taken
         # at, never of where a chunk happened to end: so a run's results do not depend
         # on the other runs it is trained with.
         keys = jax.vmap(jax.vmap(jax.random.fold_in, in_axes=(None, 0)))(eval_key, slots.env_step)
         keys, k_reset = jnp.moveaxis(jax.vmap(jax.vmap(jax.random.split))(keys), 2, 0)  # [run, slots]
-        used = jnp.arange(n_slots)[None, :] < slots.count[:, None]
-        alive = flat(jnp.broadcast_to(used[:, :, None], (n_runs, n_slots, n_eps)))
+        used = jobs(jnp.arange(n_slots)[None, :] < slots.count[:, None])
+        # The used jobs first, then padding (n_jobs) up to a whole number of waves.
+        (queue,) = jnp.nonzero(used, size=-(-n_jobs // wave) * wave, fill_value=n_jobs)
+        job_eps = jobs(jnp.broadcast_to(hp.eval_epsilon[:, None], (n_runs, n_slots)))
+        job_params, job_keys, job_reset = jax.tree.map(jobs, (slots.params, keys, k_reset))
         reset = lambda k: self.env.reset(k, self.env_params)  # noqa: E731
-        reset_keys = flat(split_per_episode(k_reset))
-        blank = jax.tree.map(
-            lambda x: jnp.zeros(x.shape, x.dtype), jax.eval_shape(jax.vmap(reset), reset_keys)
-        )
-        obs, env_state = lanes.where_lanes(alive, reset, (reset_keys,), blank)
-        policy = jax.vmap(jax.vmap(self.network.apply))  # [run, slots]: [eps, obs] -> [eps, A]
-        greedy = jax.vmap(jax.vmap(epsilon_greedy, in_axes=(0, 0, None)))
+        policy = jax.vmap(self.network.apply)  # [wave]: [eps, obs] -> [eps, A]
+        greedy = jax.vmap(epsilon_greedy)
 
         def step(key, env_state, action):
             obs, env_state, reward, terminated, truncated, _ = self.env.step(
@@ -329,25 +339,39 @@ class Program:
             )
             return obs, env_state, reward.astype(jnp.float32), terminated | truncated
 
-        def body(carry):
-            # One key per slot and iteration, split for all its episodes at once: few
-            # PRNG call sites keep the program quick to compile.
-            obs, env_state, keys, alive, returns = carry
-            keys, k_act, k_env = jnp.moveaxis(
-                jax.vmap(jax.vmap(lambda k: jax.random.split(k, 3)))(keys), 2, 0
+        def evaluate_wave(w, returns):
+            idx = jax.lax.dynamic_slice_in_dim(queue, w * wave, wave)  # [wave], n_jobs = none
+            valid = idx < n_jobs
+            take = lambda x: x[jnp.minimum(idx, n_jobs - 1)]  # noqa: E731
+            params, keys, k_reset, eps = jax.tree.map(take, (job_params, job_keys, job_reset, job_eps))
+            alive = flat(jnp.broadcast_to(valid[:, None], (wave, n_eps)))
+            reset_keys = flat(split_per_episode(k_reset))
+            blank = jax.tree.map(
+                lambda x: jnp.zeros(x.shape, x.dtype), jax.eval_shape(jax.vmap(reset), reset_keys)
             )
-            q = policy(slots.params, grouped(obs).astype(jnp.float32))  # [run, slots, eps, A]
-            action = flat(greedy(k_act, q, hp.eval_epsilon))
-            stay = (obs, env_state, jnp.zeros((n_lanes,), jnp.float32), ~alive)
-            obs, env_state, reward, done = lanes.where_lanes(
-                alive, step, (flat(split_per_episode(k_env)), env_state, action), stay
-            )
-            returns = returns + jnp.where(alive, reward, 0.0)
-            return obs, env_state, keys, alive & ~done, returns
+            obs, env_state = lanes.where_lanes(alive, reset, (reset_keys,), blank, capacity)
 
-        carry = (obs, env_state, keys, alive, jnp.zeros((n_lanes,), jnp.float32))
-        carry = jax.lax.while_loop(lambda carry: jnp.any(carry[3]), body, carry)
-        return grouped(carry[4])
+            def body(carry):
+                # One key per snapshot and iteration, split for all its episodes at
+                # once: few PRNG call sites keep the program quick to compile.
+                obs, env_state, keys, alive, total = carry
+                keys, k_act, k_env = jnp.moveaxis(jax.vmap(lambda k: jax.random.split(k, 3))(keys), 1, 0)
+                q = policy(params, grouped(obs).astype(jnp.float32))  # [wave, eps, A]
+                action = flat(greedy(k_act, q, eps))
+                stay = (obs, env_state, jnp.zeros((n_lanes,), jnp.float32), ~alive)
+                obs, env_state, reward, done = lanes.where_lanes(
+                    alive, step, (flat(split_per_episode(k_env)), env_state, action), stay, capacity
+                )
+                total = total + jnp.where(alive, reward, 0.0)
+                return obs, env_state, keys, alive & ~done, total
+
+            carry = (obs, env_state, keys, alive, jnp.zeros((n_lanes,), jnp.float32))
+            total = jax.lax.while_loop(lambda carry: jnp.any(carry[3]), body, carry)[4]
+            return returns.at[idx].set(grouped(total), mode="drop", unique_indices=True)
+
+        n_waves = -(-jnp.sum(used) // wave)
+        returns = jax.lax.fori_loop(0, n_waves, evaluate_wave, jnp.zeros((n_jobs, n_eps), jnp.float32))
+        return returns.reshape((n_runs, n_slots, n_eps))
 
     # -- the compiled chunk ---------------------------------------------------------
 

@@ -272,14 +272,19 @@ def test_gymnax_step_jit_vmap_thousands():
 
 
 @pytest.mark.slow
-def test_batched_step_is_the_vmapped_step():
+@pytest.mark.parametrize("n", [48, 80])
+def test_batched_step_is_the_vmapped_step(n):
     """`jax.vmap(env.step)` runs `step_batch` (reset, narrow phase, contact solve and
-    TOI only where needed); every episode must get the per-episode step's bits."""
+    TOI only where needed); every episode must get the per-episode step's bits.
+    48 worlds solve their contacts all at once, 80 in sub-batches (world.py)."""
     from gymnax.environments.environment import Environment
 
+    from vbdsqn_jax.envs.lunar_lander import world as Wd
+
+    assert (n <= Wd.WHOLE_BATCH_UP_TO) == (n == 48)
     env = LunarLander()
     params = env.default_params
-    n, steps = 48, 250
+    steps = 250
 
     def roll(step_fn):
         @jax.jit

@@ -214,7 +214,15 @@ class LunarLander(environment.Environment[EnvState, EnvParams]):
       velocity_iterations, position_iterations: Box2D solver iteration counts
         (static; gymnasium uses 6 * 30 and 2 * 30). Lower counts trade fidelity for
         speed; `benchmarks/lunar_lander_speed.py` measures both.
+
+    `lane_capacity`: the sub-batch size in which callers that step a changing subset
+    of many episodes (the trainer's evaluation) should step them. The batched step
+    runs near its best speed per episode from ~256 episodes (benchmarks/README.md),
+    so stepping the live episodes 256 at a time keeps a few long episodes from
+    paying for a whole pool.
     """
+
+    lane_capacity = 256
 
     def __init__(self, velocity_iterations: int = 180, position_iterations: int = 60):
         super().__init__()

@@ -62,6 +62,9 @@ NB = N_BODIES
 # Contact solves of at most this many worlds at once put the three bodies' contacts in
 # one kernel per slot (island.solve_island's merge_bodies).
 MERGE_BODIES_UP_TO = 32
+# Batches of at most this many worlds solve their contacts all at once rather than in
+# sub-batches (measured: a late-training step of 50 worlds 1.4x faster).
+WHOLE_BATCH_UP_TO = 64
 
 
 class World(NamedTuple):
@@ -246,16 +249,23 @@ def solve_step_batch(world: World, edges, force, velocity_iterations: int, posit
 
     n = touching.shape[0]
     capacity = lanes.default_capacity(n)
-    # Small (sub-)batches are latency-bound: fewer, fatter kernels win there.
-    merge = capacity <= MERGE_BODIES_UP_TO
-    if capacity >= n:
-        # A small batch: one solve with contacts (a no-op for the others) has the
-        # fewest kernels.
-        solved = jax.vmap(solve(True, merge))(*island[:5])
+    if n <= WHOLE_BATCH_UP_TO:
+        # A small batch is latency-bound: a solve costs its kernel count, nearly
+        # whatever its width, so one solve with contacts for every world (a no-op
+        # for those without) beats the joints-only solve plus sub-batches; and
+        # when no world touches, the joints-only solve is enough.
+        solved = jax.lax.cond(
+            jnp.any(touching),
+            lambda args: jax.vmap(solve(True, n <= MERGE_BODIES_UP_TO))(*args),
+            lambda args: jax.vmap(solve(False))(*args),
+            island[:5],
+        )
     else:
         # Every world gets the joints-only solve at once; the few that touch the
-        # terrain get the full one, `capacity` at a time.
+        # terrain get the full one, `capacity` at a time (small sub-batches are
+        # latency-bound: fewer, fatter kernels win there).
         free = jax.vmap(solve(False))(*island[:5])
+        merge = capacity <= MERGE_BODIES_UP_TO
         solved = lanes.where_lanes(touching, solve(True, merge), island[:5], free, capacity)
     return jax.vmap(_after_island)(world, edges, pairs, leg_contact, game_over, island, solved)
 
