@@ -10,6 +10,9 @@
 # across three sessions): 4.8-5.1k env-steps/s summed with evaluation when alone on the
 # machine, so about 5.5-5.8 h of wall time (the last 30M env steps took 6,106 s,
 # 4.9k/s, with only a low-priority job beside); each resume recompiled in ~2 min.
+# That was before the env's small-batch contact solve and the evaluation in waves
+# (2026-12-17): late-training chunks now run ~1.2x faster (benchmarks/README.md), so
+# about 4.5-5 h for the whole config by that ratio; not yet measured as a full run.
 # The first chunks run faster (8.3-8.5k env-steps/s over the first 60k steps,
 # benchmarks/lunar_sweep_speed.py); benchmarks/lunar_late_profile.py splits a late
 # chunk's cost. --resume continues after an interruption.
