@@ -340,7 +340,7 @@ class Program:
             return obs, env_state, reward.astype(jnp.float32), terminated | truncated
 
         def evaluate_wave(w, returns):
-            idx = jax.lax.dynamic_slice_in_dim(queue, w * wave, wave)  # [wave], n_jobs = none
+            idx = jax.lax.dynamic_slice_in_dim(queue, w * wave, wave)  # [wave] jobs; n_jobs is padding
             valid = idx < n_jobs
             take = lambda x: x[jnp.minimum(idx, n_jobs - 1)]  # noqa: E731
             params, keys, k_reset, eps = jax.tree.map(take, (job_params, job_keys, job_reset, job_eps))
