@@ -1,6 +1,7 @@
 """Where a late LunarLander chunk spends its time: acting, learning, evaluating.
 
     python benchmarks/lunar_late_profile.py RUN_DIR [--steps 2000] [--repeats 3] [--runs N]
+        [--devices D] [--parts PART ...]
 
 RUN_DIR is a LunarLander run directory with a checkpoint (e.g. `configs/lunar.yaml`
 stopped part-way): its landers have learned to fly, so episodes are long and contacts
@@ -55,6 +56,13 @@ from vbdsqn_jax.rundir import CONFIG  # noqa: E402
 
 PARTS = ("chunk", "training", "acting", "acting from step 0", "cartpole training", "one evaluation",
          "sparse evaluation")
+
+
+def without_evaluation(hp):
+    """hp with every evaluation schedule off: no snapshots, so a chunk only trains."""
+    return hp.replace(eval_every_episodes=jnp.zeros_like(hp.eval_every_episodes),
+                      eval_every_steps=jnp.zeros_like(hp.eval_every_steps),
+                      eval_final=jnp.zeros_like(hp.eval_final))
 
 
 def timed(name: str, fn, repeats: int) -> tuple[float, list[float]]:
@@ -137,9 +145,7 @@ def main(argv=None) -> int:
     n = jnp.int32(args.steps)
     if "chunk" in args.parts:
         results["chunk"] = timed("chunk", chained(lambda s: chunk(s, hparams, n)[0], start), args.repeats)
-    quiet = hparams.replace(eval_every_episodes=jnp.zeros_like(hparams.eval_every_episodes),
-                            eval_every_steps=jnp.zeros_like(hparams.eval_every_steps),
-                            eval_final=jnp.zeros_like(hparams.eval_final))
+    quiet = without_evaluation(hparams)
     if "training" in args.parts:
         results["training"] = timed("training", chained(lambda s: chunk(s, quiet, n)[0], start), args.repeats)
 
@@ -164,10 +170,7 @@ def main(argv=None) -> int:
         # nearly free, so this is what the update costs at this shape.
         cp = Experiment(load(args.run_dir / CONFIG, [f"chunk_steps={args.steps}", f"devices={args.devices}", "env=CartPole-v1",
                                                       "learning_starts=1"]))
-        cp_state, cp_quiet = first(cp.init()), first(cp.hparams)
-        cp_quiet = cp_quiet.replace(eval_every_episodes=jnp.zeros_like(cp_quiet.eval_every_episodes),
-                                    eval_every_steps=jnp.zeros_like(cp_quiet.eval_every_steps),
-                                    eval_final=jnp.zeros_like(cp_quiet.eval_final))
+        cp_state, cp_quiet = first(cp.init()), without_evaluation(first(cp.hparams))
         results["cartpole training"] = timed(
             "cartpole training", chained(lambda s: cp._chunk(s, cp_quiet, n)[0], cp_state), args.repeats)
 

@@ -310,8 +310,8 @@ def test_evaluation_waves_do_not_change_returns():
     # Distinct parameters per (run, slot), and a different number of used slots per run.
     noise = jax.random.split(jax.random.key(7), runs * n_slots).reshape(runs, n_slots)
     params = jax.tree.map(
-        lambda s, p: p[:, None] + 0.3 * jax.vmap(jax.vmap(lambda k: jax.random.normal(k, p.shape[1:])))(noise),
-        state.eval_slots.params, state.params,
+        lambda p: p[:, None] + 0.3 * jax.vmap(jax.vmap(lambda k: jax.random.normal(k, p.shape[1:])))(noise),
+        state.params,
     )
     counts = jnp.arange(runs, dtype=jnp.int32) % (n_slots + 1)
     slots = state.eval_slots.replace(

@@ -63,7 +63,8 @@ NB = N_BODIES
 # one kernel per slot (island.solve_island's merge_bodies).
 MERGE_BODIES_UP_TO = 32
 # Batches of at most this many worlds solve their contacts all at once rather than in
-# sub-batches (measured: a late-training step of 50 worlds 1.4x faster).
+# sub-batches (measured at 50 worlds: acting 1.5x faster late in training, 1.6x from
+# the start; benchmarks/README.md).
 WHOLE_BATCH_UP_TO = 64
 
 
@@ -248,7 +249,6 @@ def solve_step_batch(world: World, edges, force, velocity_iterations: int, posit
         )
 
     n = touching.shape[0]
-    capacity = lanes.default_capacity(n)
     if n <= WHOLE_BATCH_UP_TO:
         # A small batch is latency-bound: a solve costs its kernel count, nearly
         # whatever its width, so one solve with contacts for every world (a no-op
@@ -265,6 +265,7 @@ def solve_step_batch(world: World, edges, force, velocity_iterations: int, posit
         # terrain get the full one, `capacity` at a time (small sub-batches are
         # latency-bound: fewer, fatter kernels win there).
         free = jax.vmap(solve(False))(*island[:5])
+        capacity = lanes.default_capacity(n)
         merge = capacity <= MERGE_BODIES_UP_TO
         solved = lanes.where_lanes(touching, solve(True, merge), island[:5], free, capacity)
     return jax.vmap(_after_island)(world, edges, pairs, leg_contact, game_over, island, solved)
