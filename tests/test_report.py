@@ -302,3 +302,21 @@ def test_compare_scores_run_directories_against_a_baseline(tmp_path, capsys):
     np.testing.assert_array_equal(early["mean"], 0.0)
     assert compare.main([str(other), "--episodes", "1000"]) == 2
     assert "ended before training episode 1,000" in capsys.readouterr().err
+
+
+def test_compare_figure_has_a_panel_per_algorithm_and_a_curve_per_directory(tmp_path, capsys):
+    from vbdsqn_jax.report import compare
+
+    base = synthetic_run(tmp_path, {("dqn", None): Q, ("vbdsqn", 5.0): V, ("vbdsqn", 1.0): [1e5, 1e5]},
+                         taus=(5.0, 1.0), name="base")
+    other = synthetic_run(tmp_path, {("dqn", None): S}, name="other")
+    panels = compare.curves([base, other])
+    assert list(panels) == ["dqn", "vbdsqn"]
+    assert [name for name, _ in panels["dqn"]] == ["base", "other"]
+    assert [name for name, _ in panels["vbdsqn"]] == ["base"]
+    # The main τ only: the τ = 1 runs (ending at 1e5 ± 1) are not in VBDSQN's curve.
+    np.testing.assert_allclose(panels["vbdsqn"][0][1].mean[-1], np.mean(V) + 1)
+    assert compare.curves([other], max_episode=60)["dqn"][0][1].x.max() <= 60
+    out = tmp_path / "figs" / "curves.png"
+    assert compare.main([str(base), str(other), "--figure", str(out)]) == 0
+    assert out.stat().st_size > 0 and f"figure: {out}" in capsys.readouterr().out

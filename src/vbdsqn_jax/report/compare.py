@@ -1,7 +1,7 @@
 """Several run directories side by side: one row per (run directory, algorithm).
 
     python -m vbdsqn_jax.report.compare RUN_DIR [RUN_DIR ...] [--baseline RUN_DIR]
-        [--window 0.2] [--episodes N] [--out comparison.md]
+        [--window 0.2] [--episodes N] [--out comparison.md] [--figure curves.png]
 
 For studies that change one setting per run directory (a reading of the paper, an
 initialisation, a peer library's runs converted to a run directory): the
@@ -94,6 +94,58 @@ def compare(run_dirs: Sequence[str | Path], baseline: str | Path | None = None, 
     return pd.DataFrame(rows), pd.DataFrame(tests)
 
 
+def curves(run_dirs: Sequence[str | Path], *, max_episode: int | None = None, seed: int = 0) -> dict[str, list]:
+    """{algorithm: [(run directory name, figures.Curve), ...]}: each run directory's
+    learning curve per algorithm on the paper's episode schedule (τ-using algorithms at
+    each config's main τ), mean and 95% bootstrap CI across seeds, up to the last
+    evaluation every seed reached (or `max_episode`). Algorithms in first-seen order."""
+    from vbdsqn_jax.report.figures import _episode_curve
+
+    out: dict[str, list] = {}
+    for d in map(Path, run_dirs):
+        tables = load_tables(d)
+        ev = tables.evaluations
+        if "episode" not in schedules(ev):
+            raise RunDirError(f"{d}: no evaluation every N training episodes (`eval_every_episodes: 0`), so no curve to draw.")
+        ev = _main_runs(tables.config, ev[ev["schedule"] == "episode"])
+        if max_episode is not None:
+            ev = ev[ev["episode"] <= max_episode]
+        for algo, rows in ev.groupby("algorithm", sort=False):
+            curve, _ = _episode_curve(rows, "eval_return", "bootstrap", np.random.default_rng(seed))
+            if curve is not None:
+                out.setdefault(algo, []).append((d.name, curve))
+    return out
+
+
+def figure(run_dirs: Sequence[str | Path], path: str | Path, *, max_episode: int | None = None, seed: int = 0) -> Path:
+    """`curves` drawn side by side: one panel per algorithm, one curve per run
+    directory (one colour per directory across panels). Returns the path written."""
+    from matplotlib import colormaps
+    from matplotlib.figure import Figure
+
+    from vbdsqn_jax.report.figures import _plot
+
+    curves_ = curves(run_dirs, max_episode=max_episode, seed=seed)
+    if not curves_:
+        raise RunDirError("no run directory has an evaluation curve to draw.")
+    colors = colormaps["tab10"]
+    names = list(dict.fromkeys(n for panel in curves_.values() for n, _ in panel))
+    fig = Figure(figsize=(4.2 * len(curves_), 3.8), layout="constrained")
+    axes = fig.subplots(1, len(curves_), sharey=True, squeeze=False)[0]
+    for ax, (algo, panel) in zip(axes, curves_.items()):
+        for name, curve in panel:
+            _plot(ax, curve, colors(names.index(name) % 10), name, lw=1.4)
+        ax.set_title(_label(algo))
+        ax.set_xlabel("training episodes")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    axes[0].set_ylabel("evaluation return (mean and 95% bootstrap CI across seeds)", fontsize=8)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    return path
+
+
 def _f(x, spec: str = ".1f") -> str:
     return "—" if x is None or (isinstance(x, float) and math.isnan(x)) else format(x, spec)
 
@@ -125,12 +177,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--window", type=float, default=stats.DEFAULT_WINDOW, help="after-convergence window (default 0.2)")
     parser.add_argument("--episodes", type=int, help="score every run on its evaluations up to this training episode")
     parser.add_argument("--out", help="also write the tables to this markdown file")
+    parser.add_argument("--figure", help="also draw the learning curves, one panel per algorithm, to this image file")
     args = parser.parse_args(argv)
     if not 0 < args.window <= 1:
         print(f"error: --window is {args.window:g}, but it must be a fraction in (0, 1].", file=sys.stderr)
         return 2
     try:
         scores, tests = compare(args.run_dirs, args.baseline, window=args.window, max_episode=args.episodes)
+        drawn = figure(args.run_dirs, args.figure, max_episode=args.episodes) if args.figure else None
     except RunDirError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
@@ -138,6 +192,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(md)
     if args.out:
         Path(args.out).write_text(md)
+    if drawn:
+        print(f"figure: {drawn}")
     return 0
 
 
