@@ -58,13 +58,10 @@ def gymnasium_speed(steps: int) -> float:
     return steps / (time.perf_counter() - t)
 
 
-def ours_speed(env, n_envs: int, steps: int, devices: int = 1, warmup: int = 300,
-               repeats: int = 3) -> dict:
-    """steps/s of `jax.vmap(env.step)` (auto-reset, random actions) on `devices` XLA
-    CPU devices, timed after `warmup` steps so that the batch mixes flying, touching,
-    crashing and restarting landers; median of `repeats` timed scans."""
+def random_rollout(env, n: int, steps: int):
+    """`run(state, key) -> (state, reward sum)`: `steps` batched steps of `n` envs
+    (`jax.vmap(env.step)`, auto-reset) with uniformly random actions, in one `lax.scan`."""
     params = env.default_params
-    n = n_envs // devices
 
     def run(state, key):
         def body(st, k):
@@ -77,6 +74,18 @@ def ours_speed(env, n_envs: int, steps: int, devices: int = 1, warmup: int = 300
 
         state, rs = jax.lax.scan(body, state, jax.random.split(key, steps))
         return state, rs.sum()
+
+    return run
+
+
+def ours_speed(env, n_envs: int, steps: int, devices: int = 1, warmup: int = 300,
+               repeats: int = 3) -> dict:
+    """steps/s of `jax.vmap(env.step)` (auto-reset, random actions) on `devices` XLA
+    CPU devices, timed after `warmup` steps so that the batch mixes flying, touching,
+    crashing and restarting landers; median of `repeats` timed scans."""
+    params = env.default_params
+    n = n_envs // devices
+    run = random_rollout(env, n, steps)
 
     def reset(key):
         return jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(key, n), params)[1]

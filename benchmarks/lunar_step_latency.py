@@ -39,24 +39,13 @@ def one_setting(envs: int, velocity_iterations: int, repeats: int) -> dict:
     """ms per batched step at one setting (runs in a child process)."""
     import jax
 
+    from lunar_lander_speed import random_rollout
+
     from vbdsqn_jax.envs.lunar_lander import LunarLander
 
     env = LunarLander(velocity_iterations, 60)
     params = env.default_params
-
-    @jax.jit
-    def run(state, key):
-        def body(st, k):
-            k_step, k_act = jax.random.split(k)
-            action = jax.random.randint(k_act, (envs,), 0, 4)
-            _, st, reward, _, _, _ = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
-                jax.random.split(k_step, envs), st, action, params
-            )
-            return st, reward.sum()
-
-        state, rewards = jax.lax.scan(body, state, jax.random.split(key, 100))
-        return state, rewards.sum()
-
+    run = jax.jit(random_rollout(env, envs, 100))
     state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(jax.random.key(0), envs), params)[1]
     t = time.perf_counter()
     state, _ = jax.block_until_ready(run(state, jax.random.key(1)))
