@@ -141,8 +141,11 @@ def figure(run_dirs: Sequence[str | Path], path: str | Path, *, max_episode: int
         ax.legend(fontsize=7)
     axes[0].set_ylabel("evaluation return (mean and 95% bootstrap CI across seeds)", fontsize=8)
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(path, dpi=120)
+    except (OSError, ValueError) as err:  # ValueError: an image format matplotlib does not know
+        raise RunDirError(f"cannot write the figure to {path}: {err}.") from None
     return path
 
 
