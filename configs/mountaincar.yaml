@@ -4,8 +4,9 @@
 # are the defaults.
 # Budget: 1,000,000 env steps per run, about 5,000–7,000 training episodes (the
 # paper's curves show 3,000 episodes "to the end" and beyond).
-# Cost: 80 runs x 1M = 80M env steps, about 1.5 hours on 2 cores (estimated from
-# the measured CartPole throughput; MountainCar's step is as cheap).
+# Cost: 80 runs x 1M = 80M env steps. Measured (docs/results/mountaincar-paper/,
+# 2026-12-17, 2 CPU cores): 6,141 s of wall time, of which ~34 min the run was paused
+# for benchmarks, so about 70 minutes of running time, compile (5 min) included.
 name: mountaincar
 env: MountainCar-v0
 algorithms: [dqn, dsn, vbdsqn]
