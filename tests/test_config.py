@@ -117,6 +117,7 @@ BAD_OVERRIDES = {
     "not key=value": (["seeds"], "`seeds` is not of the form key=value"),
     "out of range": (["gamma=-1"], "--set: `gamma` is -1.0"),
     "wrong type": (["total_steps=lots"], "`total_steps` must be an integer"),
+    "episode cap not positive": (["episode_cap=0"], "--set: `episode_cap` is 0, but it must be at least 1, or null"),
 }
 
 

@@ -328,3 +328,14 @@ def test_evaluation_waves_do_not_change_returns():
     run_2 = jax.tree.map(lambda x: x[2:3], (full, state.eval_key, exp.hparams))
     pooled = np.asarray(evaluate(full, state.eval_key, exp.hparams, None))
     np.testing.assert_array_equal(np.asarray(evaluate(*run_2, None))[0], pooled[2])
+
+
+def test_episode_cap_truncates_as_a_shorter_registered_cap_does():
+    """`episode_cap` gives the very runs an env registered with that cap gives."""
+    capped = run_experiment(tiny(algorithms=("vbdsqn",), episode_cap=6), progress=False)
+    registered = run_experiment(tiny(algorithms=("vbdsqn",), env=TRUNCATED_ENV), progress=False)
+    episodes = capped.episodes()
+    assert (episodes.length == 6).all() and len(episodes) > 0
+    pd.testing.assert_frame_equal(episodes, registered.episodes())
+    pd.testing.assert_frame_equal(capped.evaluations(), registered.evaluations())
+    assert (capped.evaluations().eval_return == 6).all()

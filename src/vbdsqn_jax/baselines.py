@@ -15,9 +15,9 @@ from vbdsqn_jax import envs
 
 
 @functools.lru_cache(maxsize=None)
-def _rollouts(env_name: str, episodes: int):
+def _rollouts(env_name: str, episodes: int, episode_cap: int | None):
     """Compiled `key -> [episodes]` returns of the uniform random policy."""
-    env, params = envs.make(env_name)
+    env, params = envs.make(env_name, episode_cap)
     num_actions = env.action_space(params).n
 
     def one_episode(key: jax.Array) -> jax.Array:
@@ -38,7 +38,9 @@ def _rollouts(env_name: str, episodes: int):
     return jax.jit(lambda key: jax.vmap(one_episode)(jax.random.split(key, episodes)))
 
 
-def random_policy_returns(env_name: str, episodes: int = 100, seed: int = 0) -> np.ndarray:
+def random_policy_returns(
+    env_name: str, episodes: int = 100, seed: int = 0, episode_cap: int | None = None
+) -> np.ndarray:
     """Returns of `episodes` episodes of the uniformly random policy in `env_name`.
 
     The env comes from `vbdsqn_jax.envs.make`, so its episode cap is the one the
@@ -49,10 +51,11 @@ def random_policy_returns(env_name: str, episodes: int = 100, seed: int = 0) -> 
       env_name: a registered environment name.
       episodes: how many episodes (>= 1).
       seed: the PRNG seed.
+      episode_cap: the episode cap (None: the env's registered one).
     Returns:
       float64 [episodes] undiscounted episode returns.
     """
     if episodes < 1:
         raise ValueError(f"episodes must be at least 1, not {episodes}")
-    returns = _rollouts(env_name, int(episodes))(jax.random.key(seed))
+    returns = _rollouts(env_name, int(episodes), episode_cap)(jax.random.key(seed))
     return np.asarray(jax.device_get(returns), dtype=np.float64)

@@ -87,6 +87,10 @@ class Config:
     seeds: int = 10
     seed: int = 0
     total_steps: int = 100_000
+    # Steps after which an episode is truncated (and bootstrapped); null keeps the
+    # env's registered cap (CartPole-v1 1000, the paper's Δ; MountainCar-v0 200;
+    # LunarLander 1000). Evaluation and the random-policy baseline use it too.
+    episode_cap: int | None = None
     # Agent (paper, Section 3).
     hidden: tuple[int, ...] = (100, 100)
     # Dense-layer initialisation as each framework's default: tensorflow
@@ -204,6 +208,7 @@ def validate(config: Config, source: str = "config") -> None:
     need(c.seeds >= 1, "seeds", "at least 1")
     need(c.seed >= 0, "seed", "a non-negative integer")
     need(c.total_steps >= 1, "total_steps", "at least 1")
+    need(c.episode_cap is None or c.episode_cap >= 1, "episode_cap", "at least 1, or null for the env's own cap")
     need(all(h >= 1 for h in c.hidden), "hidden", "a list of positive layer widths")
     need(c.lr > 0 and math.isfinite(c.lr), "lr", "a positive number")
     need(0 <= c.adam_b1 < 1, "adam_b1", "in [0, 1)")

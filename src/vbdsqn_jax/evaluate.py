@@ -58,7 +58,7 @@ def jax_returns(config: Config, layers: Layers, episodes: int, seed: int = 0) ->
 
     All runs' episodes are one pool of lanes; only running episodes step the env.
     """
-    env, env_params = envs.make(config.env)
+    env, env_params = envs.make(config.env, config.episode_cap)
     n_runs = layers[0][0].shape[0]
     n = n_runs * episodes
     eps = config.eval_epsilon
@@ -98,7 +98,7 @@ def gymnasium_returns(config: Config, layers: Layers, episodes: int, seed: int =
     env_id = GYMNASIUM_IDS.get(config.env)
     if env_id is None:
         raise UsageError(f"{config.env} has no gymnasium counterpart; gymnasium scoring knows {', '.join(GYMNASIUM_IDS)}")
-    _, env_params = envs.make(config.env)
+    _, env_params = envs.make(config.env, config.episode_cap)
     cap = int(env_params.max_steps_in_episode)
     vec = gymnasium.vector.SyncVectorEnv(
         [lambda: gymnasium.make(env_id, max_episode_steps=cap) for _ in range(episodes)]

@@ -74,6 +74,7 @@ class Static:
     """
 
     env: str
+    episode_cap: int | None
     hidden: tuple[int, ...]
     matmul_dtype: str
     init: str
@@ -97,7 +98,7 @@ class Program:
 
     def __init__(self, static: Static):
         self.config = static
-        self.env, self.env_params = envs.make(static.env)
+        self.env, self.env_params = envs.make(static.env, static.episode_cap)
         self.num_actions = self.env.action_space(self.env_params).n
         self.obs_shape = tuple(self.env.observation_space(self.env_params).shape)
         self.network = QNetwork(

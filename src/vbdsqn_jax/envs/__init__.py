@@ -31,8 +31,13 @@ def names() -> tuple[str, ...]:
     return tuple(sorted(_REGISTRY))
 
 
-def make(name: str) -> tuple[Environment, EnvParams]:
+def make(name: str, episode_cap: int | None = None) -> tuple[Environment, EnvParams]:
     """Returns `(env, params)` for a registered environment name.
+
+    Args:
+      name: a registered environment name.
+      episode_cap: steps after which an episode is truncated; None keeps the
+        registered cap (CartPole-v1 1000, MountainCar-v0 200, LunarLander 1000).
 
     Raises:
       KeyError: if `name` is not registered; the message lists the valid names.
@@ -43,7 +48,10 @@ def make(name: str) -> tuple[Environment, EnvParams]:
         raise KeyError(
             f"unknown environment {name!r}; valid names are: {', '.join(names())}"
         ) from None
-    return factory()
+    env, params = factory()
+    if episode_cap is not None:
+        params = params.replace(max_steps_in_episode=int(episode_cap))
+    return env, params
 
 
 def _cartpole() -> tuple[Environment, EnvParams]:

@@ -16,6 +16,8 @@ from vbdsqn_jax.report.context import RANDOM_CACHE, TABLES, Context, _label, _le
 def random_policy(ctx: Context) -> dict | None:
     cache = ctx.dir / RANDOM_CACHE
     want = dict(env=ctx.c.env, episodes=ctx.random_episodes, seed=ctx.c.seed)
+    if ctx.c.episode_cap is not None:  # caches written before the key existed stay valid
+        want["episode_cap"] = ctx.c.episode_cap
     if cache.is_file():
         try:
             cached = json.loads(cache.read_text())
@@ -30,7 +32,7 @@ def random_policy(ctx: Context) -> dict | None:
         return None
     from vbdsqn_jax.baselines import random_policy_returns
 
-    returns = random_policy_returns(ctx.c.env, ctx.random_episodes, ctx.c.seed)
+    returns = random_policy_returns(ctx.c.env, ctx.random_episodes, ctx.c.seed, ctx.c.episode_cap)
     out = {**want, "mean": float(returns.mean()), "std": float(returns.std(ddof=1)), "returns": returns.tolist()}
     tmp = cache.with_name(f".{cache.name}.tmp")
     tmp.write_text(json.dumps(out, indent=1))
