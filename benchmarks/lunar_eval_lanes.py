@@ -16,7 +16,8 @@ sets of networks: the checkpoint's (late in training) and freshly initialised on
    and keep other work off the machine), rounds alternating the widths.
 3. From both, the cost per sub-batch call at each width, and the predicted time of
    an evaluation that picks the width per turn (the cheapest way to cover the live
-   lanes with the measured widths).
+   lanes with the measured widths); and whether every width gave the same returns
+   (it must, for widths that are multiples of 16 and at most the wave's lanes).
 
 Writes benchmarks/results/lunar_eval_lanes.json.
 """
@@ -39,6 +40,16 @@ import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 NETWORKS = ("checkpoint", "init")
+
+
+def one_evaluation_point(slots, params):
+    """Eval slots [run, slot, ...] whose slot 0 of every run holds `params` [run, ...]
+    and is the only one used: one evaluation point of every run."""
+    import jax
+    import jax.numpy as jnp
+
+    return slots.replace(count=jnp.ones_like(slots.count),
+                         params=jax.tree.map(lambda s, p: s.at[:, 0].set(p), slots.params, params))
 
 
 def child(run_dir: Path, runs: int, capacity: int, repeats: int, profile: bool) -> dict:
@@ -75,9 +86,7 @@ def child(run_dir: Path, runs: int, capacity: int, repeats: int, profile: bool) 
     out = {}
     for name in NETWORKS:
         params = start.params if name == "checkpoint" else first(experiment.init()).params
-        slots = start.eval_slots
-        one = slots.replace(count=jnp.ones_like(slots.count),
-                            params=jax.tree.map(lambda s, p: s.at[:, 0].set(p), slots.params, params))
+        one = one_evaluation_point(start.eval_slots, params)
         t = time.perf_counter()
         returns = jax.block_until_ready(evaluate(one, start.eval_key, hp))
         first_s = time.perf_counter() - t
@@ -135,11 +144,15 @@ def main(argv=None) -> int:
               f"{(n <= 64).sum()} / {(n <= 256).sum()}", flush=True)
 
     seconds: dict[str, dict[int, list[float]]] = {name: {w: [] for w in args.capacities} for name in NETWORKS}
+    first_call_s: dict[str, dict[int, float]] = {name: {} for name in NETWORKS}
+    mean_return: dict[str, dict[int, float]] = {name: {} for name in NETWORKS}
     for rnd in range(args.rounds):
         for w in args.capacities:
             rec = run(w, profile=False)
             for name in NETWORKS:
                 seconds[name][w] += rec[name]["seconds"]
+                first_call_s[name][w] = rec[name]["first_call_s"]  # compile + first call
+                mean_return[name][w] = rec[name]["mean_return"]
                 print(f"round {rnd + 1}: width {w:5d}, {name} networks: "
                       f"{np.median(rec[name]['seconds']):.2f} s per evaluation point", flush=True)
 
@@ -150,12 +163,19 @@ def main(argv=None) -> int:
         costs = tuple((w, per_call[w]) for w in args.capacities)
         picked = sum(_cheapest(n, costs) for n in live[name])
         best = min(med, key=med.get)
+        # The width must not change a single return: each lane's arithmetic is its own
+        # as long as every width is a whole number of 16-lane vectors (a sub-batch is
+        # never wider than the wave's --runs x 50 lanes, so keep those >= the widths).
+        same = len({mean_return[name][w] for w in args.capacities} | {profile[name]["mean_return"]}) == 1
         summary[name] = dict(seconds=med, ms_per_call={w: 1000 * c for w, c in per_call.items()},
+                             first_call_s=first_call_s[name], mean_return=mean_return[name],
+                             returns_identical_across_widths=same,
                              predicted_per_turn_width_s=picked, best_fixed_width=best,
                              per_turn_over_best_fixed=picked / med[best])
         print(f"{name} networks: " + ", ".join(f"width {w}: {med[w]:.2f} s ({1000 * per_call[w]:.2f} ms/call)"
                                               for w in args.capacities)
-              + f"; width picked per turn (predicted): {picked:.2f} s, {picked / med[best]:.2f}x the best fixed width")
+              + f"; width picked per turn (predicted): {picked:.2f} s, {picked / med[best]:.2f}x the best fixed width"
+              + ("; returns identical at every width" if same else "; returns differ between widths"))
     from _timing import write_json
 
     write_json(dict(cpu=platform.processor() or platform.machine(), run_dir=str(args.run_dir), runs=args.runs,

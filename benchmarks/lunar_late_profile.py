@@ -38,6 +38,7 @@ from pathlib import Path
 
 import numpy as np
 from _timing import write_json
+from lunar_eval_lanes import one_evaluation_point
 
 from vbdsqn_jax import use_cpu_cores, use_unrolled_threefry
 
@@ -175,9 +176,7 @@ def main(argv=None) -> int:
             "cartpole training", chained(lambda s: cp._chunk(s, cp_quiet, n)[0], cp_state), args.repeats)
 
     evaluate = on_devices(program._evaluate, 3)
-    slots = start.eval_slots
-    one = slots.replace(count=jnp.ones_like(slots.count),
-                        params=jax.tree.map(lambda s, p: s.at[:, 0].set(p), slots.params, start.params))
+    one = one_evaluation_point(start.eval_slots, start.params)
     if "one evaluation" in args.parts:  # slot 0 of every run holds its current network
         results["one evaluation"] = timed("one evaluation", lambda: evaluate(one, start.eval_key, hparams), args.repeats)
     if "sparse evaluation" in args.parts:  # the same for every 25th run only: what a chunk end with few due costs
