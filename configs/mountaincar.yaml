@@ -1,17 +1,22 @@
 # MountainCar-v0, the paper's Section 3.2 / Fig. 5 / Fig. 9 protocol.
 # Paper: 10 runs per algorithm; greedy policy tested for 20 episodes every 100
-# training episodes; 200-step episodes (gymnasium's cap). Section 3 hyper-parameters
-# are the defaults.
-# Budget: 1,000,000 env steps per run, about 5,000–7,000 training episodes (the
-# paper's curves show 3,000 episodes "to the end" and beyond).
-# Cost: 80 runs x 1M = 80M env steps. Measured (docs/results/mountaincar-paper/,
-# 2026-12-17, 2 CPU cores): 6,141 s of wall time, of which ~34 min the run was paused
-# for benchmarks, so about 70 minutes of running time, compile (5 min) included.
+# training episodes. Section 3 hyper-parameters are the defaults.
+# Episode cap 600, not gymnasium's 200: the paper gives no cap, but its Random score of
+# exactly -600.0 is what uniform random actions score under a 600-step cap (they never
+# reach the flag in 600 steps); a shorter cap scores above it, a longer one below. `--set episode_cap=null`
+# runs gymnasium's 200 (docs/results/mountaincar-paper/ ran that way).
+# Budget: 1,000,000 env steps per run, about 1,700–6,400 training episodes at this cap
+# (5,000–6,800 at 200; the paper's curves show 3,000 episodes "to the end" and beyond).
+# Cost: 80 runs x 1M = 80M env steps, about 70 minutes on 2 CPU cores. Measured
+# 2026-12-17: 80 runs under the 200-step cap in ~70 min of running time
+# (docs/results/mountaincar-paper/); the 30 τ = 5 runs under this cap in 26 min
+# (docs/results/readings/mountaincar-cap600/), the same cost per run.
 name: mountaincar
 env: MountainCar-v0
 algorithms: [dqn, dsn, vbdsqn]
 seeds: 10
 total_steps: 1000000
+episode_cap: 600
 tau: 5.0
 tau_sweep: [0.5, 1.0, 2.0, 10.0, 20.0]   # Fig. 9
 eval_every_episodes: 100

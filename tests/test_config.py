@@ -57,6 +57,8 @@ def test_paper_protocol_in_configs():
     assert (cartpole.seeds, cartpole.eval_every_episodes, cartpole.eval_episodes) == (10, 100, 10)
     assert (mountaincar.seeds, mountaincar.eval_every_episodes, mountaincar.eval_episodes) == (10, 100, 20)
     assert (lunar.seeds, lunar.eval_every_episodes, lunar.eval_episodes) == (20, 100, 50)
+    # MountainCar's cap is inferred from the paper's Random score of -600.0; the others are the envs'.
+    assert (cartpole.episode_cap, mountaincar.episode_cap, lunar.episode_cap) == (None, 600, None)
     for c in (cartpole, mountaincar, lunar):
         assert (c.lr, c.adam_b1, c.max_grad_norm, c.gamma, c.buffer_size, c.target_period, c.tau) == (
             1e-4, 0.95, 10.0, 0.99, 10_000, 300, 5.0

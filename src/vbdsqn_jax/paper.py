@@ -34,8 +34,9 @@ RANDOM_NOTES: dict[str, str] = {
         "does not say which it measured."
     ),
     "MountainCar-v0": (
-        "The paper's Random −600.0 cannot occur under gymnasium's 200-step cap (every episode scores at least −200), "
-        "so the paper's random policy must have run under a longer cap."
+        "The paper's Random −600.0 is what uniformly random actions score under a 600-step cap (they never reach the "
+        "flag in 600 steps), the cap `configs/mountaincar.yaml` uses; under gymnasium's 200-step cap every episode "
+        "scores at least −200."
     ),
 }
 
