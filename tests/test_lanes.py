@@ -95,7 +95,11 @@ def test_where_lanes_matches_select(capacity):
 
 
 def test_default_capacity():
-    assert lanes.default_capacity(8) == 8
+    assert lanes.default_capacity(8) == 16  # one whole vector, though wider than the batch
     assert lanes.default_capacity(64) == 16
     assert lanes.default_capacity(1024) == 128
     assert lanes.default_capacity(1030) % 16 == 0
+    assert [lanes.whole_vectors(n) for n in (1, 16, 17, 100, 256)] == [16, 16, 32, 112, 256]
+    # What the evaluation uses: the env's limit, or the wave in whole vectors when smaller.
+    assert [lanes.sub_batch_width(n, 256) for n in (3, 100, 256, 2500)] == [16, 112, 256, 256]
+

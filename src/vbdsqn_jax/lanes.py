@@ -58,11 +58,33 @@ def _scatter(tree: Tree, idx: jax.Array, sub: Tree) -> Tree:
     )
 
 
+VECTOR_LANES = 16  # float32 lanes of an AVX-512 register (two of AVX2's)
+
+
+def whole_vectors(n: int) -> int:
+    """n rounded up to a whole number of `VECTOR_LANES`-wide vectors.
+
+    XLA:CPU runs the lanes past the last whole vector through scalar remainder
+    code, which can round reductions differently; a sub-batch that is a whole
+    number of vectors runs every lane through the same vector code, so a lane's
+    bits do not depend on how many lanes share its batch.
+    """
+    return -(-n // VECTOR_LANES) * VECTOR_LANES
+
+
+def sub_batch_width(n: int, limit: int) -> int:
+    """The sub-batch width for a batch of n lanes, at most `limit`: no wider than
+    the batch needs, and whole vectors (`whole_vectors`) either way."""
+    return min(whole_vectors(limit), whole_vectors(n))
+
+
 def default_capacity(n: int) -> int:
-    """Sub-batch size for a batch of n lanes: n / 8 rounded up to a multiple of 16
-    (a whole number of AVX-512 vectors, so every lane runs the same vector code),
-    and never more than n."""
-    return min(n, max(16, -(-n // 8 // 16) * 16))
+    """Sub-batch size for a batch of n lanes: n / 8 in whole vectors, at least one.
+
+    It may exceed n (for n < 16): the padding lanes repeat the last lane and their
+    results are dropped.
+    """
+    return max(VECTOR_LANES, whole_vectors(-(-n // 8)))
 
 
 def where_lanes(
@@ -81,7 +103,8 @@ def where_lanes(
         shaped like one lane of `default`.
       args: tuple of batched pytrees (leading axis N).
       default: batched pytree, the result where pred is false.
-      capacity: static sub-batch size (default `default_capacity(N)`).
+      capacity: static sub-batch size (default `default_capacity(N)`); keep it a
+        multiple of `VECTOR_LANES` (see `whole_vectors`).
     Returns:
       A batched pytree like `default`.
     """
@@ -124,7 +147,8 @@ def while_lanes(
         cheaper written for the batch (it may skip the work of lanes that are not
         busy: their results are dropped).
       carry: batched pytree, leading axis N.
-      capacity: static sub-batch size (default `default_capacity(N)`).
+      capacity: static sub-batch size (default `default_capacity(N)`); keep it a
+        multiple of `VECTOR_LANES` (see `whole_vectors`).
       batched_body: static, see body.
     Returns:
       The batched carry after every lane's loop has ended.

@@ -318,7 +318,9 @@ class Program:
         jobs = lambda x: x.reshape((n_jobs,) + x.shape[2:])  # noqa: E731  [run, slots, ...] -> [job, ...]
         split_per_episode = jax.vmap(lambda k: jax.random.split(k, n_eps))
         capacity = getattr(self.env, "lane_capacity", None)
-        capacity = min(capacity, n_lanes) if capacity else None
+        # Never wider than the wave, but always whole vectors: a snapshot's returns
+        # must not change with the number of runs beside it.
+        capacity = lanes.sub_batch_width(n_lanes, capacity) if capacity else None
 
         # A snapshot's randomness is a function of the run and the step it was taken
         # at, never of where a chunk happened to end: so a run's results do not depend

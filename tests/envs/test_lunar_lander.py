@@ -307,3 +307,38 @@ def test_batched_step_is_the_vmapped_step(n):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     terminated, legs = np.asarray(batched[1][2]), np.asarray(batched[1][4])
     assert terminated.sum() >= 10 and legs.any()  # the batch crashed, landed, restarted
+
+
+@pytest.mark.slow
+def test_an_episode_gets_the_same_bits_whatever_the_wave_size():
+    """Evaluation steps a wave's live episodes in sub-batches of
+    `lanes.sub_batch_width(lanes in the wave, env.lane_capacity)`. Each of a
+    100-episode wave (2 runs x 50 episodes) must be stepped as in a 256-episode one:
+    the batched step rounds differently in a sub-batch that is not whole vectors."""
+    from vbdsqn_jax import lanes
+
+    env = LunarLander()
+    params = env.default_params
+    keys = jax.random.split(jax.random.key(0), 256)
+    actions = jax.random.randint(jax.random.key(1), (40, 256), 0, 4)
+
+    def roll(n):
+        width = lanes.sub_batch_width(n, env.lane_capacity)
+
+        def one(k, s, a):
+            obs, s, *_ = env.step(k, s, a, params)
+            return obs, s
+
+        @jax.jit
+        def run(keys, actions):
+            obs0, st = jax.vmap(env.reset, in_axes=(0, None))(keys, params)
+
+            def body(st, a):
+                obs, st = lanes.where_lanes(jnp.ones(n, bool), one, (keys, st, a), (obs0, st), width)
+                return st, obs
+
+            return jax.lax.scan(body, st, actions)[1]
+
+        return np.asarray(run(keys[:n], actions[:, :n]))
+
+    np.testing.assert_array_equal(roll(100), roll(256)[:, :100])
