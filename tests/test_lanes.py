@@ -102,4 +102,3 @@ def test_default_capacity():
     assert [lanes.whole_vectors(n) for n in (1, 16, 17, 100, 256)] == [16, 16, 32, 112, 256]
     # What the evaluation uses: the env's limit, or the wave in whole vectors when smaller.
     assert [lanes.sub_batch_width(n, 256) for n in (3, 100, 256, 2500)] == [16, 112, 256, 256]
-

@@ -34,13 +34,12 @@ def main() -> None:
         score_of_the_others=("score", lambda x: x[x > -args.cap].mean()),
     )
     print(table.round(1).to_string())
+    per_run = episodes.groupby("run")["episode"].max()
     print(
         f"\nall: {len(scores)} runs, {int((~scores['goal_in_training']).sum())} never end a "
         f"training episode at the goal, {int(scores['stuck'].sum())} score {-args.cap}; "
         f"first training goal at episode {first_goal.min()}–{first_goal.max()} "
-        f"(median {first_goal.median():.0f}); training episodes per run "
-        f"{episodes.groupby('run')['episode'].max().min()}–"
-        f"{episodes.groupby('run')['episode'].max().max()}"
+        f"(median {first_goal.median():.0f}); training episodes per run {per_run.min()}–{per_run.max()}"
     )
 
 
