@@ -126,6 +126,10 @@ class Config:
     eval_slots: int = 4
     episode_slots: int = 256
     matmul_dtype: str = "float32"
+    # LunarLander's step: native (C++ through XLA FFI, CPU), jax (the JAX port, any
+    # device), or auto (native on CPU where it builds). A run directory's config.yaml
+    # records the backend actually used; other envs always run in JAX.
+    backend: str = "auto"
     # Devices the runs axis is split over; 0 = every local device. Part of the
     # config because XLA:CPU rounds the last bits differently per layout: the same
     # config with the same `devices` gives bit-identical results.
@@ -238,6 +242,7 @@ def validate(config: Config, source: str = "config") -> None:
     need(c.matmul_dtype in MATMUL_DTYPES, "matmul_dtype", f"one of {', '.join(MATMUL_DTYPES)}")
     need(c.init in INITS, "init", f"one of {', '.join(INITS)}")
     need(c.clip in CLIPS, "clip", f"one of {', '.join(CLIPS)}")
+    need(c.backend in envs.BACKENDS, "backend", f"one of {', '.join(envs.BACKENDS)}")
     need(c.devices >= 0, "devices", "a non-negative integer (0 = every local device)")
 
 

@@ -58,7 +58,7 @@ def jax_returns(config: Config, layers: Layers, episodes: int, seed: int = 0) ->
 
     All runs' episodes are one pool of lanes; only running episodes step the env.
     """
-    env, env_params = envs.make(config.env, config.episode_cap)
+    env, env_params = envs.make(config.env, config.episode_cap, config.backend)
     n_runs = layers[0][0].shape[0]
     n = n_runs * episodes
     eps = config.eval_epsilon

@@ -35,7 +35,7 @@ import jax
 import numpy as np
 import yaml
 
-from vbdsqn_jax import checkpoint
+from vbdsqn_jax import checkpoint, envs
 from vbdsqn_jax.config import Config, ConfigError, evaluates, load, warnings_for
 from vbdsqn_jax.devices import DeviceError, to_host, use_cpu_cores, use_unrolled_threefry
 from vbdsqn_jax.experiment import Experiment
@@ -139,6 +139,25 @@ def _with_devices(config: Config) -> Config:
     splits its runs the same way and reproduces the same bits."""
     count = use_cpu_cores(config.devices or None)
     return config if config.devices else config.replace(devices=count)
+
+
+def _with_backend(config: Config, trained: dict | None = None) -> Config:
+    """The config with `backend` resolved to the one the run uses (native or jax), so
+    config.yaml, the checkpoint and the report record it. `trained`: the config a
+    resumed run's checkpoint was written with; the run continues on its backend."""
+    want = config.backend
+    if trained is not None:
+        # Checkpoints from before the native step have no backend: they ran the JAX port.
+        was = trained.get("backend", "jax")
+        if want == "auto":
+            want = was
+        elif want != was:
+            raise UsageError(f"this run was trained with the {was} backend and its config.yaml now asks for {want}; "
+                             f"a run resumes only on the backend it started with ({was})")
+    try:
+        return config.replace(backend=envs.resolve_backend(config.env, want))
+    except ValueError as err:
+        raise UsageError(str(err)) from None
 
 
 def _split_config_argument(args) -> None:
@@ -312,7 +331,9 @@ def _prepare(args) -> _Start:
         _check_layout(run_dir, layout)
         ckpt = run_dir / layout.checkpoint
         if not ckpt.is_file() and not checkpoint.previous(ckpt).is_file():
-            return _Start(config, run_dir, lock, layout)  # interrupted before the first checkpoint: start over
+            # Interrupted before the first checkpoint: start over.
+            return _Start(_with_backend(config), run_dir, lock, layout)
+        config = _with_backend(config, checkpoint.saved_config(ckpt if ckpt.is_file() else checkpoint.previous(ckpt)) or {})
         if layout.count > 1:
             runner, used, note = _restore_common(ckpt, config, layout)
         else:
@@ -337,6 +358,7 @@ def _prepare(args) -> _Start:
         config, layout = _start_distributed(config)
     else:
         config = _with_devices(config)
+    config = _with_backend(config)
     experiment = Experiment(config)
     state_bytes = _check_memory(experiment, args.force)
     run_dir = Path(args.out) if args.out else Path("runs") / f"{config.name}-{time.strftime('%Y%m%d-%H%M%S')}"

@@ -75,6 +75,7 @@ class Static:
 
     env: str
     episode_cap: int | None
+    backend: str
     hidden: tuple[int, ...]
     matmul_dtype: str
     init: str
@@ -98,7 +99,7 @@ class Program:
 
     def __init__(self, static: Static):
         self.config = static
-        self.env, self.env_params = envs.make(static.env, static.episode_cap)
+        self.env, self.env_params = envs.make(static.env, static.episode_cap, static.backend)
         self.num_actions = self.env.action_space(self.env_params).n
         self.obs_shape = tuple(self.env.observation_space(self.env_params).shape)
         self.network = QNetwork(

@@ -14,16 +14,43 @@ if TYPE_CHECKING:
 
 # Factories import gymnax when called, not here: importing gymnax starts JAX's
 # backends, and `vbdsqn_jax.use_cpu_cores` must run before that.
-EnvFactory = Callable[[], "tuple[Environment, EnvParams]"]
+EnvFactory = Callable[..., "tuple[Environment, EnvParams]"]
 
 _REGISTRY: dict[str, EnvFactory] = {}
+_NATIVE: set[str] = set()  # environments with a native (C++) step
+BACKENDS = ("auto", "native", "jax")
 
 
-def register(name: str, factory: EnvFactory) -> None:
-    """Registers `factory` (no arguments -> `(env, params)`) under `name`."""
+def register(name: str, factory: EnvFactory, native: bool = False) -> None:
+    """Registers `factory` under `name`: `factory()` -> `(env, params)`, and for an
+    environment with a native step (`native=True`) `factory(backend)` with backend
+    "native" or "jax"."""
     if name in _REGISTRY:
         raise ValueError(f"environment {name!r} is already registered")
     _REGISTRY[name] = factory
+    if native:
+        _NATIVE.add(name)
+
+
+def resolve_backend(name: str, backend: str = "auto") -> str:
+    """The backend an environment runs on: "native" or "jax".
+
+    "auto" is native where the env has a native step, the default device is a CPU
+    and the library builds (see envs/lunar_lander/native.py), else jax.
+
+    Raises:
+      ValueError: one sentence, for an unknown backend, "native" for an env without a
+        native step, or "native" where it cannot run.
+    """
+    if backend not in BACKENDS:
+        raise ValueError(f"`backend` is {backend!r}, but it must be one of {', '.join(BACKENDS)}")
+    if name not in _NATIVE:
+        if backend == "native":
+            raise ValueError(f"`backend` is native, but {name} has no native step (only {', '.join(sorted(_NATIVE))} has)")
+        return "jax"
+    from vbdsqn_jax.envs.lunar_lander.env import resolve_backend as resolve_lunar
+
+    return resolve_lunar(backend)
 
 
 def names() -> tuple[str, ...]:
@@ -31,13 +58,14 @@ def names() -> tuple[str, ...]:
     return tuple(sorted(_REGISTRY))
 
 
-def make(name: str, episode_cap: int | None = None) -> tuple[Environment, EnvParams]:
+def make(name: str, episode_cap: int | None = None, backend: str = "auto") -> tuple[Environment, EnvParams]:
     """Returns `(env, params)` for a registered environment name.
 
     Args:
       name: a registered environment name.
       episode_cap: steps after which an episode is truncated; None keeps the
         registered cap (CartPole-v1 1000, MountainCar-v0 200, LunarLander 1000).
+      backend: "auto", "native" or "jax" (`resolve_backend`).
 
     Raises:
       KeyError: if `name` is not registered; the message lists the valid names.
@@ -48,7 +76,8 @@ def make(name: str, episode_cap: int | None = None) -> tuple[Environment, EnvPar
         raise KeyError(
             f"unknown environment {name!r}; valid names are: {', '.join(names())}"
         ) from None
-    env, params = factory()
+    resolved = resolve_backend(name, backend)
+    env, params = factory(resolved) if name in _NATIVE else factory()
     if episode_cap is not None:
         params = params.replace(max_steps_in_episode=int(episode_cap))
     return env, params
@@ -69,16 +98,16 @@ def _mountain_car() -> tuple[Environment, EnvParams]:
     return gymnax.make("MountainCar-v0")  # 200-step cap, as gymnasium's registration
 
 
-def _lunar_lander() -> tuple[Environment, EnvParams]:
+def _lunar_lander(backend: str) -> tuple[Environment, EnvParams]:
     # Imported lazily: the other environments need none of the Box2D port.
     from vbdsqn_jax.envs.lunar_lander import LunarLander
 
-    env = LunarLander()
+    env = LunarLander(backend=backend)
     return env, env.default_params  # 1000-step cap, as gymnasium's registration
 
 
 register("CartPole-v1", _cartpole)
 register("MountainCar-v0", _mountain_car)
-register("LunarLander-v3", _lunar_lander)
+register("LunarLander-v3", _lunar_lander, native=True)
 # Without wind, v2 and v3 share their dynamics (v3 changed wind seeding and bounds).
-register("LunarLander-v2", _lunar_lander)
+register("LunarLander-v2", _lunar_lander, native=True)

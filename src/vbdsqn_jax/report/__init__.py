@@ -36,6 +36,14 @@ from vbdsqn_jax.rundir import RunDirError, load_tables, save_tables
 __all__ = ["write_report", "save_tables", "load_tables", "RunDirError", "main"]
 
 
+def _backend_line(c) -> str:
+    if c.backend == "native":
+        return "native (the C++ port through XLA FFI, CPU)"
+    if c.backend == "jax":
+        return "JAX" + (" (the JAX port of Box2D)" if c.env.startswith("LunarLander") else "")
+    return "JAX (a run from before the backend was recorded, when every step ran in JAX)"
+
+
 def header(ctx: Context) -> list[str]:
     c, ev = ctx.c, ctx.t.evaluations
     runs = ev["run"].nunique() if len(ev) else 0
@@ -49,6 +57,7 @@ def header(ctx: Context) -> list[str]:
         f"- **Runs**: {runs} = ({', '.join(groups)}) × {c.seeds} seeds",
         f"- **Budget**: {c.total_steps:,} env steps per run; reached {reached:,}"
         + ("" if reached >= c.total_steps else " — **training not finished; this report is provisional**"),
+        f"- **Environment step**: {_backend_line(c)}",
         f"- **Training episodes per run**: {int(episodes.min()) if len(episodes) else 0}–{int(episodes.max()) if len(episodes) else 0}",
         f"- **Agent**: MLP {list(c.hidden)}, Adam lr {c.lr:g} (b1 {c.adam_b1:g}), "
         f"{'grad-norm' if c.clip == 'global_norm' else 'element-wise'} clip {c.max_grad_norm:g}, γ {c.gamma:g}, "

@@ -12,6 +12,7 @@ The Box2D part starts at `world.py`, whose docstring maps its modules.
 from __future__ import annotations
 
 import functools
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -23,11 +24,13 @@ from vbdsqn_jax import lanes
 from vbdsqn_jax.envs.lunar_lander import constants as C
 from vbdsqn_jax.envs.lunar_lander import bodies as B
 from vbdsqn_jax.envs.lunar_lander import joint as J
+from vbdsqn_jax.envs.lunar_lander import native
 from vbdsqn_jax.envs.lunar_lander import pairs as P
 from vbdsqn_jax.envs.lunar_lander import world as Wd
 from vbdsqn_jax.envs.lunar_lander.math2d import mul_xf
 
 OUTCOME_RUNNING, OUTCOME_LANDED, OUTCOME_CRASHED, OUTCOME_OUT_OF_BOUNDS = 0, 1, 2, 3
+BACKENDS = ("auto", "native", "jax")
 OUTCOME_NAMES = ("running", "landed asleep", "crashed", "out of bounds")
 
 
@@ -214,6 +217,10 @@ class LunarLander(environment.Environment[EnvState, EnvParams]):
       velocity_iterations, position_iterations: Box2D solver iteration counts
         (static; gymnasium uses 6 * 30 and 2 * 30). Lower counts trade fidelity for
         speed; `benchmarks/lunar_lander_speed.py` measures both.
+      backend: "native" steps the worlds with the C++ port through XLA FFI (CPU only;
+        `native.py`), "jax" with the JAX port (any device), "auto" (default) picks
+        native on CPU where the library builds and JAX elsewhere, with one warning
+        line when it falls back on a CPU. `self.backend` is the resolved choice.
 
     `lane_capacity`: the sub-batch size in which callers that step a changing subset
     of many episodes (the trainer's evaluation) should step them. The batched step
@@ -224,21 +231,27 @@ class LunarLander(environment.Environment[EnvState, EnvParams]):
 
     lane_capacity = 256
 
-    def __init__(self, velocity_iterations: int = 180, position_iterations: int = 60):
+    def __init__(self, velocity_iterations: int = 180, position_iterations: int = 60, backend: str = "auto"):
         super().__init__()
         self.velocity_iterations = int(velocity_iterations)
         self.position_iterations = int(position_iterations)
+        self.backend = resolve_backend(backend)
         self.obs_shape = (8,)
 
     def __hash__(self):
-        return hash((type(self), self.velocity_iterations, self.position_iterations))
+        return hash((type(self), self.velocity_iterations, self.position_iterations, self.backend))
 
     def __eq__(self, other):
         return (
             type(self) is type(other)
             and self.velocity_iterations == other.velocity_iterations
             and self.position_iterations == other.position_iterations
+            and self.backend == other.backend
         )
+
+    @property
+    def _iterations(self) -> dict:
+        return {"velocity_iterations": self.velocity_iterations, "position_iterations": self.position_iterations}
 
     @property
     def default_params(self) -> EnvParams:
@@ -247,6 +260,8 @@ class LunarLander(environment.Environment[EnvState, EnvParams]):
     # ---- explicit-draw API (the gymnasium harness drives these directly) ------------
     def reset_from_draws(self, heights, force) -> tuple[jax.Array, EnvState]:
         """reset_env with given draws. heights f32 [12], force f32 [2] -> (obs [8], state)."""
+        if self.backend == "native":
+            return native.reset(heights, force, **self._iterations)
         smooth_y = smooth_terrain(heights)
         edges = Wd.terrain_edges(smooth_y)
         # No contact can exist in this step (see world_step), so skip their code.
@@ -266,6 +281,8 @@ class LunarLander(environment.Environment[EnvState, EnvParams]):
 
         Returns (obs [8], state, reward [], terminated bool []).
         """
+        if self.backend == "native":
+            return native.step(state, action, dispersion, **self._iterations)[:4]
         world, edges, powers = self._before_world_step(state, action, dispersion)
         world = Wd.world_step(
             world, edges, jnp.zeros(2, jnp.float32), self.velocity_iterations,
@@ -300,6 +317,11 @@ class LunarLander(environment.Environment[EnvState, EnvParams]):
         The same result for every episode as `jax.vmap(self.step_env)`, with the
         continuous-collision loop run only for the episodes that need it.
         """
+        if self.backend == "native":
+            obs, new, reward, terminated, out = native.step(
+                state, action, jax.vmap(draw_dispersion)(key), **self._iterations
+            )
+            return obs, new, reward, terminated, {"outcome": out}
         world, edges, powers = jax.vmap(self._before_world_step)(
             state, action, jax.vmap(draw_dispersion)(key)
         )
@@ -318,6 +340,8 @@ class LunarLander(environment.Environment[EnvState, EnvParams]):
         what `jax.vmap(env.step)` calls (see `step`): only the episodes that ended
         pay for a reset, only those near the terrain for continuous collision.
         """
+        if self.backend == "native":
+            return self._native_step(key, state, action, params, batched=True)
         keys = jax.vmap(jax.random.split)(key)
         key_step, key_reset = keys[:, 0], keys[:, 1]
         obs_st, state_st, reward, terminated, info = self.step_env_batch(
@@ -339,10 +363,28 @@ class LunarLander(environment.Environment[EnvState, EnvParams]):
         return self.reset_from_draws(draw_terrain(k_terrain), draw_force(k_force))
 
     def step_env(self, key, state: EnvState, action, params: EnvParams):
+        if self.backend == "native":
+            obs, state, reward, terminated, out = native.step(
+                state, action, draw_dispersion(key), **self._iterations
+            )
+            return obs, state, reward, terminated, {"outcome": out}
         obs, state, reward, terminated = self.step_with_dispersion(
             state, action, draw_dispersion(key)
         )
         return obs, state, reward, terminated, {"outcome": outcome(state)}
+
+    def _native_step(self, key, state: EnvState, action, params: EnvParams, batched: bool = False):
+        """gymnax's `step` in one native call: the same keys and draws as the JAX
+        port's (dispersion from the step key; terrain and force from the reset key),
+        with the reset done only where the episode ended. `batched`: key [N] and the
+        state have a leading batch axis. Under `jax.vmap` the whole batch is one call."""
+        draws = jax.vmap(_step_draws) if batched else _step_draws
+        dispersion, heights, force = draws(key)
+        obs, new, reward, terminated, truncated, final_obs, out = native.step_autoreset(
+            state, action, dispersion, heights, force, params.max_steps_in_episode, **self._iterations,
+        )
+        info = {"outcome": out, "terminated": terminated, "truncated": truncated, "final_observation": final_obs}
+        return obs, new, reward, terminated, truncated, info
 
     def step(self, key, state: EnvState, action, params: EnvParams | None = None):
         """gymnax's `step` for one episode; under `jax.vmap` it becomes `step_batch`.
@@ -351,6 +393,8 @@ class LunarLander(environment.Environment[EnvState, EnvParams]):
         """
         if params is None:
             params = self.default_params
+        if self.backend == "native":
+            return self._native_step(key, state, jnp.asarray(action, jnp.int32), params)
         return self._step(key, state, jnp.asarray(action, jnp.int32), params)
 
     @functools.cached_property
@@ -396,6 +440,47 @@ class LunarLander(environment.Environment[EnvState, EnvParams]):
         high = jnp.array([2.5, 2.5, 10.0, 10.0, 2 * np.pi, 10.0, 1.0, 1.0], jnp.float32)
         low = jnp.array([-2.5, -2.5, -10.0, -10.0, -2 * np.pi, -10.0, 0.0, 0.0], jnp.float32)
         return spaces.Box(low, high, (8,), dtype=jnp.float32)
+
+
+def _step_draws(key):
+    """The draws of one gymnax step: (dispersion [2], reset heights [12], reset force [2]),
+    keyed as `step_batch` keys them."""
+    key_step, key_reset = jax.random.split(key)
+    k_terrain, k_force, _ = jax.random.split(key_reset, 3)
+    return draw_dispersion(key_step), draw_terrain(k_terrain), draw_force(k_force)
+
+
+_warned = False
+
+
+def resolve_backend(backend: str) -> str:
+    """"native" or "jax" for a requested backend (one of BACKENDS).
+
+    Raises ValueError for an unknown name, and for "native" where the library cannot
+    be built or loaded (the message says why).
+    """
+    global _warned
+    if backend not in BACKENDS:
+        raise ValueError(f"`backend` is {backend!r}, but it must be one of {', '.join(BACKENDS)}")
+    if backend == "jax":
+        return "jax"
+    on_cpu = jax.default_backend() == "cpu"
+    if backend == "native":
+        if not on_cpu:
+            raise ValueError(f"`backend` is native, which runs on CPU only, but JAX's default device is a {jax.default_backend()}")
+        reason = native.unavailable_reason()
+        if reason:
+            raise ValueError(f"`backend` is native, but the native LunarLander step is not available here: {reason}")
+        return "native"
+    if not on_cpu:
+        return "jax"
+    reason = native.unavailable_reason()
+    if reason:
+        if not _warned:
+            print(f"vbdsqn-jax: native LunarLander step unavailable ({reason}); using the JAX port", file=sys.stderr)
+            _warned = True
+        return "jax"
+    return "native"
 
 
 def outcome(state: EnvState) -> jax.Array:

@@ -1,0 +1,308 @@
+"""The native LunarLander step: the C++ port in `cpp/` called through XLA FFI (CPU).
+
+The C++ mirrors the JAX port module by module (`cpp/bodies.h` is `bodies.py`, and so
+on) and steps each world alone with scalar float32 code: no fast-math, no FMA
+contraction, so its bits do not depend on the compiler's choices, and a world's
+result never depends on the batch around it. It is one custom call per batched step
+inside the compiled program: state in, state out, as the same `EnvState` pytree; all
+randomness stays in JAX.
+
+**Build.** The library is compiled on first use with the machine's C++ compiler
+(`$CXX`, else `c++`, `g++` or `clang++`) against the XLA FFI headers of the installed
+jaxlib (`jax.ffi.include_dir()`), into a cache keyed by the hash of the sources, the
+compiler, the flags and the jaxlib version (`$VBDSQN_JAX_CACHE`, else
+`$XDG_CACHE_HOME/vbdsqn_jax`, else `~/.cache/vbdsqn_jax`). Compiling at first use
+rather than at `pip install` keeps the package pure Python: an editable install
+works, the headers are always those of the jaxlib that will load the library, and a
+machine without a compiler still installs (`backend="auto"` then falls back to the
+JAX port). The first build takes ~10 s; later processes load the cached library.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import fcntl
+import functools
+import hashlib
+import os
+import pathlib
+import shutil
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vbdsqn_jax.envs.lunar_lander import constants as C
+
+SOURCE_DIR = pathlib.Path(__file__).with_name("cpp")
+# -ffp-contract=off: no fused multiply-adds, so every product is rounded as in the
+# JAX port and in Box2D. No -march: the library runs on any x86-64 (or aarch64) CPU a
+# shared cache may be read from, with the same bits.
+CXXFLAGS = ("-std=c++17", "-O2", "-fPIC", "-shared", "-Wall", "-Wextra", "-Werror",
+            "-ffp-contract=off", "-fno-fast-math")
+_TARGETS = {
+    "step": "LunarLanderStep",
+    "step_autoreset": "LunarLanderStepAutoReset",
+    "reset": "LunarLanderReset",
+    "collide": "LunarLanderCollide",
+    "toi": "LunarLanderTimeOfImpact",
+}
+_PREFIX = "vbdsqn_lunar_lander_"
+
+NE, NB = C.N_EDGES, 3
+# The EnvState leaves in the order of cpp/ffi.cc's visit_state: (path, dtype, shape).
+STATE_LEAVES = (
+    ("world.bodies.c", jnp.float32, (NB, 2)),
+    ("world.bodies.a", jnp.float32, (NB,)),
+    ("world.bodies.v", jnp.float32, (NB, 2)),
+    ("world.bodies.w", jnp.float32, (NB,)),
+    ("world.joints.impulse", jnp.float32, (2, 3)),
+    ("world.joints.motor", jnp.float32, (2,)),
+    ("world.joints.limit", jnp.int32, (2,)),
+    ("world.pairs.exists", jnp.bool_, (NB, NE)),
+    ("world.pairs.key", jnp.int32, (NB, NE)),
+    ("world.pairs.touching", jnp.bool_, (NB, NE)),
+    ("world.pairs.count", jnp.int32, (NB, NE)),
+    ("world.pairs.kind", jnp.int32, (NB, NE)),
+    ("world.pairs.normal", jnp.float32, (NB, NE, 2)),
+    ("world.pairs.point", jnp.float32, (NB, NE, 2)),
+    ("world.pairs.points", jnp.float32, (NB, NE, 2, 2)),
+    ("world.pairs.ids", jnp.int32, (NB, NE, 2)),
+    ("world.pairs.ni", jnp.float32, (NB, NE, 2)),
+    ("world.pairs.ti", jnp.float32, (NB, NE, 2)),
+    ("world.fat", jnp.float32, (NB, 4)),
+    ("world.sleep_time", jnp.float32, (NB,)),
+    ("world.awake", jnp.bool_, ()),
+    ("world.leg_contact", jnp.bool_, (2,)),
+    ("world.game_over", jnp.bool_, ()),
+    ("world.key_counter", jnp.int32, ()),
+    ("world.stepped", jnp.bool_, ()),
+    ("smooth_y", jnp.float32, (C.CHUNKS,)),
+    ("prev_shaping", jnp.float32, ()),
+    ("last_action", jnp.int32, ()),
+    ("time", jnp.int32, ()),
+)
+
+
+class NativeUnavailable(RuntimeError):
+    """The native library could not be built or loaded here (the message says why)."""
+
+
+def cache_root() -> pathlib.Path:
+    if os.environ.get("VBDSQN_JAX_CACHE"):
+        return pathlib.Path(os.environ["VBDSQN_JAX_CACHE"])
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return pathlib.Path(base) / "vbdsqn_jax"
+
+
+def find_compiler() -> str | None:
+    """The C++ compiler to build with: $CXX if set (even when it does not exist, so a
+    user can turn the build off), else the first of c++, g++, clang++ on PATH."""
+    if "CXX" in os.environ:
+        return shutil.which(os.environ["CXX"])
+    for name in ("c++", "g++", "clang++"):
+        path = shutil.which(name)
+        if path:
+            return path
+    return None
+
+
+def sources() -> list[pathlib.Path]:
+    return sorted(p for p in SOURCE_DIR.iterdir() if p.suffix in (".h", ".cc"))
+
+
+def _build_key(compiler: str) -> str:
+    h = hashlib.sha256()
+    for p in sources():
+        h.update(p.name.encode() + b"\0" + p.read_bytes() + b"\0")
+    version = subprocess.run([compiler, "--version"], capture_output=True, text=True).stdout
+    import jaxlib
+
+    h.update(" ".join(CXXFLAGS).encode() + version.encode() + jaxlib.__version__.encode())
+    return h.hexdigest()[:16]
+
+
+def build(quiet: bool = True) -> pathlib.Path:
+    """Compile the library if the cache has no build of these sources; return its path.
+
+    Raises NativeUnavailable (no compiler, or the compile failed).
+    """
+    compiler = find_compiler()
+    if compiler is None:
+        raise NativeUnavailable("no C++ compiler found (install g++ or set CXX)")
+    out_dir = cache_root() / "native" / _build_key(compiler)
+    lib = out_dir / "liblunar_lander.so"
+    if lib.exists():
+        return lib
+    out_dir.mkdir(parents=True, exist_ok=True)
+    # One process compiles; the others wait for it and then load its result.
+    with open(out_dir / ".lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if lib.exists():
+            return lib
+        tmp = out_dir / f"liblunar_lander.{os.getpid()}.tmp"
+        cmd = [compiler, *CXXFLAGS, "-isystem", jax.ffi.include_dir(), "-o", str(tmp), str(SOURCE_DIR / "ffi.cc")]
+        if not quiet:
+            print(f"building the native LunarLander step: {' '.join(cmd)}", file=sys.stderr)
+        res = subprocess.run(cmd, capture_output=True, text=True)
+        if res.returncode != 0:
+            tmp.unlink(missing_ok=True)
+            tail = (res.stderr.strip().splitlines() or ["(no output)"])[-1]
+            raise NativeUnavailable(f"the C++ compile failed ({compiler}): {tail}")
+        os.replace(tmp, lib)
+    return lib
+
+
+@functools.lru_cache(maxsize=None)
+def _load() -> str:
+    """Build (if needed), load and register the FFI targets once per process.
+
+    Returns "" on success, else the reason the library is unavailable.
+    """
+    try:
+        lib = ctypes.CDLL(str(build()))
+    except (NativeUnavailable, OSError) as err:
+        return str(err)
+    for name, symbol in _TARGETS.items():
+        jax.ffi.register_ffi_target(_PREFIX + name, jax.ffi.pycapsule(getattr(lib, symbol)), platform="cpu")
+    return ""
+
+
+def unavailable_reason() -> str:
+    """Why the native step cannot run here, or "" when it can (builds it if needed)."""
+    return _load()
+
+
+def available() -> bool:
+    return not _load()
+
+
+def _require():
+    reason = _load()
+    if reason:
+        raise NativeUnavailable(reason)
+
+
+# --- the EnvState as leaves ----------------------------------------------------------
+
+
+def _get(tree, path: str):
+    for part in path.split("."):
+        tree = getattr(tree, part)
+    return tree
+
+
+def state_leaves(state) -> list[jax.Array]:
+    """The EnvState's leaves in the native interface's order."""
+    return [jnp.asarray(_get(state, path), dtype) for path, dtype, _ in STATE_LEAVES]
+
+
+def state_from_leaves(leaves):
+    """An EnvState from leaves in the native interface's order."""
+    from vbdsqn_jax.envs.lunar_lander import bodies as B, env as E, joint as J, pairs as P, world as Wd
+
+    d = {path: leaf for (path, _, _), leaf in zip(STATE_LEAVES, leaves)}
+    sub = lambda prefix, cls: cls(**{f: d[f"{prefix}.{f}"] for f in cls._fields})  # noqa: E731
+    world = Wd.World(
+        bodies=sub("world.bodies", B.Bodies), joints=sub("world.joints", J.Joints),
+        pairs=sub("world.pairs", P.Pairs),
+        **{f: d[f"world.{f}"] for f in Wd.World._fields if f not in ("bodies", "joints", "pairs")},
+    )
+    return E.EnvState(world=world, smooth_y=d["smooth_y"], prev_shaping=d["prev_shaping"],
+                      last_action=d["last_action"], time=d["time"])
+
+
+def _state_shapes(batch):
+    return [jax.ShapeDtypeStruct(tuple(batch) + shape, dtype) for _, dtype, shape in STATE_LEAVES]
+
+
+def _call(name: str, results, *args, velocity_iterations: int, position_iterations: int):
+    _require()
+    # broadcast_all: under vmap the batch grows leading dimensions, and the kernel steps
+    # every world of the flattened batch in one call.
+    return jax.ffi.ffi_call(_PREFIX + name, results, vmap_method="broadcast_all")(
+        *args, velocity_iterations=np.int64(velocity_iterations),
+        position_iterations=np.int64(position_iterations),
+    )
+
+
+# --- the env's operations --------------------------------------------------------------
+
+
+def reset(heights, force, velocity_iterations: int, position_iterations: int):
+    """reset_from_draws: heights f32 [..., 12], force f32 [..., 2] -> (obs [..., 8], state)."""
+    heights = jnp.asarray(heights, jnp.float32)
+    force = jnp.asarray(force, jnp.float32)
+    batch = force.shape[:-1]
+    out = _call("reset", [jax.ShapeDtypeStruct(batch + (8,), jnp.float32), *_state_shapes(batch)],
+                heights, force, velocity_iterations=velocity_iterations,
+                position_iterations=position_iterations)
+    return out[0], state_from_leaves(out[1:])
+
+
+def step(state, action, dispersion, velocity_iterations: int, position_iterations: int):
+    """step_with_dispersion plus the outcome: (obs [..., 8], state, reward, terminated,
+    outcome), for a state with leading batch dimensions `action.shape`."""
+    action = jnp.asarray(action, jnp.int32)
+    batch = action.shape
+    n = len(STATE_LEAVES)
+    out = _call("step", [
+        jax.ShapeDtypeStruct(batch + (8,), jnp.float32), *_state_shapes(batch),
+        jax.ShapeDtypeStruct(batch, jnp.float32), jax.ShapeDtypeStruct(batch, jnp.bool_),
+        jax.ShapeDtypeStruct(batch, jnp.int32),
+    ], *state_leaves(state), action, jnp.asarray(dispersion, jnp.float32),
+        velocity_iterations=velocity_iterations, position_iterations=position_iterations)
+    return out[0], state_from_leaves(out[1 : n + 1]), out[n + 1], out[n + 2], out[n + 3]
+
+
+def step_autoreset(state, action, dispersion, heights, force, max_steps,
+                   velocity_iterations: int, position_iterations: int):
+    """gymnax's step: the step, the time limit, and a reset from the given draws where
+    the episode ended. Returns (obs, state, reward, terminated, truncated,
+    final_observation, outcome); obs and state are the reset ones where it ended."""
+    action = jnp.asarray(action, jnp.int32)
+    batch = action.shape
+    n = len(STATE_LEAVES)
+    max_steps = jnp.broadcast_to(jnp.asarray(max_steps, jnp.int32), batch)
+    out = _call("step_autoreset", [
+        jax.ShapeDtypeStruct(batch + (8,), jnp.float32), *_state_shapes(batch),
+        jax.ShapeDtypeStruct(batch, jnp.float32), jax.ShapeDtypeStruct(batch, jnp.bool_),
+        jax.ShapeDtypeStruct(batch, jnp.int32), jax.ShapeDtypeStruct(batch, jnp.bool_),
+        jax.ShapeDtypeStruct(batch + (8,), jnp.float32),
+    ], *state_leaves(state), action, jnp.asarray(dispersion, jnp.float32),
+        jnp.asarray(heights, jnp.float32), jnp.asarray(force, jnp.float32), max_steps,
+        velocity_iterations=velocity_iterations, position_iterations=position_iterations)
+    obs, st = out[0], state_from_leaves(out[1 : n + 1])
+    reward, terminated, outcome, truncated, final_obs = out[n + 1 :]
+    return obs, st, reward, terminated, truncated, final_obs, outcome
+
+
+# --- test entry points: the narrow phase and time of impact ---------------------------
+
+
+def _shape_ids(shape_name: str, n: int):
+    return jnp.full((n,), {"hull": 0, "leg": 1}[shape_name], jnp.int32)
+
+
+def collide_edge_polygon(shape_name: str, edges, xf):
+    """cpp/collide.h's collide_edge_polygon for a batch: edges f32 [N, 4], xf f32 [N, 4]
+    (sin, cos, px, py). Returns the collide.Manifold fields, leading axis N."""
+    from vbdsqn_jax.envs.lunar_lander.collide import Manifold
+
+    _require()
+    n = edges.shape[0]
+    s = lambda *shape, d=jnp.float32: jax.ShapeDtypeStruct((n,) + shape, d)  # noqa: E731
+    out = jax.ffi.ffi_call(_PREFIX + "collide", [s(d=jnp.int32), s(d=jnp.int32), s(2), s(2), s(2, 2), s(2, d=jnp.int32)])(
+        _shape_ids(shape_name, n), jnp.asarray(edges, jnp.float32), jnp.asarray(xf, jnp.float32))
+    return Manifold(*out)
+
+
+def time_of_impact(shape_name: str, edges, sweeps):
+    """cpp/toi.h's time_of_impact for a batch: edges f32 [N, 4], sweeps f32 [N, 9]
+    (local centre, c0, a0, c, a, alpha0). Returns (state int32 [N], t f32 [N])."""
+    _require()
+    n = edges.shape[0]
+    return jax.ffi.ffi_call(_PREFIX + "toi", [jax.ShapeDtypeStruct((n,), jnp.int32), jax.ShapeDtypeStruct((n,), jnp.float32)])(
+        _shape_ids(shape_name, n), jnp.asarray(edges, jnp.float32), jnp.asarray(sweeps, jnp.float32))
