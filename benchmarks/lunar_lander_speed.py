@@ -2,12 +2,16 @@
 
     python benchmarks/lunar_lander_speed.py                # speed table + fidelity
     python benchmarks/lunar_lander_speed.py --no-fidelity  # speed only
+    python benchmarks/lunar_lander_speed.py --backends native jax --envs 1 64 1024 --no-fidelity \
+        --out benchmarks/results/lunar_native.json        # the native step against the JAX port
 
 Speed: steps/s of `jax.vmap(env.step)` (gymnax step with auto-reset, random actions,
-100 steps inside one `lax.scan` per call) for 64, 256 and 1024 environments on one
-XLA CPU device and split over two (`pmap`, one device per core), timed after a
-300-step warm-up so the batch mixes flying, touching, crashing and restarting landers;
-median of 3 timed scans, compile time apart. gymnasium's single-env Box2D speed is
+at least 100 steps and 100k env steps inside one `lax.scan` per call) for 64, 256 and
+1024 environments on one XLA CPU device and split over two (`pmap`, one device per
+core), timed after a 300-step warm-up so the batch mixes flying, touching, crashing
+and restarting landers; median of 3 timed scans, compile time apart. Each backend
+(`--backends`: native, the C++ step through XLA FFI; jax, the JAX port) is timed in
+the same process; the JAX port on two devices only, as the baseline. gymnasium's single-env Box2D speed is
 measured in the same run, before (median of 3) and after ours. The machine's load
 average is printed with every number: on a shared machine other processes take
 cores and every figure moves.
@@ -31,7 +35,7 @@ import time
 # Two XLA CPU devices, one per core, must be requested before jax is imported.
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
 
-from _timing import write_json  # noqa: E402
+from _timing import cpu_model, write_json  # noqa: E402
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
@@ -161,6 +165,8 @@ def main(argv=None) -> int:
     ap.add_argument("--reduced", type=str, nargs="*", default=[],
                     help="reduced velocity,position iteration settings")
     ap.add_argument("--no-fidelity", action="store_true")
+    ap.add_argument("--backends", nargs="+", default=["jax"], choices=["native", "jax"],
+                    help="LunarLander backends to time (and check, for fidelity)")
     ap.add_argument("--out", default="benchmarks/results/lunar_lander.json")
     args = ap.parse_args(argv)
     settings = [(180, 60)] + [tuple(int(x) for x in s.split(",")) for s in args.reduced]
@@ -173,30 +179,36 @@ def main(argv=None) -> int:
     print(f"gymnasium LunarLander-v3, 1 env, random actions: {g:,.0f} steps/s "
           f"(median of {[round(x) for x in gs]}, {load()})", flush=True)
     n_dev = min(2, len(jax.devices()))
-    for vi, pi in settings:
-        env = LunarLander(vi, pi)
-        counts = args.envs if (vi, pi) == (180, 60) else [1024]
-        for n in counts:
-            for d in sorted({1, n_dev}):
-                if n % d:
-                    continue
-                r = dict(iterations=f"{vi}/{pi}", **ours_speed(env, n, args.steps, devices=d))
-                r["vs_gymnasium"] = r["steps_per_s"] / g
-                report["speed"].append(r)
-                print(f"ours {vi}/{pi}: {n:5d} envs, {d} device(s): {r['steps_per_s']:10,.0f} steps/s "
-                      f"= {r['vs_gymnasium']:.2f}x gymnasium (min-max {r['steps_per_s_min']:,.0f}-"
-                      f"{r['steps_per_s_max']:,.0f}; compile {r['compile_s']:.0f}s, run {r['run_s']:.2f}s, "
-                      f"cpu {r['cpu_s']:.2f}s, {r['load']})", flush=True)
+    report["cpu"] = cpu_model()
+    print(f"CPU: {report['cpu']}", flush=True)
+    for backend in args.backends:
+        for vi, pi in settings:
+            env = LunarLander(vi, pi, backend=backend)
+            counts = args.envs if (vi, pi) == (180, 60) else [1024]
+            for n in counts:
+                # The JAX port is the baseline: two devices only (its compiles take minutes).
+                for d in sorted({1, n_dev}) if backend == "native" else [n_dev]:
+                    if n % d:
+                        continue
+                    steps = max(args.steps, 100_000 // n)
+                    r = dict(backend=backend, iterations=f"{vi}/{pi}", **ours_speed(env, n, steps, devices=d))
+                    r["vs_gymnasium"] = r["steps_per_s"] / g
+                    report["speed"].append(r)
+                    print(f"{backend} {vi}/{pi}: {n:5d} envs, {d} device(s): {r['steps_per_s']:10,.0f} steps/s "
+                          f"= {r['vs_gymnasium']:.2f}x gymnasium (min-max {r['steps_per_s_min']:,.0f}-"
+                          f"{r['steps_per_s_max']:,.0f}; compile {r['compile_s']:.0f}s, run {r['run_s']:.2f}s, "
+                          f"cpu {r['cpu_s']:.2f}s, {r['load']})", flush=True)
     g_after = gymnasium_speed(20_000)
     report["gymnasium_steps_per_s_after"] = g_after
     print(f"gymnasium again after ours: {g_after:,.0f} steps/s ({load()})", flush=True)
     if not args.no_fidelity:
         cache = {}
-        for vi, pi in settings:
-            t = time.perf_counter()
-            res = fidelity(LunarLander(vi, pi), cache)
-            report["fidelity"][f"{vi}/{pi}"] = res
-            print(f"fidelity {vi}/{pi} ({time.perf_counter() - t:.0f}s): " + json.dumps(res), flush=True)
+        for backend in args.backends:
+            for vi, pi in settings:
+                t = time.perf_counter()
+                res = fidelity(LunarLander(vi, pi, backend=backend), cache)
+                report["fidelity"][f"{backend} {vi}/{pi}"] = res
+                print(f"fidelity {backend} {vi}/{pi} ({time.perf_counter() - t:.0f}s): " + json.dumps(res), flush=True)
     write_json(report, args.out)
     return 0
 

@@ -2,6 +2,7 @@
 
     python benchmarks/lunar_sweep_speed.py                       # 20 runs x 150k steps each
     python benchmarks/lunar_sweep_speed.py --seeds 20 --total-steps 100000
+    python benchmarks/lunar_sweep_speed.py --backend jax   # LunarLander on the JAX port
 
 Both sweeps are `configs/lunar.yaml` (the paper's protocol: 50 greedy episodes every
 100 training episodes, DQN, DSN, VBDSQN and the τ sweep) with only `env` changed, and
@@ -9,18 +10,18 @@ Both sweeps are `configs/lunar.yaml` (the paper's protocol: 50 greedy episodes e
 the program and is reported apart (compile + first chunk); throughput is env steps
 summed over runs per second over the remaining chunks, training and evaluation
 together (evaluation steps are not counted as env steps, so evaluation shows as a
-lower rate). Writes benchmarks/results/lunar_sweep_speed.json.
+lower rate). LunarLander runs on `--backend` (auto: the native step on CPU where it
+builds). Writes benchmarks/results/lunar_sweep_speed.json.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
-import platform
 import sys
 import time
 
-from _timing import write_json
+from _timing import cpu_model, write_json
 
 from vbdsqn_jax import use_cpu_cores
 
@@ -52,7 +53,7 @@ def measure(config) -> dict:
     steps = int(runner.env_steps.sum()) - start_steps
     episodes = len(runner.records.eval_run) - evals_before
     return dict(
-        env=config.env, runs=runner.experiment.num_runs, devices=runner.experiment.num_devices,
+        env=config.env, backend=runner.experiment.program.env_backend, runs=runner.experiment.num_runs, devices=runner.experiment.num_devices,
         compile_and_first_chunk_s=first, timed_chunks=chunks, timed_env_steps=steps,
         timed_s=wall, cpu_s=cpu, env_steps_per_s=steps / wall if wall > 0 else float("nan"),
         evaluations_in_timed_chunks=episodes, load=load_average(),
@@ -66,10 +67,11 @@ def main(argv=None) -> int:
     ap.add_argument("--total-steps", type=int, default=150_000)
     ap.add_argument("--chunk-steps", type=int, default=25_000)
     ap.add_argument("--envs", nargs="+", default=["LunarLander-v2", "CartPole-v1"])
+    ap.add_argument("--backend", default="auto", choices=["auto", "native", "jax"], help="LunarLander's step")
     ap.add_argument("--out", default="benchmarks/results/lunar_sweep_speed.json")
     args = ap.parse_args(argv)
     report = dict(
-        jax=jax.__version__, cpu=platform.processor() or platform.machine(),
+        jax=jax.__version__, cpu=cpu_model(),
         devices=[str(d) for d in jax.devices()], device_kind=jax.devices()[0].device_kind,
         args=vars(args), sweeps=[],
     )
@@ -78,7 +80,7 @@ def main(argv=None) -> int:
         config = load(args.config, [
             f"env={env}", f"seeds={args.seeds}", f"total_steps={args.total_steps}",
             f"chunk_steps={args.chunk_steps}",
-        ])
+        ] + ([f"backend={args.backend}"] if env.startswith("LunarLander") else []))
         r = measure(config)
         report["sweeps"].append(r)
         print(f"{env}: {r['runs']} runs on {r['devices']} device(s): {r['env_steps_per_s']:,.0f} env-steps/s "

@@ -7,8 +7,9 @@ The fidelity checks:
    >= 95 and the median |return difference| <= 2;
 3. in distribution: independent seeds, 200 episodes, heuristic and random mean returns
    within 5 of gymnasium's.
-All run at the default (180, 60) iterations. One compiled rollout (batch 200) serves
-every check, so the module compiles our step once.
+All run at the default (180, 60) iterations, for both backends (the JAX port and the
+native C++ step), with the same thresholds. One compiled rollout (batch 200) per
+backend serves every check, so the module compiles each step once.
 """
 
 from __future__ import annotations
@@ -22,14 +23,17 @@ from vbdsqn_jax.envs import make, names
 from vbdsqn_jax.envs.lunar_lander import LunarLander
 from vbdsqn_jax.envs.lunar_lander import constants as C
 from vbdsqn_jax.envs.lunar_lander import env as E
+from vbdsqn_jax.envs.lunar_lander import native
 from vbdsqn_jax.envs.lunar_lander import reference as R
 
 BATCH = 200
+BACKENDS = ["jax", pytest.param("native", marks=pytest.mark.skipif(
+    not native.available(), reason=f"native step unavailable: {native.unavailable_reason()}"))]
 
 
-@pytest.fixture(scope="module")
-def rollout():
-    return R.Rollout(LunarLander(), chunk=100)
+@pytest.fixture(scope="module", params=BACKENDS)
+def rollout(request):
+    return R.Rollout(LunarLander(backend=request.param), chunk=100)
 
 
 def _draws(seed, n, steps=R.MAX_STEPS):
@@ -244,9 +248,10 @@ def test_deterministic(rollout, random_run):
 
 
 @pytest.mark.slow
-def test_gymnax_step_jit_vmap_thousands():
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_gymnax_step_jit_vmap_thousands(backend):
     """The gymnax API: jit(vmap(step)) over 2048 envs, auto-reset, f32, finite."""
-    env, params = make("LunarLander-v3")
+    env, params = make("LunarLander-v3", backend=backend)
     n = 2048
     keys = jax.random.split(jax.random.key(0), n)
     obs, st = jax.vmap(env.reset, in_axes=(0, None))(keys, params)
@@ -272,8 +277,9 @@ def test_gymnax_step_jit_vmap_thousands():
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("n", [48, 80])
-def test_batched_step_is_the_vmapped_step(n):
+def test_batched_step_is_the_vmapped_step(n, backend):
     """`jax.vmap(env.step)` runs `step_batch` (reset, narrow phase, contact solve and
     TOI only where needed); every episode must get the per-episode step's bits.
     48 worlds solve their contacts all at once, 80 in sub-batches (world.py)."""
@@ -282,7 +288,7 @@ def test_batched_step_is_the_vmapped_step(n):
     from vbdsqn_jax.envs.lunar_lander import world as Wd
 
     assert (n <= Wd.WHOLE_BATCH_UP_TO) == (n == 48)
-    env = LunarLander()
+    env = LunarLander(backend=backend)
     params = env.default_params
     steps = 250
 
@@ -310,14 +316,15 @@ def test_batched_step_is_the_vmapped_step(n):
 
 
 @pytest.mark.slow
-def test_an_episode_gets_the_same_bits_whatever_the_wave_size():
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_an_episode_gets_the_same_bits_whatever_the_wave_size(backend):
     """Evaluation steps a wave's live episodes in sub-batches of
     `lanes.sub_batch_width(lanes in the wave, env.lane_capacity)`. Each of a
     100-episode wave (2 runs x 50 episodes) must be stepped as in a 256-episode one:
     the batched step rounds differently in a sub-batch that is not whole vectors."""
     from vbdsqn_jax import lanes
 
-    env = LunarLander()
+    env = LunarLander(backend=backend)
     params = env.default_params
     keys = jax.random.split(jax.random.key(0), 256)
     actions = jax.random.randint(jax.random.key(1), (40, 256), 0, 4)

@@ -4,7 +4,8 @@ The episode-level fidelity checks (test_lunar_lander.py) see a contact only thro
 its effect on the trajectory. These compare the two collision routines directly with
 the Box2D 2.3 that gymnasium runs, on a few hundred random edge / polygon
 configurations per lander shape: `b2CollideEdgeAndPolygon` (manifold type, normal,
-reference point, clip points, feature ids) and `b2TimeOfImpact` (state and time).
+reference point, clip points, feature ids) and `b2TimeOfImpact` (state and time), for
+the JAX port and for the native step's C++ (through its test entry points).
 """
 
 from __future__ import annotations
@@ -15,12 +16,14 @@ import numpy as np
 import pytest
 
 from vbdsqn_jax.envs.lunar_lander import constants as C
-from vbdsqn_jax.envs.lunar_lander import bodies, collide as G, toi
+from vbdsqn_jax.envs.lunar_lander import bodies, collide as G, native, toi
 
 B2 = pytest.importorskip("Box2D")
 
 N = 300
 SHAPES = {"hull": (G.HULL, C.HULL_LOCAL_CENTER), "leg": (G.LEG, C.LEG_LOCAL_CENTER)}
+IMPLEMENTATIONS = ["jax", pytest.param("native", marks=pytest.mark.skipif(
+    not native.available(), reason=f"native step unavailable: {native.unavailable_reason()}"))]
 
 
 def _b2_polygon(shape: G.Shape):
@@ -51,8 +54,9 @@ def _random_edge(rng):
     return np.float32([x1, y1, x2, y2]), normal, along
 
 
+@pytest.mark.parametrize("impl", IMPLEMENTATIONS)
 @pytest.mark.parametrize("name", SHAPES)
-def test_collide_edge_polygon_matches_box2d(name):
+def test_collide_edge_polygon_matches_box2d(name, impl):
     shape, _ = SHAPES[name]
     rng = np.random.default_rng(0)
     reach = np.abs(shape.verts).max()
@@ -68,8 +72,12 @@ def test_collide_edge_polygon_matches_box2d(name):
     edges, poses = np.stack(edges), np.stack(poses)
     s, c = np.sin(poses[:, 2]), np.cos(poses[:, 2])
 
-    collide = jax.jit(jax.vmap(lambda *a: G.collide_edge_polygon(shape, *a)))
-    ours = jax.device_get(collide(edges, s, c, poses[:, 0], poses[:, 1]))
+    if impl == "native":
+        xf = np.stack([s, c, poses[:, 0], poses[:, 1]], -1).astype(np.float32)
+        ours = jax.device_get(native.collide_edge_polygon(name, edges, xf))
+    else:
+        collide = jax.jit(jax.vmap(lambda *a: G.collide_edge_polygon(shape, *a)))
+        ours = jax.device_get(collide(edges, s, c, poses[:, 0], poses[:, 1]))
 
     poly = _b2_polygon(shape)
     xf_a = B2.b2Transform()
@@ -97,8 +105,9 @@ def test_collide_edge_polygon_matches_box2d(name):
     assert counts.min() >= 20 and kinds[G.MANIFOLD_FACE_A] >= 20 and kinds[G.MANIFOLD_FACE_B] >= 20, (counts, kinds)
 
 
+@pytest.mark.parametrize("impl", IMPLEMENTATIONS)
 @pytest.mark.parametrize("name", SHAPES)
-def test_time_of_impact_matches_box2d(name):
+def test_time_of_impact_matches_box2d(name, impl):
     shape, local_center = SHAPES[name]
     rng = np.random.default_rng(1)
     sweeps = []
@@ -116,7 +125,12 @@ def test_time_of_impact_matches_box2d(name):
         sweep = bodies.Sweep(jnp.asarray(local_center), row[4:6], row[6], row[7:9], row[9], jnp.float32(0.0))
         return toi.time_of_impact(shape, row[:4], sweep)
 
-    state, t = jax.device_get(jax.jit(jax.vmap(impact))(sweeps))
+    if impl == "native":
+        # (local centre, c0, a0, c, a, alpha0) per row
+        rows = np.concatenate([np.broadcast_to(local_center, (N, 2)), sweeps[:, 4:10], np.zeros((N, 1))], -1)
+        state, t = jax.device_get(native.time_of_impact(name, sweeps[:, :4], rows.astype(np.float32)))
+    else:
+        state, t = jax.device_get(jax.jit(jax.vmap(impact))(sweeps))
 
     poly = _b2_polygon(shape)
     fixed = B2.b2Sweep(localCenter=(0, 0), c0=(0, 0), c=(0, 0), a0=0, a=0, alpha0=0)

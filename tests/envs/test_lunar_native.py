@@ -1,0 +1,221 @@
+"""The native LunarLander step (C++ through XLA FFI): build, backend selection, and
+the native step against the JAX port on the same draws.
+
+The fidelity checks against gymnasium run for both backends in test_lunar_lander.py,
+and the narrow phase and time of impact in test_lunar_narrow_phase.py.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import yaml
+
+from vbdsqn_jax import Config, envs
+from vbdsqn_jax.envs.lunar_lander import LunarLander, native, native_constants
+from vbdsqn_jax.envs.lunar_lander import reference as R
+
+ROOT = Path(__file__).resolve().parents[2]
+needs_native = pytest.mark.skipif(not native.available(), reason=f"native step unavailable: {native.unavailable_reason()}")
+
+
+def _python(code: str, **env) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT,
+                          env={**os.environ, **env}, timeout=600)
+
+
+def test_constants_header_is_the_jax_ports_constants():
+    """cpp/constants.h is generated from constants.py; a stale header fails here."""
+    assert native_constants.HEADER.read_text() == native_constants.constants_header()
+
+
+def test_library_builds_warnings_clean():
+    """The build uses -Wall -Wextra -Werror (a warning fails it) and never fast-math."""
+    assert {"-Wall", "-Wextra", "-Werror", "-ffp-contract=off"} <= set(native.CXXFLAGS)
+    assert not any("fast-math" in f and not f.startswith("-fno-") for f in native.CXXFLAGS)
+    if native.find_compiler() is None:
+        pytest.skip("no C++ compiler on this machine")
+    assert native.unavailable_reason() == ""
+
+
+def test_state_leaves_cover_the_env_state():
+    """The FFI's leaf list is exactly the EnvState pytree, shapes and dtypes included."""
+    _, st = LunarLander(backend="jax").reset_from_draws(jnp.ones(12), jnp.zeros(2))
+    leaves = native.state_leaves(st)
+    assert len(leaves) == len(jax.tree.leaves(st)) == len(native.STATE_LEAVES)
+    for (path, dtype, shape), leaf in zip(native.STATE_LEAVES, leaves):
+        assert leaf.shape == shape and leaf.dtype == dtype, path
+    back = native.state_from_leaves(leaves)
+    assert jax.tree.structure(back) == jax.tree.structure(st)
+
+
+def test_unknown_backend_is_one_sentence():
+    with pytest.raises(ValueError, match=r"^`backend` is 'gpu', but it must be one of auto, native, jax$"):
+        LunarLander(backend="gpu")
+    with pytest.raises(ValueError, match="CartPole-v1 has no native step"):
+        envs.make("CartPole-v1", backend="native")
+    assert envs.resolve_backend("CartPole-v1", "auto") == "jax"
+
+
+def test_auto_falls_back_to_jax_without_a_compiler(tmp_path):
+    """No compiler: `auto` runs the JAX port after one warning line; `native` is one
+    sentence; the sweep says it and exits 2."""
+    no_cxx = dict(CXX=str(tmp_path / "no-such-compiler"), VBDSQN_JAX_CACHE=str(tmp_path / "cache"))
+    res = _python("from vbdsqn_jax.envs.lunar_lander import LunarLander; "
+                  "print(LunarLander().backend, LunarLander(backend='auto').backend)", **no_cxx)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.split() == ["jax", "jax"]
+    warning = [ln for ln in res.stderr.splitlines() if "native" in ln]
+    assert len(warning) == 1 and "no C++ compiler found" in warning[0] and "using the JAX port" in warning[0]
+    res = subprocess.run([sys.executable, "-m", "vbdsqn_jax.sweep", "configs/smoke.yaml", "--set", "env=LunarLander-v3",
+                          "backend=native", "--out", str(tmp_path / "run")], capture_output=True, text=True, cwd=ROOT,
+                         env={**os.environ, **no_cxx}, timeout=600)
+    assert res.returncode == 2
+    assert res.stderr.strip().splitlines() == [
+        "error: `backend` is native, but the native LunarLander step is not available here: "
+        "no C++ compiler found (install g++ or set CXX)"
+    ]
+
+
+def test_sweep_refuses_native_for_an_env_without_one(tmp_path):
+    res = subprocess.run([sys.executable, "-m", "vbdsqn_jax.sweep", "configs/smoke.yaml", "--set", "backend=native",
+                          "--out", str(tmp_path / "run")], capture_output=True, text=True, cwd=ROOT, timeout=600)
+    assert res.returncode == 2
+    assert res.stderr.strip().splitlines() == [
+        "error: `backend` is native, but CartPole-v1 has no native step (only LunarLander-v2, LunarLander-v3 has)"
+    ]
+
+
+LUNAR_SMOKE = ["env=LunarLander-v3", "total_steps=400", "chunk_steps=200", "hidden=[16]", "learning_starts=50",
+               "eval_every_episodes=0", "eval_every_steps=200", "eval_episodes=2", "tau_sweep=[]", "seeds=1"]
+
+
+@needs_native
+def test_sweep_records_the_backend_and_resumes_only_on_it(tmp_path):
+    """config.yaml, the checkpoint and the report name the backend used (`auto`
+    resolves to native here); a resume that asks for another backend is refused."""
+    run_dir = tmp_path / "run"
+    base = [sys.executable, "-m", "vbdsqn_jax.sweep", "configs/smoke.yaml", "--no-progress", "--out", str(run_dir),
+            "--set", *LUNAR_SMOKE]
+    res = subprocess.run([*base, "--stop-after-chunks", "1"], capture_output=True, text=True, cwd=ROOT, timeout=900)
+    assert res.returncode == 130, res.stderr
+    saved = yaml.safe_load((run_dir / "config.yaml").read_text())
+    assert saved["backend"] == "native"
+    from vbdsqn_jax import checkpoint
+
+    assert checkpoint.saved_config(run_dir / "checkpoint.npz")["backend"] == "native"
+    (run_dir / "config.yaml").write_text(yaml.safe_dump({**saved, "backend": "jax"}, sort_keys=False))
+    resume = [sys.executable, "-m", "vbdsqn_jax.sweep", "--resume", str(run_dir), "--no-progress"]
+    res = subprocess.run(resume, capture_output=True, text=True, cwd=ROOT, timeout=900)
+    assert res.returncode == 2
+    assert res.stderr.strip().splitlines() == [
+        "error: this run was trained with the native backend and its config.yaml now asks for jax; "
+        "a run resumes only on the backend it started with (native)"
+    ]
+    (run_dir / "config.yaml").write_text(yaml.safe_dump({**saved, "backend": "auto"}, sort_keys=False))
+    res = subprocess.run(resume, capture_output=True, text=True, cwd=ROOT, timeout=900)
+    assert res.returncode == 0, res.stderr
+    assert "- **Environment step**: native (the C++ port through XLA FFI, CPU)" in (run_dir / "report.md").read_text()
+
+
+def _draws(seed, n, steps=R.MAX_STEPS):
+    keys = jax.random.split(jax.random.key(seed), n)
+    return jax.vmap(lambda k: R.episode_draws(k, steps))(keys)
+
+
+@needs_native
+@pytest.mark.slow
+def test_native_matches_the_jax_port_on_the_same_draws():
+    """Free flight (random actions, before any contact, first 100 steps of 20
+    episodes): max |obs difference| <= 1e-5. Through landing (gymnasium's heuristic,
+    100 episodes): the outcome agrees on >= 99. The two differ only in rounding: the
+    JAX port's sin / cos are XLA's, the native step's libm's (as Box2D's)."""
+    runs = {b: R.Rollout(LunarLander(backend=b), chunk=100) for b in ("jax", "native")}
+    h, f, d = _draws(11, 20)
+    acts = jax.random.randint(jax.random.key(12), (20, R.MAX_STEPS), 0, 4)
+    free = {b: R.summarize_ours(r.run(h, f, d, acts, heuristic=False, steps=100)) for b, r in runs.items()}
+    worst = 0.0
+    for a, b in zip(free["jax"], free["native"]):
+        lim = min([101, len(a.obs), len(b.obs)] + [c for c in (a.contact_step, b.contact_step) if c > 0])
+        worst = max(worst, float(np.abs(a.obs[:lim] - b.obs[:lim]).max()))
+    h, f, d = _draws(21, 100)
+    heur = {b: R.summarize_ours(r.run(h, f, d, heuristic=True)) for b, r in runs.items()}
+    agree = sum(a.outcome == b.outcome for a, b in zip(heur["jax"], heur["native"]))
+    print(f"native vs JAX port: free flight max |obs diff| {worst:.2e}; heuristic outcomes agree {agree}/100")
+    assert worst <= 1e-5
+    assert agree >= 99
+
+
+@needs_native
+def test_native_step_is_one_call_whatever_the_batch_nesting():
+    """Under nested vmaps, jit and scan (as a third-party trainer would call it) the
+    native step gives every world the bits it gets alone."""
+    env = LunarLander(backend="native")
+    params = env.default_params
+    keys = jax.random.split(jax.random.key(0), 6).reshape(2, 3)
+    step = jax.vmap(jax.vmap(env.step, in_axes=(0, 0, 0, None)), in_axes=(0, 0, 0, None))
+
+    @jax.jit
+    def roll(keys):
+        _, st = jax.vmap(jax.vmap(env.reset, in_axes=(0, None)), in_axes=(0, None))(keys, params)
+
+        def body(st, t):
+            k = jax.vmap(jax.vmap(lambda k: jax.random.fold_in(k, t)))(keys)
+            a = jax.vmap(jax.vmap(lambda k: jax.random.randint(jax.random.fold_in(k, 10_000), (), 0, 4)))(k)
+            obs, st, r, term, trunc, info = step(k, st, a, params)
+            return st, (obs, r, term)
+
+        return jax.lax.scan(body, st, jnp.arange(120))[1]
+
+    nested = roll(keys)
+    for i in range(2):
+        for j in range(3):
+            one = roll(keys[i, j].reshape(1, 1))
+            for x, y in zip(nested, one):
+                np.testing.assert_array_equal(np.asarray(x)[:, i, j], np.asarray(y)[:, 0, 0])
+    assert np.all(np.isfinite(np.asarray(nested[0])))
+
+
+TINY_LUNAR = dict(
+    env="LunarLander-v3", backend="native", total_steps=300, chunk_steps=150, hidden=(16, 16), buffer_size=256,
+    batch_size=8, learning_starts=50, target_period=20, eval_every_episodes=0, eval_every_steps=150,
+    eval_episodes=3, eval_slots=4, episode_slots=32, devices=1,
+)
+
+
+@needs_native
+@pytest.mark.slow
+def test_a_native_run_trained_alone_equals_the_run_among_others():
+    """Bit for bit, whatever the number of runs on the device: the native step steps
+    each world alone (the JAX port needs the same runs per device, or multiples of 16)."""
+    from vbdsqn_jax.experiment import Experiment
+    from vbdsqn_jax.runs import run_specs
+
+    def run_all(config):
+        exp = Experiment(config)
+        state, chunks = exp.init(), []
+        while not exp.done(state):
+            state, metrics = exp.run_chunk(state)
+            chunks.append(jax.device_get(metrics))
+        return state, chunks
+
+    together = Config(**{**TINY_LUNAR, "algorithms": ("dqn", "dsn", "vbdsqn"), "seeds": 3})
+    alone = Config(**{**TINY_LUNAR, "algorithms": ("vbdsqn",), "seeds": 2})
+    s_all, c_all = run_all(together)
+    s_one, c_one = run_all(alone)
+    specs = run_specs(together)
+    for j, spec in enumerate(run_specs(alone)):
+        i = next(s.index for s in specs if (s.algorithm, s.tau, s.seed) == (spec.algorithm, spec.tau, spec.seed))
+        for a, b in zip(jax.tree.leaves(s_all.params), jax.tree.leaves(s_one.params)):
+            np.testing.assert_array_equal(np.asarray(a)[i], np.asarray(b)[j])
+        np.testing.assert_array_equal(np.asarray(s_all.obs)[i], np.asarray(s_one.obs)[j])
+        for ca, co in zip(c_all, c_one, strict=True):
+            np.testing.assert_array_equal(ca.eval_returns[i], co.eval_returns[j])
+            np.testing.assert_array_equal(ca.episode_returns[i], co.episode_returns[j])
