@@ -31,9 +31,14 @@ BACKENDS = ["jax", pytest.param("native", marks=pytest.mark.skipif(
     not native.available(), reason=f"native step unavailable: {native.unavailable_reason()}"))]
 
 
-@pytest.fixture(scope="module", params=BACKENDS)
-def rollout(request):
-    return R.Rollout(LunarLander(backend=request.param), chunk=100)
+_ROLLOUTS: dict = {}
+_RUNS: dict = {}
+
+
+def _rollout(backend: str):
+    if backend not in _ROLLOUTS:
+        _ROLLOUTS[backend] = R.Rollout(LunarLander(backend=backend), chunk=100)
+    return _ROLLOUTS[backend]
 
 
 def _draws(seed, n, steps=R.MAX_STEPS):
@@ -41,21 +46,63 @@ def _draws(seed, n, steps=R.MAX_STEPS):
     return jax.vmap(lambda k: R.episode_draws(k, steps))(keys)
 
 
-@pytest.fixture(scope="module")
-def random_run(rollout):
-    """Ours, random actions, BATCH episodes (the first 20 also replayed in gymnasium)."""
-    h, f, d = _draws(11, BATCH)
-    acts = jax.random.randint(jax.random.key(12), (BATCH, R.MAX_STEPS), 0, 4)
-    out = rollout.run(h, f, d, acts, heuristic=False)
-    return (h, f, d, acts), R.summarize_ours(out)
+def _random_run(backend: str):
+    """Random actions, BATCH episodes (the first 20 also replayed in gymnasium)."""
+    if ("random", backend) not in _RUNS:
+        h, f, d = _draws(11, BATCH)
+        acts = jax.random.randint(jax.random.key(12), (BATCH, R.MAX_STEPS), 0, 4)
+        out = _rollout(backend).run(h, f, d, acts, heuristic=False)
+        _RUNS["random", backend] = ((h, f, d, acts), R.summarize_ours(out))
+    return _RUNS["random", backend]
+
+
+def _heuristic_run(backend: str):
+    """gymnasium's heuristic, BATCH episodes (the first 100 also in gymnasium)."""
+    if ("heuristic", backend) not in _RUNS:
+        h, f, d = _draws(21, BATCH)
+        out = _rollout(backend).run(h, f, d, heuristic=True)
+        _RUNS["heuristic", backend] = ((h, f, d), R.summarize_ours(out))
+    return _RUNS["heuristic", backend]
+
+
+@pytest.fixture(scope="module", params=BACKENDS)
+def backend(request):
+    return request.param
 
 
 @pytest.fixture(scope="module")
-def heuristic_run(rollout):
-    """Ours, gymnasium's heuristic, BATCH episodes (the first 100 also in gymnasium)."""
-    h, f, d = _draws(21, BATCH)
-    out = rollout.run(h, f, d, heuristic=True)
-    return (h, f, d), R.summarize_ours(out)
+def rollout(backend):
+    return _rollout(backend)
+
+
+@pytest.fixture(scope="module")
+def random_run(backend):
+    return _random_run(backend)
+
+
+@pytest.fixture(scope="module")
+def heuristic_run(backend):
+    return _heuristic_run(backend)
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not native.available(), reason="native step unavailable")
+def test_native_matches_the_jax_port_on_the_same_draws():
+    """The two backends on the same draws. Free flight (random actions, before any
+    contact, first 100 steps of 20 episodes): max |obs difference| <= 1e-5. Through
+    landing (gymnasium's heuristic, 100 episodes): outcomes agree on >= 99. They differ
+    only in rounding: the JAX port's sin / cos are XLA's, the native step's libm's
+    (as Box2D's)."""
+    (_, jax_r), (_, nat_r) = _random_run("jax"), _random_run("native")
+    worst = 0.0
+    for a, b in zip(jax_r[:20], nat_r[:20]):
+        lim = min([101, len(a.obs), len(b.obs)] + [c for c in (a.contact_step, b.contact_step) if c > 0])
+        worst = max(worst, float(np.abs(a.obs[:lim] - b.obs[:lim]).max()))
+    (_, jax_h), (_, nat_h) = _heuristic_run("jax"), _heuristic_run("native")
+    agree = sum(a.outcome == b.outcome for a, b in zip(jax_h[:100], nat_h[:100]))
+    print(f"native vs JAX port: free flight max |obs diff| {worst:.2e}; heuristic outcomes agree {agree}/100")
+    assert worst <= 1e-5
+    assert agree >= 99
 
 
 def test_registry():

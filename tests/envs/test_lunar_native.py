@@ -1,8 +1,9 @@
-"""The native LunarLander step (C++ through XLA FFI): build, backend selection, and
-the native step against the JAX port on the same draws.
+"""The native LunarLander step (C++ through XLA FFI): build, backend selection and
+recording, batch independence.
 
-The fidelity checks against gymnasium run for both backends in test_lunar_lander.py,
-and the narrow phase and time of impact in test_lunar_narrow_phase.py.
+The fidelity checks against gymnasium, and the native step against the JAX port on
+the same draws, run in test_lunar_lander.py; the narrow phase and time of impact for
+both in test_lunar_narrow_phase.py.
 """
 
 from __future__ import annotations
@@ -20,7 +21,6 @@ import yaml
 
 from vbdsqn_jax import Config, envs
 from vbdsqn_jax.envs.lunar_lander import LunarLander, native, native_constants
-from vbdsqn_jax.envs.lunar_lander import reference as R
 
 ROOT = Path(__file__).resolve().parents[2]
 needs_native = pytest.mark.skipif(not native.available(), reason=f"native step unavailable: {native.unavailable_reason()}")
@@ -123,34 +123,6 @@ def test_sweep_records_the_backend_and_resumes_only_on_it(tmp_path):
     res = subprocess.run(resume, capture_output=True, text=True, cwd=ROOT, timeout=900)
     assert res.returncode == 0, res.stderr
     assert "- **Environment step**: native (the C++ port through XLA FFI, CPU)" in (run_dir / "report.md").read_text()
-
-
-def _draws(seed, n, steps=R.MAX_STEPS):
-    keys = jax.random.split(jax.random.key(seed), n)
-    return jax.vmap(lambda k: R.episode_draws(k, steps))(keys)
-
-
-@needs_native
-@pytest.mark.slow
-def test_native_matches_the_jax_port_on_the_same_draws():
-    """Free flight (random actions, before any contact, first 100 steps of 20
-    episodes): max |obs difference| <= 1e-5. Through landing (gymnasium's heuristic,
-    100 episodes): the outcome agrees on >= 99. The two differ only in rounding: the
-    JAX port's sin / cos are XLA's, the native step's libm's (as Box2D's)."""
-    runs = {b: R.Rollout(LunarLander(backend=b), chunk=100) for b in ("jax", "native")}
-    h, f, d = _draws(11, 20)
-    acts = jax.random.randint(jax.random.key(12), (20, R.MAX_STEPS), 0, 4)
-    free = {b: R.summarize_ours(r.run(h, f, d, acts, heuristic=False, steps=100)) for b, r in runs.items()}
-    worst = 0.0
-    for a, b in zip(free["jax"], free["native"]):
-        lim = min([101, len(a.obs), len(b.obs)] + [c for c in (a.contact_step, b.contact_step) if c > 0])
-        worst = max(worst, float(np.abs(a.obs[:lim] - b.obs[:lim]).max()))
-    h, f, d = _draws(21, 100)
-    heur = {b: R.summarize_ours(r.run(h, f, d, heuristic=True)) for b, r in runs.items()}
-    agree = sum(a.outcome == b.outcome for a, b in zip(heur["jax"], heur["native"]))
-    print(f"native vs JAX port: free flight max |obs diff| {worst:.2e}; heuristic outcomes agree {agree}/100")
-    assert worst <= 1e-5
-    assert agree >= 99
 
 
 @needs_native
