@@ -134,6 +134,25 @@ def test_ctrl_c_saves_and_exits_cleanly(tmp_path, reference):
     assert_same_tables(reference, run_dir)
 
 
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGUSR1])
+def test_sigterm_saves_says_how_to_resume_and_resumes_bit_identically(tmp_path, reference, sig):
+    """What SLURM, Kubernetes and `timeout` send before a kill: the chunk in flight
+    finishes, a checkpoint is saved, one line says how to resume, exit code 75."""
+    run_dir = tmp_path / "preempted"
+    proc = sweep_process(SMOKE, "--set", *MANY_CHUNKS, "--out", run_dir, "--no-report")
+    wait_for_chunks(run_dir, proc, 1)
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 75, err
+    assert "Traceback" not in err
+    lines = err.strip().splitlines()
+    assert lines[-2] == f"{sig.name}: finishing the current chunk, then saving a checkpoint ({sig.name} again to stop at once)"
+    assert lines[-1].startswith("stopped at env step ") and lines[-1].endswith(f"continue with: python -m vbdsqn_jax.sweep --resume {run_dir}")
+    assert status(run_dir)["complete"] is False
+    assert main(["--resume", str(run_dir), "--no-progress", "--no-report"]) == 0
+    assert_same_tables(reference, run_dir)
+
+
 def test_force_overwrites(tmp_path):
     run_dir = tmp_path / "forced"
     run_dir.mkdir()
@@ -167,3 +186,25 @@ def test_checkpoint_from_another_config_is_refused(reference, tmp_path, capsys):
     other = load(reference / "config.yaml").replace(hidden=(8,))
     with pytest.raises(checkpoint.CheckpointError, match="does not match"):
         checkpoint.restore(reference / CHECKPOINT_FILE, other)
+
+
+def test_a_diverging_run_is_named_and_marked_in_the_report(tmp_path, capsys):
+    """lr=1000 blows the Q-values up: every run gets one warning line naming it and
+    the env step, and the report's tables mark the algorithms whose runs diverged."""
+    run_dir = tmp_path / "diverged"
+    assert main([str(SMOKE), "--set", "lr=1000", "tau_sweep=[]", "--out", str(run_dir), "--no-progress"]) == 0
+    err = capsys.readouterr().err
+    warnings = [ln for ln in err.splitlines() if ln.startswith("warning: run ") and "diverged by env step" in ln]
+    assert len(warnings) == 6, err  # 3 algorithms x 2 seeds, each named once
+    assert any(ln.startswith("warning: run VBDSQN τ=5 seed 1 diverged by env step ") for ln in warnings)
+    report = (run_dir / "report.md").read_text()
+    assert "| DQN †" in report and "† Runs that diverged, left in the scores: run DQN seed 0 diverged" in report
+
+
+def test_a_learning_run_is_not_flagged(reference):
+    from vbdsqn_jax import divergence
+    from vbdsqn_jax.rundir import load_tables
+
+    t = load_tables(reference)
+    assert divergence.diverged(t.diagnostics, t.config).empty
+    assert divergence.q_bound(t.config) == pytest.approx(1000.0)

@@ -12,6 +12,28 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 
+def cpu_kind() -> str:
+    """The host CPU as it matters for reproducibility: its model name and the vector
+    instruction sets XLA:CPU picks its code by (AVX-512, AMX), e.g. "AMD EPYC (AVX2)".
+
+    XLA:CPU vectorises per instruction set, so the same config and `devices` give the
+    same bits on the same CPU kind; another kind may round the last bits differently.
+    """
+    try:
+        info = open("/proc/cpuinfo").read()
+    except OSError:
+        import platform
+
+        return platform.processor() or platform.machine() or "unknown CPU"
+    lines = info.splitlines()
+    name = next((ln.split(":", 1)[1].strip() for ln in lines if ln.startswith(("model name", "Model"))), "unknown CPU")
+    flags = set(next((ln.split(":", 1)[1].split() for ln in lines if ln.startswith(("flags", "Features"))), []))
+    isa = [label for flag, label in (("avx512f", "AVX-512"), ("amx_tile", "AMX")) if flag in flags]
+    if not isa and "avx2" in flags:
+        isa = ["AVX2"]
+    return f"{name} ({', '.join(isa)})" if isa else name
+
+
 class DeviceError(ValueError):
     """The config asks for more devices than JAX has; the message says what to do."""
 

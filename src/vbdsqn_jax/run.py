@@ -75,6 +75,7 @@ class Runner:
         self.state = self.experiment.init() if state is None else state
         self.records = Records() if records is None else records
         self.compile_seconds: float | None = None
+        self.chunk_seconds: float | None = None  # wall time of the last chunk
         self._count_steps()
 
     def _count_steps(self) -> None:
@@ -96,9 +97,10 @@ class Runner:
         self.state, metrics = self.experiment.run_chunk(self.state)
         n = self.experiment.num_runs  # drop the padding runs, if any
         metrics = jax.tree.map(lambda x: np.asarray(x)[:n], to_host(metrics))
-        if first:
-            self.compile_seconds = time.perf_counter() - start
         self._count_steps()
+        self.chunk_seconds = time.perf_counter() - start
+        if first:
+            self.compile_seconds = self.chunk_seconds
         self.records.add_chunk(metrics, self.env_steps)
         return metrics
 
@@ -145,7 +147,9 @@ class Progress:
         self.bar.update(done - self._last)
         self._last = done
         scores = self.runner.latest_scores()
-        self.bar.set_postfix_str(" ".join(f"{k} {v:.1f}" for k, v in scores.items()), refresh=True)
+        # How long a chunk takes: what a scheduler's signal lead time must cover.
+        chunk = f"chunk {self.runner.chunk_seconds:.0f}s " if self.runner.chunk_seconds is not None else ""
+        self.bar.set_postfix_str(chunk + " ".join(f"{k} {v:.1f}" for k, v in scores.items()), refresh=True)
 
     def close(self) -> None:
         self.bar.close()

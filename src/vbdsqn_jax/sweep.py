@@ -13,8 +13,10 @@ With `--distributed` the sweep is one of several processes (`jax.distributed`; s
 the README) that split the runs over all their devices; process 0 writes the results.
 
 Ctrl-C finishes the chunk in flight, saves a checkpoint and exits (code 130); a
-second Ctrl-C stops at once (the previous checkpoint is intact). `--resume`
-continues bit-identically to an uninterrupted run.
+second Ctrl-C stops at once (the previous checkpoint is intact). SIGTERM and SIGUSR1
+(what SLURM, Kubernetes and `timeout` send before a kill; SLURM's `--signal` can send
+either ahead of the time limit) do the same and exit with code 75 (EX_TEMPFAIL: try
+again). `--resume` continues bit-identically to an uninterrupted run.
 """
 
 from __future__ import annotations
@@ -35,9 +37,9 @@ import jax
 import numpy as np
 import yaml
 
-from vbdsqn_jax import checkpoint, envs
+from vbdsqn_jax import checkpoint, divergence, envs
 from vbdsqn_jax.config import Config, ConfigError, evaluates, load, warnings_for
-from vbdsqn_jax.devices import DeviceError, to_host, use_cpu_cores, use_unrolled_threefry
+from vbdsqn_jax.devices import DeviceError, cpu_kind, to_host, use_cpu_cores, use_unrolled_threefry
 from vbdsqn_jax.experiment import Experiment
 from vbdsqn_jax.networks import dense_layers
 from vbdsqn_jax.run import Runner, estimate_memory, machine_memory, run_experiment
@@ -50,6 +52,8 @@ LOCK_FILE = ".lock"
 MEMORY_FRACTION = 0.75  # of the machine's memory, the most an experiment's state may take
 EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130
+EXIT_PREEMPTED = 75  # EX_TEMPFAIL: stopped by SIGTERM / SIGUSR1, resume later
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGUSR1)
 
 
 class UsageError(Exception):
@@ -112,6 +116,8 @@ SINGLE = Layout()
 
 def _write_status(run_dir: Path, runner: Runner, chunks: int, elapsed: float, complete: bool) -> None:
     n = runner.experiment.num_runs
+    # Every CPU kind the run was trained on (a resume may land on another machine).
+    cpus = list(dict.fromkeys([*_read_status(run_dir).get("cpus", []), cpu_kind()]))
     status = {
         "complete": complete,
         "env_step": runner.env_step,
@@ -120,10 +126,18 @@ def _write_status(run_dir: Path, runner: Runner, chunks: int, elapsed: float, co
         "chunks": chunks,
         "elapsed_s": round(elapsed, 3),
         "compile_s": None if runner.compile_seconds is None else round(runner.compile_seconds, 3),
+        "cpus": cpus,
     }
     tmp = run_dir / f".{STATUS_FILE}.tmp-{os.getpid()}"
     tmp.write_text(json.dumps(status, indent=2) + "\n")
     tmp.replace(run_dir / STATUS_FILE)
+
+
+def config_text(config: Config) -> str:
+    """config.yaml: the resolved config, headed by the CPU kind it was started on (a
+    comment, so the file still loads as a config)."""
+    return (f"# started on {cpu_kind()}: the same config and devices give the same bits on this CPU kind\n"
+            + yaml.safe_dump(config.to_dict(), sort_keys=False))
 
 
 def _read_status(run_dir: Path) -> dict:
@@ -340,6 +354,11 @@ def _prepare(args) -> _Start:
             runner, used, note = checkpoint.restore_latest(ckpt, config)
         if note:
             print(f"warning: {note}", file=sys.stderr)
+        seen = _read_status(run_dir).get("cpus", [])
+        if seen and cpu_kind() not in seen:
+            print(f"note: this run was trained on {', '.join(seen)} and resumes on {cpu_kind()}; XLA:CPU may round the "
+                  "last bits differently on another CPU kind, so it may not match an uninterrupted run bit for bit",
+                  file=sys.stderr)
         changes = _describe_changes(checkpoint.saved_config(used), config)
         if changes:
             print(f"note: {run_dir / CONFIG_FILE} was edited since the checkpoint ({changes}); "
@@ -364,7 +383,7 @@ def _prepare(args) -> _Start:
     run_dir = Path(args.out) if args.out else Path("runs") / f"{config.name}-{time.strftime('%Y%m%d-%H%M%S')}"
     if layout.index == 0:
         lock = _create_run_dir(run_dir, args.force)
-        (run_dir / CONFIG_FILE).write_text(yaml.safe_dump(config.to_dict(), sort_keys=False))
+        (run_dir / CONFIG_FILE).write_text(config_text(config))
     _barrier(layout, "run directory ready")
     if layout.index != 0:
         lock = _lock(run_dir, layout.lock)
@@ -419,23 +438,33 @@ def run(args) -> int:
     print(f"run directory: {run_dir}  ({exp.num_runs} runs: {', '.join(config.algorithms)} × "
           f"τ {list(config.taus)} × {config.seeds} seeds, {where}on {exp.num_devices} device(s); {memory})", file=sys.stderr)
 
-    stop = {"requested": False}
+    stop = {"requested": False, "code": EXIT_INTERRUPTED}
 
-    def on_sigint(signum, frame):
+    def on_stop_signal(signum, frame):
+        name = signal.Signals(signum).name
         if stop["requested"]:
-            raise KeyboardInterrupt  # second Ctrl-C: stop now; the last checkpoint is intact
+            raise KeyboardInterrupt  # a second signal: stop now; the last checkpoint is intact
         stop["requested"] = True
-        print("\ninterrupt: finishing the current chunk, then saving a checkpoint "
-              "(Ctrl-C again to stop at once)", file=sys.stderr)
+        stop["code"] = EXIT_INTERRUPTED if signum == signal.SIGINT else EXIT_PREEMPTED
+        again = "Ctrl-C again" if signum == signal.SIGINT else f"{name} again"
+        print(f"\n{name}: finishing the current chunk, then saving a checkpoint ({again} to stop at once)",
+              file=sys.stderr)
 
     chunks = int(_read_status(run_dir).get("chunks", 0))
     elapsed0 = float(_read_status(run_dir).get("elapsed_s", 0.0))
     start = time.perf_counter()
 
+    warned: set[int] = set()
+
     def on_chunk(runner: Runner) -> None:
         nonlocal chunks
         chunks += 1
         checkpoint.save(run_dir / layout.checkpoint, runner)
+        if layout.index == 0:
+            for row in divergence.diverged(runner.results().diagnostics(), config).itertuples():
+                if row.run not in warned:
+                    warned.add(row.run)
+                    print(f"\nwarning: {divergence.describe(row, config)}", file=sys.stderr)
         if layout.index == 0:
             _write_status(run_dir, runner, chunks, elapsed0 + time.perf_counter() - start, runner.done)
         if args.stop_after_chunks is not None and chunks >= args.stop_after_chunks:
@@ -443,21 +472,22 @@ def run(args) -> int:
         if stop["requested"] and not runner.done:
             raise _Stopped
 
-    previous = signal.signal(signal.SIGINT, on_sigint)
+    previous = {sig: signal.signal(sig, on_stop_signal) for sig in STOP_SIGNALS}
     try:
         run_experiment(config, progress=not args.no_progress, on_chunk=on_chunk, runner=runner)
     except _Stopped:
         again = " --distributed" if layout.count > 1 else ""
         print(f"stopped at env step {runner.env_step} of {config.total_steps}; "
               f"continue with: python -m vbdsqn_jax.sweep --resume {run_dir}{again}", file=sys.stderr)
-        return EXIT_INTERRUPTED
-    except KeyboardInterrupt:  # the second Ctrl-C
+        return stop["code"]
+    except KeyboardInterrupt:  # the second signal
         saved = (run_dir / layout.checkpoint).is_file()
         print("\nstopped; " + (f"the last checkpoint is intact: python -m vbdsqn_jax.sweep --resume {run_dir}"
                                 if saved else "no chunk had finished, so there is no checkpoint"), file=sys.stderr)
-        return EXIT_INTERRUPTED
+        return stop["code"]
     finally:
-        signal.signal(signal.SIGINT, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     checkpoint.previous(run_dir / layout.checkpoint).unlink(missing_ok=True)  # only a fallback while training
     policies = final_policies(runner)  # every process takes part in gathering them
     if layout.index == 0:  # the results are the same in every process; one writes them

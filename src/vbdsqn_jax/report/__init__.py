@@ -23,6 +23,7 @@ algorithm of the config against DQN and DSN, as the paper tests VBDSQN. Modules:
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 from typing import Sequence
@@ -44,6 +45,17 @@ def _backend_line(c) -> str:
     return "JAX (a run from before the backend was recorded, when every step ran in JAX)"
 
 
+def _machine_line(ctx: Context) -> str:
+    try:
+        cpus = json.loads((ctx.dir / "status.json").read_text()).get("cpus", [])
+    except (OSError, ValueError):
+        cpus = []
+    where = ", then ".join(cpus) if cpus else "not recorded"
+    devices = f"{ctx.c.devices} XLA device(s)" if ctx.c.devices else "every local device"
+    return (f"{where}; {devices} — the same config and devices give the same bits on the same CPU kind "
+            "(XLA:CPU vectorises per instruction set)")
+
+
 def header(ctx: Context) -> list[str]:
     c, ev = ctx.c, ctx.t.evaluations
     runs = ev["run"].nunique() if len(ev) else 0
@@ -58,6 +70,7 @@ def header(ctx: Context) -> list[str]:
         f"- **Budget**: {c.total_steps:,} env steps per run; reached {reached:,}"
         + ("" if reached >= c.total_steps else " — **training not finished; this report is provisional**"),
         f"- **Environment step**: {_backend_line(c)}",
+        f"- **Machine**: {_machine_line(ctx)}",
         f"- **Training episodes per run**: {int(episodes.min()) if len(episodes) else 0}–{int(episodes.max()) if len(episodes) else 0}",
         f"- **Agent**: MLP {list(c.hidden)}, Adam lr {c.lr:g} (b1 {c.adam_b1:g}), "
         f"{'grad-norm' if c.clip == 'global_norm' else 'element-wise'} clip {c.max_grad_norm:g}, γ {c.gamma:g}, "

@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pandas as pd
 
-from vbdsqn_jax import paper, stats
+from vbdsqn_jax import divergence, paper, stats
 from vbdsqn_jax.report.context import RANDOM_CACHE, TABLES, Context, _label, _legend, _main_runs
 
 
@@ -142,6 +142,20 @@ def _formatter(spec: str, convert=float):
     return fmt
 
 
+def _diverged(ctx: Context) -> pd.DataFrame:
+    return divergence.diverged(ctx.t.diagnostics, ctx.c)
+
+
+def _divergence_marks(ctx: Context) -> dict[str, str]:
+    """Table labels of the main runs' algorithms with a diverged run -> " †"."""
+    d = _main_runs(ctx.c, _diverged(ctx))
+    return {_legend(ctx.c, a): " †" for a in d["algorithm"].unique()}
+
+
+def _divergence_note(ctx: Context) -> str:
+    return "; ".join(divergence.describe(row, ctx.c) for row in _diverged(ctx).itertuples())
+
+
 def tables_md(ctx: Context, scores: dict[str, np.ndarray], random: dict | None) -> list[str]:
     f1, fp, f2 = _formatter(".1f"), _formatter(".4g"), _formatter(".2f")
     fi = _formatter("d", int)
@@ -149,8 +163,9 @@ def tables_md(ctx: Context, scores: dict[str, np.ndarray], random: dict | None) 
     out = []
 
     t2 = table2(ctx, scores, random)
+    marks = _divergence_marks(ctx)
     shown = pd.DataFrame({
-        "algorithm": t2["algorithm"],
+        "algorithm": [a + marks.get(a, "") for a in t2["algorithm"]],
         "runs": [fi(x) if a != "Random" else f"{fi(e)} episodes" for a, x, e in zip(t2["algorithm"], t2["runs"], t2["episodes"])],
         "ours: mean": t2["mean"].map(f1), "ours: std": t2["std"].map(f1),
         f"paper ({pe}): mean": t2["paper_mean"].map(f1), "paper: std": t2["paper_std"].map(f1),
@@ -163,11 +178,13 @@ def tables_md(ctx: Context, scores: dict[str, np.ndarray], random: dict | None) 
     lines.append("Untrained: the first evaluation of every run in the table (the greedy policy of the initial network), across those runs.")
     if ctx.paper_env in paper.RANDOM_NOTES:
         lines.append(paper.RANDOM_NOTES[ctx.paper_env])
+    if marks:
+        lines.append(f"† Runs that diverged, left in the scores: {_divergence_note(ctx)}.")
     out += [" ".join(lines), ""]
 
     iq = iqm_table(ctx, scores)
     shown = pd.DataFrame({
-        "algorithm": iq["algorithm"], "runs": iq["runs"].map(fi), "IQM": iq["iqm"].map(f1),
+        "algorithm": [a + marks.get(a, "") for a in iq["algorithm"]], "runs": iq["runs"].map(fi), "IQM": iq["iqm"].map(f1),
         "95% CI": [f"[{f1(lo)}, {f1(hi)}]" if not math.isnan(lo) else "—" for lo, hi in zip(iq["ci_low"], iq["ci_high"])],
         "mean": iq["mean"].map(f1),
     })
