@@ -208,3 +208,21 @@ def test_a_learning_run_is_not_flagged(reference):
     t = load_tables(reference)
     assert divergence.diverged(t.diagnostics, t.config).empty
     assert divergence.q_bound(t.config) == pytest.approx(1000.0)
+
+
+def test_keys_lists_every_config_key_with_a_meaning(capsys):
+    from vbdsqn_jax.config import FIELDS, KEY_HELP
+
+    assert set(KEY_HELP) == set(FIELDS)
+    assert main(["--keys"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert [ln.split()[0] for ln in out[2:]] == list(FIELDS)
+
+
+def test_dry_run_trains_nothing(tmp_path, capsys):
+    run_dir = tmp_path / "dry"
+    assert main([str(SMOKE), "--set", "seeds=3", "--dry-run", "--out", str(run_dir)]) == 0
+    out = capsys.readouterr().out
+    assert "seeds: 3" in out and "runs: 12 (dqn 3, dsn 3, vbdsqn 6;" in out
+    assert "memory: state ≈ " in out and "time: about " in out and out.strip().endswith("nothing was trained (--dry-run)")
+    assert not run_dir.exists()

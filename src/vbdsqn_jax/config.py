@@ -157,6 +157,48 @@ class Config:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in out.items()}
 
 
+# One line per key, for `python -m vbdsqn_jax.sweep --keys` (a test checks every key has one).
+KEY_HELP: dict[str, str] = {
+    "name": "the experiment's name (run directories are named after it; default: the config file's stem)",
+    "env": "the environment: CartPole-v1, MountainCar-v0, LunarLander-v2 or LunarLander-v3",
+    "algorithms": "the algorithms to train, each with every seed (and every τ for τ-using ones)",
+    "seeds": "runs per algorithm and τ value",
+    "seed": "the root seed; run seeds are 0..seeds-1 under it",
+    "total_steps": "env steps per run",
+    "episode_cap": "steps after which an episode is truncated (null: the env's registered cap)",
+    "hidden": "hidden layer widths of the Q-network",
+    "init": "dense-layer initialisation: tensorflow (Glorot-uniform), flax (LeCun-normal) or torch",
+    "lr": "Adam's learning rate",
+    "adam_b1": "Adam's β1",
+    "adam_b2": "Adam's β2",
+    "adam_eps": "Adam's ε",
+    "max_grad_norm": "gradient clipping threshold",
+    "clip": "how gradients are clipped: global_norm or value (each element)",
+    "gamma": "the discount γ",
+    "tau": "VBDSQN's temperature τ of Eq. 6 (the main value)",
+    "tau_sweep": "further τ values for τ-using algorithms (the sensitivity sweep)",
+    "fixed_beta": "β of the fixed-β mix algorithm",
+    "eps_start": "ε of the ε-greedy policy at the start",
+    "eps_end": "ε at the end of its linear decay",
+    "eps_decay_steps": "env steps over which ε decays (null: total_steps)",
+    "buffer_size": "replay buffer capacity per run",
+    "batch_size": "minibatch size of an update",
+    "learning_starts": "env steps before the first update",
+    "target_period": "env steps between hard target-network copies",
+    "eval_every_episodes": "evaluate every this many training episodes (0: off)",
+    "eval_episodes": "episodes per evaluation",
+    "eval_every_steps": "evaluate every this many env steps (0: off)",
+    "eval_final": "evaluate at the end of training",
+    "eval_epsilon": "ε of the evaluation policy (0: greedy)",
+    "chunk_steps": "env steps per compiled chunk (a checkpoint and a progress update after each)",
+    "eval_slots": "evaluation snapshots a run can hold within one chunk",
+    "episode_slots": "training episodes a run can log within one chunk",
+    "matmul_dtype": "matmul precision: float32 or bfloat16",
+    "backend": "LunarLander's step: auto, native (C++ through XLA FFI, CPU) or jax",
+    "devices": "XLA devices the runs are split over (0: every local device)",
+}
+
+
 # Where the Config being built comes from, for its validation errors ("config" when
 # built in code; the loader sets the file name or "--set").
 _SOURCE: contextvars.ContextVar[str] = contextvars.ContextVar("config_source", default="config")

@@ -79,6 +79,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="overwrite an existing run directory; start an experiment larger than the memory check allows")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--no-report", action="store_true", help="write the tables but not report.md and figures")
+    p.add_argument("--keys", action="store_true", help="list every config key with its default and meaning, and exit")
+    p.add_argument("--dry-run", action="store_true",
+                   help="print the resolved config, the runs and the memory estimate, and exit without training")
     p.add_argument("--distributed", action="store_true",
                    help="one of several processes (jax.distributed: JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES, "
                         "JAX_PROCESS_ID, or SLURM / Open MPI); each trains its block of runs, process 0 writes the results")
@@ -422,7 +425,67 @@ class _Stopped(Exception):
     """Raised after a chunk's checkpoint when the user asked to stop."""
 
 
+def print_keys() -> None:
+    """Every config key, its default and its meaning, as a table."""
+    from tabulate import tabulate
+
+    from vbdsqn_jax.config import FIELDS, KEY_HELP
+
+    defaults = Config().to_dict()
+    rows = [(k, yaml.safe_dump(defaults[k], default_flow_style=True).strip().removesuffix("...").strip(), KEY_HELP[k])
+            for k in FIELDS]
+    print(tabulate(rows, headers=["key", "default", "meaning"]))
+
+
+# Measured sweep throughputs (env steps summed over runs per second, evaluation
+# included) behind --dry-run's time estimate: (rate, where it was measured).
+MEASURED_RATES = {
+    "CartPole-v1": (6_430, "20 runs, 2 cores, AMD EPYC (AVX2): benchmarks/results/lunar_sweep_speed_native.json"),
+    "LunarLander": (5_218, "20 runs, native step, 2 cores, AMD EPYC (AVX2): benchmarks/results/lunar_sweep_speed_native.json"),
+    "MountainCar-v0": (19_100, "30 runs, 2 cores, a faster machine: docs/results/readings/mountaincar-cap600 (1,570 s)"),
+}
+
+
+def _time_estimate(config: Config, runs: int) -> str:
+    key = "LunarLander" if config.env.startswith("LunarLander") else config.env
+    if key not in MEASURED_RATES or (key == "LunarLander" and config.backend != "native"):
+        return "time: no measured rate for this env and backend"
+    rate, where = MEASURED_RATES[key]
+    return (f"time: about {runs * config.total_steps / rate / 3600:.1f} h at {rate:,} env-steps/s summed, as measured "
+            f"for this env's sweep ({where}); machines differ by up to 3x")
+
+
+def dry_run(args) -> int:
+    """What a sweep would do, without creating a run directory or training."""
+    _split_config_argument(args)
+    if args.resume or not args.config:
+        raise UsageError("--dry-run takes a config file (and --set overrides), not --resume")
+    config = _with_backend(_with_devices(load(args.config, args.overrides)))
+    experiment = Experiment(config)
+    bytes_ = estimate_memory(experiment)
+    have = machine_memory()
+    counts: dict[str, int] = {}
+    for spec in experiment.runs:
+        counts[spec.algorithm] = counts.get(spec.algorithm, 0) + 1
+    print("# resolved config\n" + yaml.safe_dump(config.to_dict(), sort_keys=False))
+    print(f"runs: {experiment.num_runs} ({', '.join(f'{a} {n}' for a, n in counts.items())}; τ {list(config.taus)}; "
+          f"{config.seeds} seeds) on {experiment.num_devices} device(s), {cpu_kind()}")
+    print(f"env steps: {experiment.num_runs * config.total_steps:,} ({config.total_steps:,} per run), "
+          f"in chunks of {config.chunk_steps:,}")
+    print(f"memory: state ≈ {_size(bytes_)}" + (f" of {_size(have)}" if have else ""))
+    print(_time_estimate(config, experiment.num_runs))
+    for warning in warnings_for(config):
+        print(f"warning: {warning}")
+    print("nothing was trained (--dry-run)")
+    return 0
+
+
 def run(args) -> int:
+    if args.keys:
+        print_keys()
+        return 0
+    if args.dry_run:
+        return dry_run(args)
     start_from = _prepare(args)  # holds the run directory's lock as long as this frame
     config, run_dir, layout = start_from.config, start_from.run_dir, start_from.layout
     for warning in warnings_for(config):
