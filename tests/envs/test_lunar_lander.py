@@ -14,6 +14,12 @@ backend serves every check, so the module compiles each step once.
 
 from __future__ import annotations
 
+import json
+import os
+import platform
+import subprocess
+import sys
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -87,22 +93,26 @@ def heuristic_run(backend):
 
 @pytest.mark.slow
 @pytest.mark.skipif(not native.available(), reason="native step unavailable")
+@pytest.mark.skipif(platform.machine() != "x86_64", reason="--xla_cpu_max_isa names x86 instruction sets")
 def test_native_matches_the_jax_port_on_the_same_draws():
     """The two backends on the same draws. Free flight (random actions, before any
     contact, first 100 steps of 20 episodes): max |obs difference| <= 1e-5. Through
-    landing (gymnasium's heuristic, 100 episodes): outcomes agree on >= 99. They differ
-    only in rounding: the JAX port's sin / cos are XLA's, the native step's libm's
-    (as Box2D's)."""
-    (_, jax_r), (_, nat_r) = _random_run("jax"), _random_run("native")
-    worst = 0.0
-    for a, b in zip(jax_r[:20], nat_r[:20]):
-        lim = min([101, len(a.obs), len(b.obs)] + [c for c in (a.contact_step, b.contact_step) if c > 0])
-        worst = max(worst, float(np.abs(a.obs[:lim] - b.obs[:lim]).max()))
-    (_, jax_h), (_, nat_h) = _heuristic_run("jax"), _heuristic_run("native")
-    agree = sum(a.outcome == b.outcome for a, b in zip(jax_h[:100], nat_h[:100]))
-    print(f"native vs JAX port: free flight max |obs diff| {worst:.2e}; heuristic outcomes agree {agree}/100")
-    assert worst <= 1e-5
-    assert agree >= 99
+    landing (gymnasium's heuristic, 100 episodes): outcomes agree on >= 99.
+
+    In a process where XLA:CPU emits no fused multiply-adds (it contracts a*b + c by
+    default, which the native step, compiled with -ffp-contract=off, never does), so
+    the comparison sees the two algorithms: what remains is XLA's sin / cos against
+    libm's (1 ulp)."""
+    flags = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_max_isa=AVX").strip()
+    code = "import json; from vbdsqn_jax.envs.lunar_lander import reference as R; print(json.dumps(R.native_vs_jax()))"
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=1800,
+                         env={**os.environ, "XLA_FLAGS": flags})
+    assert res.returncode == 0, res.stderr
+    out = json.loads(res.stdout.strip().splitlines()[-1])
+    print(f"native vs JAX port: free flight max |obs diff| {out['free_flight_max_obs_diff']:.2e}; "
+          f"heuristic outcomes agree {out['heuristic_outcomes_agree']}/100")
+    assert out["free_flight_max_obs_diff"] <= 1e-5
+    assert out["heuristic_outcomes_agree"] >= 99
 
 
 def test_registry():

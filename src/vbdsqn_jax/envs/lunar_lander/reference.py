@@ -250,3 +250,31 @@ def run_gymnasium_seeded(seed: int, policy: str = "heuristic", rng=None) -> Epis
     rewards = np.asarray(rewards, np.float64)
     return Episode(np.zeros((0, 8), np.float32), rewards, np.zeros(0), outcome,
                    float(rewards.sum()), -1)
+
+
+def native_vs_jax(free_episodes: int = 20, heuristic_episodes: int = 100) -> dict:
+    """The native step against the JAX port on the same draws.
+
+    Free flight: random actions, the contact-free part of the first 100 steps of
+    `free_episodes` episodes, max |obs difference| (overall and per component).
+    Through landing: gymnasium's heuristic on `heuristic_episodes` episodes, how many
+    end with the same outcome. Run it where XLA:CPU emits no fused multiply-adds
+    (XLA_FLAGS=--xla_cpu_max_isa=AVX on x86-64): the native step never fuses, so
+    that the comparison sees the two algorithms, not XLA's contraction.
+    """
+    n = max(free_episodes, heuristic_episodes)
+    runs = {b: Rollout(E.LunarLander(backend=b), chunk=100) for b in ("jax", "native")}
+    keys = jax.random.split(jax.random.key(11), n)
+    h, f, d = jax.vmap(lambda k: episode_draws(k, MAX_STEPS))(keys)
+    acts = jax.random.randint(jax.random.key(12), (n, MAX_STEPS), 0, 4)
+    free = {b: summarize_ours(r.run(h, f, d, acts, heuristic=False, steps=100), 100) for b, r in runs.items()}
+    worst = np.zeros(8)
+    for a, b in zip(free["jax"][:free_episodes], free["native"][:free_episodes]):
+        lim = min([101, len(a.obs), len(b.obs)] + [c for c in (a.contact_step, b.contact_step) if c > 0])
+        worst = np.maximum(worst, np.abs(a.obs[:lim] - b.obs[:lim]).max(0))
+    keys = jax.random.split(jax.random.key(21), n)
+    h, f, d = jax.vmap(lambda k: episode_draws(k, MAX_STEPS))(keys)
+    heur = {b: summarize_ours(r.run(h, f, d, heuristic=True)) for b, r in runs.items()}
+    agree = sum(a.outcome == b.outcome for a, b in zip(heur["jax"][:heuristic_episodes], heur["native"][:heuristic_episodes]))
+    return {"free_flight_max_obs_diff": float(worst.max()), "free_flight_per_component": worst.tolist(),
+            "heuristic_outcomes_agree": int(agree), "heuristic_episodes": heuristic_episodes}
