@@ -3,7 +3,7 @@ PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 
-.PHONY: install test train paper clean
+.PHONY: install test test-slow test-all train paper clean
 
 $(BIN)/activate: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -13,7 +13,17 @@ $(BIN)/activate: pyproject.toml
 
 install: $(BIN)/activate
 
+# The fast tier: lint, unit tests, every public surface as a tiny jitted smoke test,
+# the CLI end to end (a few minutes). test-all adds the slow tier (pytest -m slow):
+# fidelity, learning, distributed and narrow-phase tests. CI runs both tiers.
 test: install
+	$(BIN)/ruff check .
+	$(BIN)/python -m pytest -m "not slow"
+
+test-slow: install
+	$(BIN)/python -m pytest -m slow
+
+test-all: install
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest
 

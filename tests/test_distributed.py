@@ -102,4 +102,5 @@ def test_a_distributed_run_resumes_only_with_distributed(tmp_path, capsys):
     assert "--distributed" in capsys.readouterr().err
 
 
-pytestmark = pytest.mark.skipif(sys.platform == "win32", reason="fcntl locks and gloo: Linux and macOS")
+pytestmark = [pytest.mark.skipif(sys.platform == "win32", reason="fcntl locks and gloo: Linux and macOS"),
+              pytest.mark.slow]  # minutes: part of make test-all

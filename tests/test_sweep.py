@@ -13,6 +13,7 @@ import pytest
 
 from vbdsqn_jax import checkpoint
 from vbdsqn_jax.config import load
+from vbdsqn_jax.devices import cpu_kind
 from vbdsqn_jax.rundir import load_tables
 from vbdsqn_jax.sweep import CHECKPOINT_FILE, STATUS_FILE, main
 
@@ -66,7 +67,11 @@ def test_smoke_end_to_end_through_the_cli(tmp_path):
     out, err = proc.communicate(timeout=600)
     assert proc.returncode == 0, err
     config = load(run_dir / "config.yaml")
-    assert config == load(SMOKE).replace(name=config.name)
+    # The saved config is the resolved one: `backend: auto` becomes the env's backend.
+    assert config == load(SMOKE).replace(name=config.name, backend="jax")
+    assert (run_dir / "config.yaml").read_text().startswith("# started on ")
+    assert status(run_dir)["cpus"] == [cpu_kind()]
+    assert "- **Machine**: " in (run_dir / "report.md").read_text()
     tables = load_tables(run_dir)
     evaluations, episodes = tables.evaluations, tables.episodes
     runs = 3 * 2 + 2  # dqn, dsn, vbdsqn at τ = 5 × 2 seeds, + vbdsqn at τ = 1 × 2 seeds

@@ -141,6 +141,10 @@ def rescore(run_dir: Path, episodes: int, gymnasium: bool, seed: int = 0) -> pd.
     if not (run_dir / CONFIG).is_file():
         raise UsageError(f"{run_dir} is not a run directory (it has no {CONFIG})")
     config = load(run_dir / CONFIG)
+    try:
+        envs.resolve_backend(config.env, config.backend)
+    except ValueError as err:
+        raise UsageError(f"{run_dir / CONFIG} asks for it: {err}") from None
     layers = _policies(run_dir, config)
     runs = run_specs(config)
     if len(runs) != layers[0][0].shape[0]:

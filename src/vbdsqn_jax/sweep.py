@@ -177,6 +177,19 @@ def _with_backend(config: Config, trained: dict | None = None) -> Config:
         raise UsageError(str(err)) from None
 
 
+def _trained_config(ckpt: Path) -> dict:
+    """The config the latest readable checkpoint (or its fallback) was written with; {}
+    when neither says (the restore that follows reports a damaged pair)."""
+    for path in (ckpt, checkpoint.previous(ckpt)):
+        try:
+            saved = checkpoint.saved_config(path) if path.is_file() else None
+        except checkpoint.CheckpointError:
+            continue
+        if saved is not None:
+            return saved
+    return {}
+
+
 def _split_config_argument(args) -> None:
     """`--set k=v CONFIG` puts the config among the overrides (`--set` takes one or
     more values): take it back out."""
@@ -350,7 +363,7 @@ def _prepare(args) -> _Start:
         if not ckpt.is_file() and not checkpoint.previous(ckpt).is_file():
             # Interrupted before the first checkpoint: start over.
             return _Start(_with_backend(config), run_dir, lock, layout)
-        config = _with_backend(config, checkpoint.saved_config(ckpt if ckpt.is_file() else checkpoint.previous(ckpt)) or {})
+        config = _with_backend(config, _trained_config(ckpt))
         if layout.count > 1:
             runner, used, note = _restore_common(ckpt, config, layout)
         else:

@@ -18,6 +18,8 @@ import pytest
 from vbdsqn_jax.envs.lunar_lander import constants as C
 from vbdsqn_jax.envs.lunar_lander import bodies, collide as G, native, toi
 
+pytestmark = pytest.mark.slow  # minutes: part of make test-all
+
 B2 = pytest.importorskip("Box2D")
 
 N = 300
