@@ -20,30 +20,20 @@ struct Shape {
   float centroid[2];
 };
 
-inline constexpr Shape make_hull_shape() {
-  Shape s{6, {}, {}, {HULL_CENTROID[0], HULL_CENTROID[1]}};
-  for (int i = 0; i < 6; ++i) {
-    s.verts[i][0] = HULL_VERTS[i][0];
-    s.verts[i][1] = HULL_VERTS[i][1];
-    s.normals[i][0] = HULL_NORMALS[i][0];
-    s.normals[i][1] = HULL_NORMALS[i][1];
+template <int N>
+inline constexpr Shape make_shape(const float (&verts)[N][2], const float (&normals)[N][2], const float (&centroid)[2]) {
+  Shape s{N, {}, {}, {centroid[0], centroid[1]}};
+  for (int i = 0; i < N; ++i) {
+    s.verts[i][0] = verts[i][0];
+    s.verts[i][1] = verts[i][1];
+    s.normals[i][0] = normals[i][0];
+    s.normals[i][1] = normals[i][1];
   }
   return s;
 }
 
-inline constexpr Shape make_leg_shape() {
-  Shape s{4, {}, {}, {LEG_CENTROID[0], LEG_CENTROID[1]}};
-  for (int i = 0; i < 4; ++i) {
-    s.verts[i][0] = LEG_VERTS[i][0];
-    s.verts[i][1] = LEG_VERTS[i][1];
-    s.normals[i][0] = LEG_NORMALS[i][0];
-    s.normals[i][1] = LEG_NORMALS[i][1];
-  }
-  return s;
-}
-
-inline constexpr Shape HULL_SHAPE = make_hull_shape();
-inline constexpr Shape LEG_SHAPE = make_leg_shape();
+inline constexpr Shape HULL_SHAPE = make_shape(HULL_VERTS, HULL_NORMALS, HULL_CENTROID);
+inline constexpr Shape LEG_SHAPE = make_shape(LEG_VERTS, LEG_NORMALS, LEG_CENTROID);
 
 inline const Shape& body_shape(int b) { return b == HULL ? HULL_SHAPE : LEG_SHAPE; }
 

@@ -193,14 +193,19 @@ inline float separation_function(const ToiPair& p, float t1, int& ftype, float a
   return dist;
 }
 
+// The search ends with `state` at time t.
+inline void finish(Search& k, int32_t state, float t) {
+  k.phase = PH_DONE;
+  k.state = state;
+  k.t = t;
+}
+
 // ++iter at the end of an outer iteration; on k_maxIterations the root finder got
 // stuck: failed at t_fail.
 inline void end_iteration(Search& k, float t_fail) {
   k.it = k.it + 1;
   if (k.it == TOI_MAX_ITERATIONS) {
-    k.phase = PH_DONE;
-    k.state = TOI_FAILED;
-    k.t = t_fail;
+    finish(k, TOI_FAILED, t_fail);
   } else {
     k.phase = PH_OUTER;
   }
@@ -212,13 +217,9 @@ inline void outer_turn(const ToiPair& p, Search& k) {
   k.t2 = 1.0f;
   k.push = 0;
   if (dist <= 0.0f) {
-    k.phase = PH_DONE;
-    k.state = TOI_OVERLAPPED;
-    k.t = 0.0f;
+    finish(k, TOI_OVERLAPPED, 0.0f);
   } else if (dist < target + tol) {
-    k.phase = PH_DONE;
-    k.state = TOI_TOUCHING;
-    k.t = k.t1;
+    finish(k, TOI_TOUCHING, k.t1);
   } else {
     k.phase = PH_PUSH;
   }
@@ -237,20 +238,14 @@ inline void push_turn(const ToiPair& p, Search& k) {
   k.a2 = k.t2;
   k.root = 0;
   if (s2 > target + tol) {  // separated
-    k.phase = PH_DONE;
-    k.state = TOI_SEPARATED;
-    k.t = 1.0f;
+    finish(k, TOI_SEPARATED, 1.0f);
   } else if (s2 > target - tol) {  // advance the sweep
     k.t1 = k.t2;
     end_iteration(k, k.t2);
   } else if (s1 < target - tol) {  // failed
-    k.phase = PH_DONE;
-    k.state = TOI_FAILED;
-    k.t = k.t1;
+    finish(k, TOI_FAILED, k.t1);
   } else if (s1 <= target + tol) {  // touching at t1
-    k.phase = PH_DONE;
-    k.state = TOI_TOUCHING;
-    k.t = k.t1;
+    finish(k, TOI_TOUCHING, k.t1);
   } else {
     k.phase = PH_ROOT;
   }
