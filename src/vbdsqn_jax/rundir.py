@@ -82,6 +82,12 @@ def save_tables(results, run_dir: str | Path) -> Path:
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     text = yaml.safe_dump(results.config.to_dict(), sort_keys=False)
+    # Keep the comment lines the sweep heads config.yaml with (the CPU kind it started on).
+    old = run_dir / CONFIG
+    if old.is_file():
+        lines = old.read_text().splitlines(keepends=True)
+        header = "".join(ln for ln in lines[: next((i for i, ln in enumerate(lines) if not ln.startswith("#")), len(lines))])
+        text = header + text
     _atomic_write(run_dir / CONFIG, lambda p: p.write_text(text))
     for name, frame in (
         (EVALUATIONS, results.evaluations()),
