@@ -14,17 +14,6 @@ def loadavg() -> float:
     return os.getloadavg()[0]
 
 
-def cpu_model() -> str:
-    """The CPU's model name, whether it has AVX-512 and AMX, and its core count."""
-    try:
-        info = open("/proc/cpuinfo").read()
-    except OSError:
-        return "unknown"
-    name = next((ln.split(":", 1)[1].strip() for ln in info.splitlines() if ln.startswith("model name")), "unknown")
-    flags = next((ln.split(":", 1)[1].split() for ln in info.splitlines() if ln.startswith("flags")), [])
-    return f"{name} (avx512f: {'avx512f' in flags}, amx: {'amx_tile' in flags}, {os.cpu_count()} cores)"
-
-
 def summarize(times: list[float], steps_per_call: int, updates_per_call: int, cpu: list[float] | None = None) -> dict:
     """Median/min/max throughput of repeated timed calls, each doing the same work.
 

@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import socket
 import subprocess
 import sys
@@ -26,19 +25,10 @@ from pathlib import Path
 
 import numpy as np
 
+from vbdsqn_jax.devices import cpu_kind
+
 ROOT = Path(__file__).resolve().parent.parent
 VARIANTS = ("1 process, 1 device", "2 processes, 1 device each", "1 process, 2 devices")
-
-
-def cpu_model() -> str:
-    """The CPU's model name as /proc/cpuinfo gives it (Linux), else the platform's."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def _free_port() -> int:
@@ -103,7 +93,7 @@ def main() -> None:
     for variant, s in summary.items():
         print(f"| {variant} | {s['median']:,.0f} ({s['min']:,.0f}–{s['max']:,.0f}) | {s['median'] / base:.2f}× |")
     Path(a.out).write_text(json.dumps(dict(
-        started=time.strftime("%Y-%m-%d %H:%M:%S"), config=a.config, cpu=cpu_model(),
+        started=time.strftime("%Y-%m-%d %H:%M:%S"), config=a.config, cpu=cpu_kind(),
         cpus=os.cpu_count(), records=records, summary=summary), indent=1))
 
 

@@ -35,11 +35,12 @@ import time
 # Two XLA CPU devices, one per core, must be requested before jax is imported.
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
 
-from _timing import cpu_model, write_json  # noqa: E402
+from _timing import write_json  # noqa: E402
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
+from vbdsqn_jax.devices import cpu_kind  # noqa: E402
 from vbdsqn_jax.envs.lunar_lander import LunarLander  # noqa: E402
 from vbdsqn_jax.envs.lunar_lander import reference as R  # noqa: E402
 
@@ -179,7 +180,7 @@ def main(argv=None) -> int:
     print(f"gymnasium LunarLander-v3, 1 env, random actions: {g:,.0f} steps/s "
           f"(median of {[round(x) for x in gs]}, {load()})", flush=True)
     n_dev = min(2, len(jax.devices()))
-    report["cpu"] = cpu_model()
+    report["cpu"] = cpu_kind()
     print(f"CPU: {report['cpu']}", flush=True)
     for backend in args.backends:
         for vi, pi in settings:

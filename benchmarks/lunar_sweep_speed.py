@@ -21,7 +21,7 @@ import os
 import sys
 import time
 
-from _timing import cpu_model, write_json
+from _timing import write_json
 
 from vbdsqn_jax import use_cpu_cores
 
@@ -30,6 +30,7 @@ use_cpu_cores()
 import jax  # noqa: E402
 
 from vbdsqn_jax.config import load  # noqa: E402
+from vbdsqn_jax.devices import cpu_kind  # noqa: E402
 from vbdsqn_jax.run import Runner  # noqa: E402
 
 
@@ -71,7 +72,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="benchmarks/results/lunar_sweep_speed.json")
     args = ap.parse_args(argv)
     report = dict(
-        jax=jax.__version__, cpu=cpu_model(),
+        jax=jax.__version__, cpu=cpu_kind(),
         devices=[str(d) for d in jax.devices()], device_kind=jax.devices()[0].device_kind,
         args=vars(args), sweeps=[],
     )

@@ -100,7 +100,7 @@ class Program:
     def __init__(self, static: Static):
         self.config = static
         self.env, self.env_params = envs.make(static.env, static.episode_cap, static.backend)
-        self.env_backend = envs.resolve_backend(static.env, static.backend)  # "native" or "jax"
+        self.env_backend = getattr(self.env, "backend", "jax")  # "native" or "jax"
         self.num_actions = self.env.action_space(self.env_params).n
         self.obs_shape = tuple(self.env.observation_space(self.env_params).shape)
         self.network = QNetwork(

@@ -21,6 +21,7 @@ from flax import struct
 from gymnax.environments import environment, spaces
 
 from vbdsqn_jax import lanes
+from vbdsqn_jax.envs import BACKENDS
 from vbdsqn_jax.envs.lunar_lander import constants as C
 from vbdsqn_jax.envs.lunar_lander import bodies as B
 from vbdsqn_jax.envs.lunar_lander import joint as J
@@ -30,7 +31,6 @@ from vbdsqn_jax.envs.lunar_lander import world as Wd
 from vbdsqn_jax.envs.lunar_lander.math2d import mul_xf
 
 OUTCOME_RUNNING, OUTCOME_LANDED, OUTCOME_CRASHED, OUTCOME_OUT_OF_BOUNDS = 0, 1, 2, 3
-BACKENDS = ("auto", "native", "jax")
 OUTCOME_NAMES = ("running", "landed asleep", "crashed", "out of bounds")
 
 
