@@ -60,7 +60,8 @@ def main():
     state = exp.init()
     jax.block_until_ready(state)
     t0 = time.perf_counter()
-    extra = (exp.hparams, jnp.int32(chunk))
+    # Since the step budget left HParams (`Experiment.budget`) the compiled chunk takes it too.
+    extra = (exp.hparams, *([exp.budget] if hasattr(exp, "budget") else []), jnp.int32(chunk))
     compiled = exp.lower(state).compile()
     compile_s = time.perf_counter() - t0
     box = {"s": state}

@@ -3,7 +3,7 @@
     python benchmarks/lunar_eval_lanes.py RUN_DIR [--runs 50] [--capacities 64 256 1024]
 
 The greedy evaluation steps only the live episodes, `LunarLander.lane_capacity` at a
-time (see `Program._evaluate`). Whether a different width, or one chosen per turn
+time (see `Program.evaluate`). Whether a different width, or one chosen per turn
 from the number of live episodes, would pay depends on how the live count falls
 during a wave. This script answers both from a run directory's checkpoint, for two
 sets of networks: the checkpoint's (late in training) and freshly initialised ones
@@ -61,7 +61,7 @@ def child(run_dir: Path, runs: int, capacity: int, repeats: int, profile: bool) 
     import jax
     import jax.numpy as jnp
 
-    from vbdsqn_jax import checkpoint, lanes, train
+    from vbdsqn_jax import checkpoint, lanes, rollout
     from vbdsqn_jax.config import load
     from vbdsqn_jax.envs.lunar_lander import LunarLander
     from vbdsqn_jax.experiment import Experiment
@@ -75,14 +75,14 @@ def child(run_dir: Path, runs: int, capacity: int, repeats: int, profile: bool) 
             jax.debug.callback(lambda n: counts.append(int(n)), jnp.sum(pred))
             return lanes.where_lanes(pred, fn, args, default, cap)
 
-        train.lanes = types.SimpleNamespace(**{**vars(lanes), "where_lanes": spy})
+        rollout.lanes = types.SimpleNamespace(**{**vars(lanes), "where_lanes": spy})
 
     runner = checkpoint.restore(run_dir / "checkpoint.npz", load(run_dir / CONFIG))
     experiment = Experiment(load(run_dir / CONFIG, ["devices=1"]))
     device = jax.devices()[0]
     first = lambda tree: jax.tree.map(lambda x: jax.device_put(x[:runs], device), tree)  # noqa: E731
     start, hp = first(runner.state), first(experiment.hparams)
-    evaluate = jax.jit(experiment.program._evaluate)
+    evaluate = jax.jit(experiment.program.evaluate)
     out = {}
     for name in NETWORKS:
         params = start.params if name == "checkpoint" else first(experiment.init()).params

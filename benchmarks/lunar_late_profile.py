@@ -142,17 +142,17 @@ def main(argv=None) -> int:
 
     # The sweep's chunk, as configured, and with evaluation off (same compiled program:
     # the schedule is traced).
-    chunk = experiment._chunk
+    chunk = experiment.chunk_fn
     n = jnp.int32(args.steps)
     if "chunk" in args.parts:
-        results["chunk"] = timed("chunk", chained(lambda s: chunk(s, hparams, n)[0], start), args.repeats)
+        results["chunk"] = timed("chunk", chained(lambda s: chunk(s, hparams, experiment.budget, n)[0], start), args.repeats)
     quiet = without_evaluation(hparams)
     if "training" in args.parts:
-        results["training"] = timed("training", chained(lambda s: chunk(s, quiet, n)[0], start), args.repeats)
+        results["training"] = timed("training", chained(lambda s: chunk(s, quiet, experiment.budget, n)[0], start), args.repeats)
 
     def act_steps(state, hp):
         def body(s, _):
-            s, *_ = jax.vmap(program._act)(s, hp)
+            s, *_ = jax.vmap(program.act, in_axes=(0, 0, None))(s, hp, experiment.budget)
             return s, None
         # Return what the env computed, or XLA drops the env step as dead code.
         out = jax.lax.scan(body, state, None, length=args.steps)[0]
@@ -173,9 +173,9 @@ def main(argv=None) -> int:
                                                       "learning_starts=1"]))
         cp_state, cp_quiet = first(cp.init()), without_evaluation(first(cp.hparams))
         results["cartpole training"] = timed(
-            "cartpole training", chained(lambda s: cp._chunk(s, cp_quiet, n)[0], cp_state), args.repeats)
+            "cartpole training", chained(lambda s: cp.chunk_fn(s, cp_quiet, cp.budget, n)[0], cp_state), args.repeats)
 
-    evaluate = on_devices(program._evaluate, 3)
+    evaluate = on_devices(program.evaluate, 3)
     one = one_evaluation_point(start.eval_slots, start.params)
     if "one evaluation" in args.parts:  # slot 0 of every run holds its current network
         results["one evaluation"] = timed("one evaluation", lambda: evaluate(one, start.eval_key, hparams), args.repeats)
@@ -196,7 +196,7 @@ def main(argv=None) -> int:
     if {"one evaluation", "sparse evaluation"} <= med.keys():
         summary["sparse_over_one_evaluation"] = med["sparse evaluation"] / med["one evaluation"]
     if {"training", "one evaluation"} <= med.keys():
-        lengths = np.asarray(runner.records.ep_length, float)
+        lengths = np.asarray(runner.records["episodes"]["length"], float)
         recent = lengths[-min(len(lengths), 20 * n_runs):]
         per_eval_steps = float(recent.mean()) * config.eval_every_episodes  # training steps per evaluation, per run
         eval_per_train_s = med["one evaluation"] / (med["training"] / args.steps * per_eval_steps)

@@ -44,7 +44,7 @@ def measure(config) -> dict:
     runner.run_chunk()
     first = time.perf_counter() - t
     start_steps = int(runner.env_steps.sum())
-    evals_before = len(runner.records.eval_run)
+    evals_before = len(runner.records["evaluations"]["run"])
     t, c = time.perf_counter(), time.process_time()
     chunks = 0
     while not runner.done:
@@ -52,7 +52,7 @@ def measure(config) -> dict:
         chunks += 1
     wall, cpu = time.perf_counter() - t, time.process_time() - c
     steps = int(runner.env_steps.sum()) - start_steps
-    episodes = len(runner.records.eval_run) - evals_before
+    episodes = len(runner.records["evaluations"]["run"]) - evals_before
     return dict(
         env=config.env, backend=runner.experiment.program.env_backend, runs=runner.experiment.num_runs, devices=runner.experiment.num_devices,
         compile_and_first_chunk_s=first, timed_chunks=chunks, timed_env_steps=steps,

@@ -7,10 +7,9 @@
 # runs gymnasium's 200 (docs/results/mountaincar-paper/ ran that way).
 # Budget: 1,000,000 env steps per run, about 1,700–6,400 training episodes at this cap
 # (5,000–6,800 at 200; the paper's curves show 3,000 episodes "to the end" and beyond).
-# Cost: 80 runs x 1M = 80M env steps, about 70 minutes on 2 CPU cores. Measured
-# 2026-12-17: 80 runs under the 200-step cap in ~70 min of running time
-# (docs/results/mountaincar-paper/); the 30 τ = 5 runs under this cap in 26 min
-# (docs/results/readings/mountaincar-cap600/), the same cost per run.
+# Cost: 80 runs x 1M = 80M env steps, about 70 minutes on 2 CPU cores (80 runs under
+# the 200-step cap: docs/results/mountaincar-paper/; 30 runs under this cap took 26
+# min, the same cost per run: docs/results/readings/mountaincar-cap600/).
 name: mountaincar
 env: MountainCar-v0
 algorithms: [dqn, dsn, vbdsqn]

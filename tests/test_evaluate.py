@@ -1,12 +1,13 @@
 """Re-scoring final policies in our JAX env and in gymnasium's."""
 
+import jax
 import numpy as np
 import pandas as pd
 import pytest
 
 from vbdsqn_jax import evaluate
-from vbdsqn_jax.config import Config
-from vbdsqn_jax.rundir import POLICIES, load_policies, save_policies
+from vbdsqn_jax.config import Config, load
+from vbdsqn_jax.rundir import CONFIG, POLICIES, RESCORED, load_policies, save_policies
 
 from test_sweep import reference  # noqa: F401 (a fixture)
 
@@ -14,18 +15,19 @@ pytest.importorskip("gymnasium")
 
 
 def _constant_policy(n_runs, action, obs_dim=4, num_actions=2):
-    """Networks that always choose `action`: zero weights, a bias on its Q-value."""
+    """QNetwork(hidden=(3,)) parameters that always choose `action`: zero weights
+    into the output, a bias on its Q-value. Leaves [run, ...]."""
     bias = np.zeros((n_runs, num_actions), np.float32)
     bias[:, action] = 1.0
-    return [
-        (np.ones((n_runs, obs_dim, 3), np.float32), np.zeros((n_runs, 3), np.float32)),
-        (np.zeros((n_runs, 3, num_actions), np.float32), bias),
-    ]
+    return {"params": {
+        "Dense_0": {"kernel": np.ones((n_runs, obs_dim, 3), np.float32), "bias": np.zeros((n_runs, 3), np.float32)},
+        "Dense_1": {"kernel": np.zeros((n_runs, 3, num_actions), np.float32), "bias": bias},
+    }}
 
 
 def test_a_constant_policy_scores_the_same_in_both_cartpoles():
     # Always pushing left ends a CartPole episode after ~9-10 steps in both simulators.
-    config = Config(env="CartPole-v1")
+    config = Config(env="CartPole-v1", hidden=(3,), seeds=2, algorithms=("dqn",))
     layers = _constant_policy(2, action=0)
     ours = evaluate.jax_returns(config, layers, episodes=50)
     theirs = evaluate.gymnasium_returns(config, layers, episodes=50)
@@ -36,7 +38,7 @@ def test_a_constant_policy_scores_the_same_in_both_cartpoles():
 
 def test_the_policy_decides():
     # The forward pass is the network's: a bias towards action 1 changes what happens.
-    config = Config(env="MountainCar-v0")
+    config = Config(env="MountainCar-v0", hidden=(3,), seeds=1, algorithms=("dqn",))
     left = evaluate.jax_returns(config, _constant_policy(1, 0, obs_dim=2, num_actions=3), episodes=4)
     assert np.all(left == -200)  # never reaches the flag within the cap
     ours = evaluate.gymnasium_returns(config, _constant_policy(1, 0, obs_dim=2, num_actions=3), episodes=4)
@@ -44,13 +46,35 @@ def test_the_policy_decides():
 
 
 def test_policies_round_trip(tmp_path):
-    layers = _constant_policy(3, action=1)
-    save_policies(tmp_path, layers)
+    params = _constant_policy(3, action=1)
+    save_policies(tmp_path, params)
     back = load_policies(tmp_path)
-    for (k, b), (k2, b2) in zip(layers, back):
-        np.testing.assert_array_equal(k, k2)
-        np.testing.assert_array_equal(b, b2)
+    assert jax.tree.structure(back) == jax.tree.structure(params)
+    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(back), strict=True):
+        np.testing.assert_array_equal(a, b)
     assert load_policies(tmp_path / "nowhere") is None
+
+
+def test_policies_of_the_earlier_layer_format_load(tmp_path):
+    # Run directories written before parameters were stored by path name the MLP's layers.
+    params = _constant_policy(2, action=0)
+    layers = {f"layer{i}/{k}": v for i, layer in enumerate(params["params"].values()) for k, v in layer.items()}
+    with open(tmp_path / POLICIES, "wb") as f:
+        np.savez(f, **layers)
+    back = load_policies(tmp_path)
+    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(back), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_evaluate_replays_the_final_in_training_evaluation(reference):  # noqa: F811
+    """The same networks with the same keys score the same bits: the re-scorer plays
+    the trainer's own evaluation, so each run's final evaluation comes back exactly."""
+    config = load(reference / CONFIG)
+    final = pd.read_parquet(reference / "evaluations.parquet").query("schedule == 'final'").sort_values("run")
+    ours = evaluate.jax_returns(config, load_policies(reference), config.eval_episodes)
+    np.testing.assert_array_equal(ours, np.stack(final.eval_returns.to_numpy()))
+    fresh = evaluate.jax_returns(config, load_policies(reference), config.eval_episodes, seed=3)
+    assert fresh.shape == ours.shape and not np.array_equal(fresh, ours)
 
 
 def test_the_cli_rescores_a_sweep_run(reference, capsys):  # noqa: F811
@@ -58,7 +82,7 @@ def test_the_cli_rescores_a_sweep_run(reference, capsys):  # noqa: F811
     assert evaluate.main([str(reference), "--episodes", "3", "--gymnasium"]) == 0
     out = capsys.readouterr().out
     assert "gymnasium − JAX" in out and "VBDSQN τ=5" in out
-    table = pd.read_csv(reference / evaluate.RESCORED)
+    table = pd.read_csv(reference / RESCORED)
     assert len(table) == 8 and table[["jax_mean", "gymnasium_mean"]].notna().all().all()
 
 

@@ -16,7 +16,8 @@ import pytest
 
 from vbdsqn_jax import checkpoint, stats
 from vbdsqn_jax.config import INT32_MAX, Config, ConfigError, from_dict, warnings_for
-from vbdsqn_jax.sweep import CHECKPOINT_FILE, LOCK_FILE, UsageError, _lock, _split_config_argument, build_parser, main
+from vbdsqn_jax.rundir import CHECKPOINT, LOCK
+from vbdsqn_jax.sweep import UsageError, _lock, _split_config_argument, build_parser, main
 
 from test_sweep import MANY_CHUNKS, SMOKE, assert_same_tables, reference  # noqa: F401 (a fixture)
 
@@ -75,12 +76,12 @@ def stopped(tmp_path_factory):
 def _copy(run_dir, dest):
     import shutil
 
-    shutil.copytree(run_dir, dest, ignore=shutil.ignore_patterns(LOCK_FILE))
+    shutil.copytree(run_dir, dest, ignore=shutil.ignore_patterns(LOCK))
     return dest
 
 
 def test_save_keeps_the_previous_checkpoint(stopped):
-    ckpt = stopped / CHECKPOINT_FILE
+    ckpt = stopped / CHECKPOINT
     prev = checkpoint.previous(ckpt)
     assert prev.name == "checkpoint.prev.npz" and prev.is_file()
     assert int(np.load(prev)["meta/env_step"]) < int(np.load(ckpt)["meta/env_step"])
@@ -89,7 +90,7 @@ def test_save_keeps_the_previous_checkpoint(stopped):
 @pytest.mark.parametrize("damage", ["truncate", "empty", "garbage"])
 def test_a_damaged_checkpoint_falls_back_to_the_previous_one(stopped, tmp_path, capsys, damage, reference):
     run_dir = _copy(stopped, tmp_path / "run")
-    ckpt = run_dir / CHECKPOINT_FILE
+    ckpt = run_dir / CHECKPOINT
     data = ckpt.read_bytes()
     ckpt.write_bytes({"truncate": data[:100], "empty": b"", "garbage": b"not a checkpoint" * 10}[damage])
     # The truncated one runs to the end; the others stop after redoing one chunk.
@@ -105,7 +106,7 @@ def test_a_damaged_checkpoint_falls_back_to_the_previous_one(stopped, tmp_path, 
 
 def test_both_checkpoints_damaged_is_one_sentence(stopped, tmp_path, capsys):
     run_dir = _copy(stopped, tmp_path / "run")
-    for f in (run_dir / CHECKPOINT_FILE, checkpoint.previous(run_dir / CHECKPOINT_FILE)):
+    for f in (run_dir / CHECKPOINT, checkpoint.previous(run_dir / CHECKPOINT)):
         f.write_bytes(b"")
     code, err = run_cli(["--resume", run_dir], capsys)
     assert code == 2 and "Traceback" not in err
@@ -140,7 +141,7 @@ def test_a_failed_mkdir_removes_the_parents_it_made(tmp_path, capsys, monkeypatc
     real_open = open
 
     def no_lock_file(path, *a, **k):  # fail after mkdir, when the lock file is created
-        if str(path).endswith(LOCK_FILE):
+        if str(path).endswith(LOCK):
             raise PermissionError(13, "Permission denied")
         return real_open(path, *a, **k)
 
@@ -169,10 +170,10 @@ def test_a_locked_run_directory_is_refused(stopped, tmp_path, capsys):
 
 def test_the_lock_dies_with_its_process(tmp_path):
     # A process that takes the lock and is killed: the OS releases it.
-    code = f"import fcntl, os; f = open({str(tmp_path / LOCK_FILE)!r}, 'a+'); fcntl.flock(f, fcntl.LOCK_EX); os.kill(os.getpid(), 9)"
+    code = f"import fcntl, os; f = open({str(tmp_path / LOCK)!r}, 'a+'); fcntl.flock(f, fcntl.LOCK_EX); os.kill(os.getpid(), 9)"
     proc = subprocess.run([sys.executable, "-c", code])
     assert proc.returncode == -9
-    with open(tmp_path / LOCK_FILE, "a+") as f:
+    with open(tmp_path / LOCK, "a+") as f:
         fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
 
 

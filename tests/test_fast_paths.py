@@ -1,15 +1,19 @@
 """The trainer's fast paths compute what the plain paths compute."""
 
 import chex
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from vbdsqn_jax import buffer as replay
+from vbdsqn_jax.agent import METRICS, Agent
 from vbdsqn_jax.config import Config
 from vbdsqn_jax.devices import use_unrolled_threefry
 from vbdsqn_jax.experiment import Experiment
-from vbdsqn_jax.networks import QNetwork, online_pair
+from vbdsqn_jax.networks import QNetwork, online_pair, q_pair
+from vbdsqn_jax.runs import make_hparams, run_specs
 
 
 @pytest.mark.parametrize("matmul_dtype, tol", [("float32", 1e-5), ("bfloat16", 3e-2)])
@@ -70,6 +74,45 @@ def test_unrolled_threefry_trains_to_the_same_bits():
     for x, y in zip(jax.tree.leaves(p_fast), jax.tree.leaves(p_plain), strict=True):
         np.testing.assert_array_equal(x, y)
     for a, b in zip(m_fast, m_plain, strict=True):
-        for x, y in zip(a, b, strict=True):
+        for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
             np.testing.assert_array_equal(x, y)
-        assert np.all(a.eval_count > 0)
+        assert np.all(a["evaluations"]["count"] > 0)
+
+
+class _LayerNormQ(nn.Module):
+    """A Q-network that is not the paper's MLP (a LayerNorm torso)."""
+
+    num_actions: int
+
+    @nn.compact
+    def __call__(self, obs):
+        return nn.Dense(self.num_actions)(nn.relu(nn.LayerNorm()(nn.Dense(16)(obs))))
+
+
+def test_q_pair_takes_the_generic_path_for_any_flax_module():
+    net = _LayerNormQ(3)
+    params = net.init(jax.random.key(0), jnp.zeros(5))
+    s, s2 = jax.random.normal(jax.random.key(1), (2, 7, 5))
+    q, q2 = q_pair(net, params, s, s2)
+    np.testing.assert_array_equal(q, net.apply(params, s))
+    np.testing.assert_array_equal(q2, net.apply(params, s2))
+    g = jax.grad(lambda p: jnp.sum(q_pair(net, p, s, s2)[1]))(params)
+    assert all(float(jnp.max(jnp.abs(x))) == 0.0 for x in jax.tree.leaves(g))
+
+
+def test_an_agent_around_another_network_updates_and_reports_its_metrics():
+    agent = Agent(_LayerNormQ(2))
+    params = agent.init(jax.random.key(0), (4,))
+    config = Config(algorithms=("vbdsqn",), seeds=1)
+    hp = jax.tree.map(lambda x: x[0], make_hparams(config, run_specs(config)))
+    k = jax.random.split(jax.random.key(1), 4)
+    batch = replay.Transition(
+        obs=jax.random.normal(k[0], (8, 4)), action=jax.random.randint(k[1], (8,), 0, 2),
+        reward=jax.random.normal(k[2], (8,)), next_obs=jax.random.normal(k[3], (8, 4)),
+        terminated=jnp.zeros((8,), bool),
+    )
+    new, _, metrics = jax.jit(agent.update)(params, params, agent.optimizer(hp).init(params), batch, k[0], hp, 0.1)
+    assert set(metrics) == set(METRICS)
+    assert all(np.isfinite(float(v)) for v in metrics.values())
+    assert 0.0 <= float(metrics["beta"]) <= 1.0
+    assert any(not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(new), jax.tree.leaves(params)))

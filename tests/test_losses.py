@@ -1,5 +1,7 @@
 """The paper's formulas against NumPy references and hand-computed cases."""
 
+from unittest import mock
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -174,10 +176,30 @@ class BetaRuleTest(chex.TestCase):
             td_off=jnp.asarray(np.concatenate([rng.normal(size=n - 2) * 1e6, [np.inf, -np.inf]]), jnp.float32),
             tau=jnp.float32(1e-3),
             constant=jnp.float32(0.25),
+            r_t=jnp.asarray(rng.normal(size=n) * 1e6, jnp.float32),
+            discount_t=jnp.float32(0.99),
+            q_t_value=jnp.asarray(rng.normal(size=(n, 3)) * 1e6, jnp.float32),
+            q_t_selector=jnp.asarray(rng.normal(size=(n, 3)) * 1e6, jnp.float32),
+            a_t=jnp.zeros((n,), jnp.int32),
         )
         for name, rule in losses.BETA_RULES.items():
             beta = jnp.broadcast_to(rule.fn(x), (n,))
             assert np.all(np.isfinite(beta)) and np.all((beta >= 0) & (beta <= 1)), name
+
+    def test_a_new_rule_reads_any_part_of_the_transition(self):
+        # A rule on the reward and max Q̂(s', ·) is one entry of BETA_RULES: the
+        # inputs already hold the whole transition.
+        rule = losses.BetaRule(lambda x: jnp.clip(jnp.abs(x.r_t) / (1.0 + jnp.max(x.q_t_value)), 0.0, 1.0), False, "test")
+        rules = {**losses.BETA_RULES, "reward_over_max": rule}
+        with mock.patch.object(losses, "BETA_RULES", rules):
+            weights = jnp.asarray([0.0] * (len(rules) - 1) + [1.0])
+            coefficients = losses.TargetCoefficients(0.0, weights, 0.0, 1.0)
+            q_t_value = jnp.asarray([0.5, 3.0])
+            _, beta = losses.adaptive_td_error(
+                jnp.asarray([1.0, 2.0]), 0, jnp.float32(-2.0), jnp.float32(0.9), q_t_value, jnp.asarray([0.0, 1.0]), 1,
+                coefficients,
+            )
+        np.testing.assert_allclose(beta, 2.0 / 4.0, rtol=1e-6)
 
     def test_td_error_rule(self):
         # δ_off = 2, τ = 0.5: β = tanh(2) either sign, 0 when the target equals Q.

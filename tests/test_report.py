@@ -106,7 +106,8 @@ def test_the_random_baseline_is_measured_once_then_read_from_the_cache(real_run,
 GOOD = 0.2  # window
 
 
-def synthetic_run(tmp_path, scores, *, points=10, schedule="episode", taus=(5.0,), random_episodes=4, name="run"):
+def synthetic_run(tmp_path, scores, *, points=10, schedule="episode", taus=(5.0,), random_episodes=4, name="run",
+                  **config_changes):
     """A run directory whose run (algorithm, tau, seed) has after-convergence score s.
 
     Each run has `points` evaluations: zeros, then 1e4 just before the window, then
@@ -119,6 +120,7 @@ def synthetic_run(tmp_path, scores, *, points=10, schedule="episode", taus=(5.0,
         name="synthetic", env="CartPole-v1", algorithms=algorithms, seeds=seeds, total_steps=10_000, tau=taus[0],
         tau_sweep=tuple(taus[1:]), eval_episodes=2,
         eval_every_episodes=10 if schedule == "episode" else 0, eval_every_steps=0 if schedule == "episode" else 1000,
+        **config_changes,
     )
     ev, ep, di = [], [], []
     run = 0
@@ -208,8 +210,18 @@ def test_without_vbdsqn_table3_and_tau_figure_are_skipped_with_notes(tmp_path):
     assert not (run_dir / "tables" / "table3.csv").exists()
     assert not (run_dir / "figures" / "tau_sensitivity.png").exists()
     text = (run_dir / "report.md").read_text()
-    assert "Table 3 (VBDSQN > DQN, VBDSQN > DSN) is skipped" in text
+    assert "The tested algorithm (VBDSQN, the config's `tested`) did not run, so Table 3 is skipped" in text
     assert "## Table 3" not in text
+
+
+def test_the_comparison_is_the_configs(tmp_path):
+    # `tested` and `baselines` decide Table 3: here DSN against DQN, with VBDSQN ignored.
+    run_dir = synthetic_run(tmp_path, {("dqn", None): Q, ("dsn", None): S, ("vbdsqn", 5.0): V},
+                            tested="dsn", baselines=("dqn",))
+    report.write_report(run_dir, random_episodes=4, reps=100)
+    table3 = pd.read_csv(run_dir / "tables" / "table3.csv")
+    assert list(table3.hypothesis) == ["DSN > DQN"]
+    assert "P(DSN > X)" in (run_dir / "report.md").read_text()
 
 
 def test_one_tau_skips_the_sensitivity_figure_with_a_note(tmp_path):

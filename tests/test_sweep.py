@@ -15,7 +15,8 @@ from vbdsqn_jax import checkpoint
 from vbdsqn_jax.config import load
 from vbdsqn_jax.devices import cpu_kind
 from vbdsqn_jax.rundir import load_tables
-from vbdsqn_jax.sweep import CHECKPOINT_FILE, STATUS_FILE, main
+from vbdsqn_jax.rundir import CHECKPOINT, STATUS
+from vbdsqn_jax.sweep import main
 
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE = ROOT / "configs" / "smoke.yaml"
@@ -33,7 +34,7 @@ def sweep_process(*args, **kwargs) -> subprocess.Popen:
 
 def status(run_dir: Path) -> dict:
     try:
-        return json.loads((run_dir / STATUS_FILE).read_text())
+        return json.loads((run_dir / STATUS).read_text())
     except (OSError, ValueError):
         return {}
 
@@ -171,7 +172,7 @@ def test_force_overwrites(tmp_path):
 
 def test_checkpoint_write_is_atomic(tmp_path, reference, monkeypatch):
     config = load(reference / "config.yaml")
-    path = reference / CHECKPOINT_FILE
+    path = reference / CHECKPOINT
     runner = checkpoint.restore(path, config)
     before = path.read_bytes()
 
@@ -190,7 +191,7 @@ def test_checkpoint_write_is_atomic(tmp_path, reference, monkeypatch):
 def test_checkpoint_from_another_config_is_refused(reference, tmp_path, capsys):
     other = load(reference / "config.yaml").replace(hidden=(8,))
     with pytest.raises(checkpoint.CheckpointError, match="does not match"):
-        checkpoint.restore(reference / CHECKPOINT_FILE, other)
+        checkpoint.restore(reference / CHECKPOINT, other)
 
 
 def test_a_diverging_run_is_named_and_marked_in_the_report(tmp_path, capsys):

@@ -9,7 +9,7 @@ import pandas as pd
 import pytest
 
 from vbdsqn_jax import ALGORITHMS, Config, envs, losses, run_experiment
-from vbdsqn_jax.agent import epsilon
+from vbdsqn_jax.agent import METRICS, epsilon
 from vbdsqn_jax.devices import DeviceError
 from vbdsqn_jax.experiment import Experiment
 from vbdsqn_jax.runs import make_hparams, run_specs
@@ -95,18 +95,20 @@ def test_state_and_metric_shapes_and_finiteness():
     chex.assert_shape(state.params["params"]["Dense_2"]["kernel"], (runs, 16, 2))
     chex.assert_shape(state.eval_slots.params["params"]["Dense_1"]["kernel"], (runs, cfg.eval_slots, 16, 16))
     state, metrics = exp.run_chunk(state)
-    chex.assert_shape(metrics.eval_returns, (runs, cfg.eval_slots, cfg.eval_episodes))
-    chex.assert_shape([metrics.eval_episode, metrics.eval_env_step, metrics.eval_flags], (runs, cfg.eval_slots))
-    chex.assert_shape([metrics.episode_returns, metrics.episode_lengths], (runs, cfg.episode_slots))
-    chex.assert_shape([metrics.eval_count, metrics.episode_count, metrics.updates], (runs,))
+    ev, ep, up = metrics["evaluations"], metrics["episodes"], metrics["updates"]
+    chex.assert_shape(ev["returns"], (runs, cfg.eval_slots, cfg.eval_episodes))
+    chex.assert_shape([ev["episode"], ev["env_step"], ev["flags"]], (runs, cfg.eval_slots))
+    chex.assert_shape([ep["return"], ep["length"], ep["end_step"]], (runs, cfg.episode_slots))
+    chex.assert_shape([ev["count"], ep["count"], *up.values()], (runs,))
+    assert set(up) == {"updates", *METRICS}
     chex.assert_tree_all_finite(state.params)
     chex.assert_tree_all_finite(state.opt_state)
-    assert np.all(np.isfinite(metrics.loss_sum))
+    assert np.all(np.isfinite(up["loss"]))
     steps = int(state.step[0])
     assert 0 < steps <= cfg.chunk_steps
     np.testing.assert_array_equal(state.step, steps)
     # updates start at `learning_starts` and then happen once per env step.
-    np.testing.assert_array_equal(metrics.updates, max(0, steps - cfg.learning_starts + 1))
+    np.testing.assert_array_equal(up["updates"], max(0, steps - cfg.learning_starts + 1))
 
 
 def test_target_network_copied_exactly_every_c_steps():
@@ -157,13 +159,13 @@ def test_truncation_bootstraps_and_termination_does_not():
     np.testing.assert_array_equal(buf.next_obs[inner], buf.obs[inner + 1])
     assert np.all(np.abs(buf.next_obs[ends[:-1]] - buf.obs[ends[:-1] + 1]).max(axis=1) > 1e-3)
     np.testing.assert_allclose(buf.next_obs[ends, 0], buf.obs[ends, 0] + 0.02 * buf.obs[ends, 1], atol=1e-6)
-    assert int(chunks[0].episode_count[0]) == 10
-    np.testing.assert_array_equal(chunks[0].episode_lengths[0, :10], 6)
+    assert int(chunks[0]["episodes"]["count"][0]) == 10
+    np.testing.assert_array_equal(chunks[0]["episodes"]["length"][0, :10], 6)
 
     # And CartPole's real terminations are stored as terminal (the TINY program).
     exp = Experiment(tiny(total_steps=200, chunk_steps=200, eval_every_episodes=0, eval_final=False))
     state, chunks = run_all(exp)
-    lengths = chunks[0].episode_lengths[0, : int(chunks[0].episode_count[0])]
+    lengths = chunks[0]["episodes"]["length"][0, : int(chunks[0]["episodes"]["count"][0])]
     assert lengths.max() < 1000
     np.testing.assert_array_equal(np.nonzero(np.asarray(state.buffer.terminated[0, :200]))[0] + 1, np.cumsum(lengths))
 
@@ -187,7 +189,7 @@ def test_different_seeds_differ():
     state, chunks = run_all(exp)
     # Each seed's first training episodes (over all chunks: a chunk may end inside one).
     first_returns = [
-        tuple(np.concatenate([c.episode_returns[r, : c.episode_count[r]] for c in chunks])[:2]) for r in range(3)
+        tuple(np.concatenate([c["episodes"]["return"][r, : c["episodes"]["count"][r]] for c in chunks])[:2]) for r in range(3)
     ]
     assert all(len(f) == 2 for f in first_returns) and len(set(first_returns)) == 3
     # A different root seed changes seed 0 too.
@@ -213,8 +215,8 @@ def test_vmapped_runs_equal_runs_trained_alone():
             i = next(s.index for s in specs if (s.algorithm, s.tau, s.seed) == (spec.algorithm, spec.tau, spec.seed))
             assert tree_equal(pick(state_all.params, i), pick(state_one.params, j)), (name, spec)
             for ca, co in zip(chunks_all, chunks_one, strict=True):
-                np.testing.assert_array_equal(ca.eval_returns[i], co.eval_returns[j])
-                np.testing.assert_array_equal(ca.episode_returns[i], co.episode_returns[j])
+                np.testing.assert_array_equal(ca["evaluations"]["returns"][i], co["evaluations"]["returns"][j])
+                np.testing.assert_array_equal(ca["episodes"]["return"][i], co["episodes"]["return"][j])
 
 
 def test_runs_split_over_devices():
@@ -317,7 +319,7 @@ def test_evaluation_waves_do_not_change_returns():
     slots = state.eval_slots.replace(
         params=params, count=counts, env_step=jnp.broadcast_to(jnp.arange(n_slots, dtype=jnp.int32) * 11, (runs, n_slots))
     )
-    evaluate = jax.jit(program._evaluate, static_argnums=3)
+    evaluate = jax.jit(program.evaluate, static_argnums=3)
     reference = np.asarray(evaluate(slots, state.eval_key, exp.hparams, 1))
     for wave in (None, 3, 7, runs * n_slots):  # 7 divides neither the jobs nor the used ones
         np.testing.assert_array_equal(np.asarray(evaluate(slots, state.eval_key, exp.hparams, wave)), reference)
@@ -339,3 +341,16 @@ def test_episode_cap_truncates_as_a_shorter_registered_cap_does():
     pd.testing.assert_frame_equal(episodes, registered.episodes())
     pd.testing.assert_frame_equal(capped.evaluations(), registered.evaluations())
     assert (capped.evaluations().eval_return == 6).all()
+
+
+def test_a_flat_discrete_gymnax_env_is_one_register_call():
+    """Adding an environment: any gymnax env with a flat observation and discrete
+    actions trains, evaluates and reports after one `envs.register`."""
+    if "Acrobot-v1" not in envs.names():
+        envs.register("Acrobot-v1", lambda: gymnax.make("Acrobot-v1"))
+    results = run_experiment(tiny(env="Acrobot-v1", algorithms=("vbdsqn",), seeds=1, eval_every_episodes=0,
+                                  eval_every_steps=150, episode_cap=100), progress=False)
+    ev = results.evaluations()
+    assert set(ev.schedule) == {"step", "final"} and np.isfinite(ev.eval_return).all()
+    assert (ev.eval_return >= -100).all() and (results.episodes().length <= 100).all()
+    assert np.isfinite(results.diagnostics()[list(METRICS)].to_numpy()).all()

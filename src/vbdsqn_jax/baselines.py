@@ -11,31 +11,26 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from vbdsqn_jax import envs
+from vbdsqn_jax import envs, rollout
 
 
 @functools.lru_cache(maxsize=None)
 def _rollouts(env_name: str, episodes: int, episode_cap: int | None):
-    """Compiled `key -> [episodes]` returns of the uniform random policy."""
+    """Compiled `key -> [episodes]` returns of the uniform random policy: the
+    evaluation rollout (`rollout.returns`) with ε = 1, so every action is uniform."""
     env, params = envs.make(env_name, episode_cap)
     num_actions = env.action_space(params).n
 
-    def one_episode(key: jax.Array) -> jax.Array:
-        reset_key, key = jax.random.split(key)
-        _, state = env.reset(reset_key, params)
+    def uniform(_, obs):  # Q-values that are never read: with ε = 1 every action is a uniform draw
+        return jnp.zeros((*obs.shape[:-1], num_actions), jnp.float32)
 
-        def body(carry):
-            state, key, ret, alive = carry
-            key, k_act, k_env = jax.random.split(key, 3)
-            action = jax.random.randint(k_act, (), 0, num_actions)
-            _, state, reward, terminated, truncated, _ = env.step(k_env, state, action, params)
-            return state, key, ret + reward, ~(terminated | truncated)
+    def play(key):
+        k_play, k_reset = jax.random.split(key)
+        out = rollout.returns(uniform, jnp.zeros((1,)), env, params, k_play[None], k_reset[None], episodes,
+                              jnp.ones((1,), jnp.float32), capacity=rollout.lane_capacity(env, episodes))
+        return out[0]
 
-        # Every registered env has a time limit, so the loop ends.
-        carry = (state, key, jnp.zeros((), jnp.float32), jnp.ones((), bool))
-        return jax.lax.while_loop(lambda c: c[3], body, carry)[2]
-
-    return jax.jit(lambda key: jax.vmap(one_episode)(jax.random.split(key, episodes)))
+    return jax.jit(play)
 
 
 def random_policy_returns(
@@ -44,8 +39,8 @@ def random_policy_returns(
     """Returns of `episodes` episodes of the uniformly random policy in `env_name`.
 
     The env comes from `vbdsqn_jax.envs.make`, so its episode cap is the one the
-    agents train under (CartPole-v1: 1000 steps). Episodes are vmapped, each a
-    `lax.while_loop` to its end; one compile per (env, episodes).
+    agents train under (CartPole-v1: 1000 steps). The episodes are played by the
+    evaluation's own rollout (`rollout.returns`); one compile per (env, episodes).
 
     Args:
       env_name: a registered environment name.

@@ -12,7 +12,6 @@ what was edited since.
 from __future__ import annotations
 
 import os
-import secrets
 import zipfile
 from pathlib import Path
 
@@ -24,6 +23,7 @@ import numpy as np
 
 from vbdsqn_jax.config import Config
 from vbdsqn_jax.results import Records
+from vbdsqn_jax.rundir import atomic_write
 from vbdsqn_jax.run import Runner
 from vbdsqn_jax.experiment import Experiment
 
@@ -75,19 +75,12 @@ def save(path: str | Path, runner: Runner) -> None:
     # Env steps of all runs together: the same in every process's file at the same chunk.
     arrays["meta/progress"] = np.asarray(int(runner.env_steps.sum()), np.int64)
     arrays["meta/config"] = np.asarray(yaml.safe_dump(runner.config.to_dict(), sort_keys=False))
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}")
-    try:
-        with open(tmp, "wb") as f:
+
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as f:  # a file object: np.savez would append ".npz" to the name
             np.savez(f, **arrays)
-            f.flush()
-            os.fsync(f.fileno())
-        if path.exists():
-            os.replace(path, previous(path))
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    _fsync_dir(path.parent)
+
+    atomic_write(path, write, durable=True, previous=previous(path))
 
 
 # What reading a truncated, empty or foreign file raises.
@@ -123,19 +116,6 @@ def saved_config(path: str | Path) -> dict | None:
     checkpoint from before configs were stored in it."""
     text = _read(Path(path), ("meta/config",)).get("meta/config")
     return None if text is None else yaml.safe_load(str(text))
-
-
-def _fsync_dir(directory: Path) -> None:
-    try:
-        fd = os.open(directory, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
 
 
 def restore(path: str | Path, config: Config) -> Runner:

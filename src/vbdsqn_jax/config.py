@@ -87,6 +87,11 @@ class Config:
     seeds: int = 10
     seed: int = 0
     total_steps: int = 100_000
+    # An episode budget: each run trains until it has completed this many training
+    # episodes (then it stops stepping and learning), with `total_steps` as a cap.
+    # null: the step budget alone. With it, `eps_decay_steps` must be stated (ε's
+    # schedule is fixed in advance; docs/readings.md).
+    total_episodes: int | None = None
     # Steps after which an episode is truncated (and bootstrapped); null keeps the
     # env's registered cap (CartPole-v1 1000, the paper's Δ; MountainCar-v0 200;
     # LunarLander 1000). Evaluation and the random-policy baseline use it too.
@@ -134,9 +139,20 @@ class Config:
     # config because XLA:CPU rounds the last bits differently per layout: the same
     # config with the same `devices` gives bit-identical results.
     devices: int = 0
+    # The report's comparison (the paper's: VBDSQN against DQN and DSN): Table 3's
+    # hypotheses "tested > baseline", the probability of improvement, and the τ
+    # figure and table (of `tested`, when it uses τ).
+    tested: str = "vbdsqn"
+    baselines: tuple[str, ...] = ("dqn", "dsn")
 
     def __post_init__(self) -> None:
         validate(self, _SOURCE.get())
+
+    @property
+    def episode_budget(self) -> bool:
+        """Whether runs stop at `total_episodes` training episodes (static: the
+        program masks finished runs only when it is on)."""
+        return self.total_episodes is not None
 
     @property
     def decay_steps(self) -> int:
@@ -164,7 +180,8 @@ KEY_HELP: dict[str, str] = {
     "algorithms": "the algorithms to train, each with every seed (and every τ for τ-using ones)",
     "seeds": "runs per algorithm and τ value",
     "seed": "the root seed; run seeds are 0..seeds-1 under it",
-    "total_steps": "env steps per run",
+    "total_steps": "env steps per run (with total_episodes: the most a run may take)",
+    "total_episodes": "training episodes per run; a run that has them stops (null: total_steps alone)",
     "episode_cap": "steps after which an episode is truncated (null: the env's registered cap)",
     "hidden": "hidden layer widths of the Q-network",
     "init": "dense-layer initialisation: tensorflow (Glorot-uniform), flax (LeCun-normal) or torch",
@@ -196,6 +213,8 @@ KEY_HELP: dict[str, str] = {
     "matmul_dtype": "matmul precision: float32 or bfloat16",
     "backend": "LunarLander's step: auto, native (C++ through XLA FFI, CPU) or jax",
     "devices": "XLA devices the runs are split over (0: every local device)",
+    "tested": "the algorithm the report tests against the baselines (Table 3, probability of improvement)",
+    "baselines": "the algorithms the tested one is compared with",
 }
 
 
@@ -254,6 +273,10 @@ def validate(config: Config, source: str = "config") -> None:
     need(c.seeds >= 1, "seeds", "at least 1")
     need(c.seed >= 0, "seed", "a non-negative integer")
     need(c.total_steps >= 1, "total_steps", "at least 1")
+    need(c.total_episodes is None or c.total_episodes >= 1, "total_episodes", "at least 1, or null for the step budget alone")
+    if c.total_episodes is not None and c.eps_decay_steps is None:
+        _fail(source, "`total_episodes` is set, so ε cannot decay over total_steps (a cap, not the run's length); "
+                      "set `eps_decay_steps` to the env steps ε decays over, e.g. 1000000.")
     need(c.episode_cap is None or c.episode_cap >= 1, "episode_cap", "at least 1, or null for the env's own cap")
     need(all(h >= 1 for h in c.hidden), "hidden", "a list of positive layer widths")
     need(c.lr > 0 and math.isfinite(c.lr), "lr", "a positive number")
@@ -286,6 +309,13 @@ def validate(config: Config, source: str = "config") -> None:
     need(c.clip in CLIPS, "clip", f"one of {', '.join(CLIPS)}")
     need(c.backend in envs.BACKENDS, "backend", f"one of {', '.join(envs.BACKENDS)}")
     need(c.devices >= 0, "devices", "a non-negative integer (0 = every local device)")
+    if c.tested not in ALGORITHMS:
+        _fail(source, f"unknown algorithm {show(c.tested)} in `tested`; valid algorithms are: {', '.join(ALGORITHMS)}.")
+    for name in c.baselines:
+        if name not in ALGORITHMS:
+            _fail(source, f"unknown algorithm {show(name)} in `baselines`; valid algorithms are: {', '.join(ALGORITHMS)}.")
+        if name == c.tested:
+            _fail(source, f"`baselines` lists {show(name)}, the `tested` algorithm; list the algorithms it is compared with.")
 
 
 def evaluates(config: Config) -> bool:

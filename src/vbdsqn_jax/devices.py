@@ -77,6 +77,14 @@ def use_unrolled_threefry(unrolled: bool = True) -> bool:
     return True
 
 
+def with_devices(config):
+    """Creates the CPU devices a `Config` asks for (0: one per core) before JAX runs
+    anything, and returns the config with the count recorded, so a resumed or
+    repeated run splits its runs the same way and reproduces the same bits."""
+    count = use_cpu_cores(config.devices or None)
+    return config if config.devices else config.replace(devices=count)
+
+
 def resolve_devices(requested: int) -> int:
     """Devices to split the runs axis over: `requested`, or every device for 0 (with
     `jax.distributed`, the devices of every process)."""
@@ -94,8 +102,9 @@ def resolve_devices(requested: int) -> int:
 
 @functools.lru_cache(maxsize=None)
 def split_runs(init: Callable, run_chunk: Callable, devices: tuple) -> tuple[Callable, Callable, NamedSharding]:
-    """`init(hparams)` and `run_chunk(state, hparams, chunk_steps)`, jitted with the
-    runs axis (the leading axis of state and hparams) split over `devices`.
+    """`init(hparams)` and `run_chunk(state, hparams, budget, chunk_steps)`, jitted with
+    the runs axis (the leading axis of state and hparams) split over `devices`; the
+    budget and chunk_steps (scalars) are replicated.
 
     Each device trains its block of runs with its own while loop: runs never talk
     to each other, so no collective is needed, and a device whose block needs an
@@ -108,7 +117,7 @@ def split_runs(init: Callable, run_chunk: Callable, devices: tuple) -> tuple[Cal
     sharded_init = jax.jit(jax.shard_map(init, mesh=mesh, in_specs=(runs,), out_specs=runs, check_vma=False))
     sharded_chunk = jax.jit(
         jax.shard_map(
-            run_chunk, mesh=mesh, in_specs=(runs, runs, PartitionSpec()), out_specs=(runs, runs), check_vma=False
+            run_chunk, mesh=mesh, in_specs=(runs, runs, PartitionSpec(), PartitionSpec()), out_specs=(runs, runs), check_vma=False
         ),
         donate_argnums=0,
     )

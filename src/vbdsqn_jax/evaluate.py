@@ -7,6 +7,8 @@ the gymnasium environment that environment reproduces (CartPole-v1 and MountainC
 with our episode caps, LunarLander on gymnasium's Box2D `LunarLander-v3`). Both
 scores of each run go to `RUN_DIR/rescored.csv`; the printed table compares them per
 algorithm and τ with a paired t-test over runs: the same networks, two simulators.
+The JAX side is the trainer's own evaluation: by default each run's own keys, so it
+replays the run's final in-training evaluation exactly.
 
     python -m vbdsqn_jax.evaluate docs/results/lunar-paper --gymnasium
 """
@@ -14,6 +16,7 @@ algorithm and τ with a paired t-test over runs: the same networks, two simulato
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from pathlib import Path
 from typing import Sequence
@@ -25,16 +28,16 @@ import pandas as pd
 from scipy import stats as scipy_stats
 from tabulate import tabulate
 
-from vbdsqn_jax import envs, lanes
+from vbdsqn_jax import envs
 from vbdsqn_jax.config import ALGORITHMS, Config, ConfigError, load
-from vbdsqn_jax.rundir import CONFIG, RunDirError, load_policies
-from vbdsqn_jax.agent import epsilon_greedy
-from vbdsqn_jax.runs import run_specs
+from vbdsqn_jax.devices import with_devices
+from vbdsqn_jax.rundir import CONFIG, RESCORED, RunDirError, load_policies
+from vbdsqn_jax.runs import make_hparams, run_specs
+from vbdsqn_jax.schedule import EVAL_FINAL, EvalSlots
+from vbdsqn_jax.train import Program, Static, run_keys
 
-Layers = list[tuple[np.ndarray, np.ndarray]]  # (kernel [run, in, out], bias [run, out])
 GYMNASIUM_IDS = {"CartPole-v1": "CartPole-v1", "MountainCar-v0": "MountainCar-v0",
                  "LunarLander-v2": "LunarLander-v3", "LunarLander-v3": "LunarLander-v3"}
-RESCORED = "rescored.csv"
 EXIT_USAGE = 2
 
 
@@ -42,55 +45,43 @@ class UsageError(Exception):
     """A mistake on the command line; the message is one sentence."""
 
 
-def _q_values(layers, obs):
-    """The Q-network's forward pass: layers [(kernel [in, out], bias [out])], obs
-    [..., in] -> [..., A] (ReLU between layers, as `networks.QNetwork`)."""
-    x = obs
-    for i, (kernel, bias) in enumerate(layers):
-        x = x @ kernel + bias
-        if i < len(layers) - 1:
-            x = jnp.maximum(x, 0) if isinstance(x, jax.Array) else np.maximum(x, 0)
-    return x
+def _program(config: Config, episodes: int) -> Program:
+    """The run's program, shaped for one snapshot per run and `episodes` episodes."""
+    return Program(dataclasses.replace(Static.from_config(config), eval_episodes=episodes, eval_slots=1))
 
 
-def jax_returns(config: Config, layers: Layers, episodes: int, seed: int = 0) -> np.ndarray:
-    """Returns f32 [run, episodes] of the policies in our JAX environment.
+def jax_returns(config: Config, params, episodes: int, seed: int | None = None) -> np.ndarray:
+    """Returns f32 [run, episodes] of the runs' policies in our JAX environment.
 
-    All runs' episodes are one pool of lanes; only running episodes step the env.
+    params: the runs' Q-network parameters (leaves [run, ...], as `load_policies`).
+    The episodes are played by the trainer's own evaluation (`Program.evaluate`, one
+    snapshot per run taken at the final env step) with each run's evaluation policy.
+    With `seed` None they use each run's own evaluation keys, so with `episodes`
+    equal to the config's `eval_episodes` they are the episodes of the run's final
+    in-training evaluation, bit for bit; an integer seed plays fresh episodes.
     """
-    env, env_params = envs.make(config.env, config.episode_cap, config.backend)
-    n_runs = layers[0][0].shape[0]
-    n = n_runs * episodes
-    eps = config.eval_epsilon
-    jlayers = [(jnp.asarray(k), jnp.asarray(b)) for k, b in layers]
-
-    @jax.jit
-    def play(key):
-        k_reset, key = jax.random.split(key)
-        obs, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_reset, n), env_params)
-
-        def step(k, s, a):
-            obs, s, r, term, trunc, _ = env.step(k, s, a, env_params)
-            return obs, s, r.astype(jnp.float32), term | trunc
-
-        def body(carry):
-            obs, state, key, alive, ret = carry
-            key, k_act, k_env = jax.random.split(key, 3)
-            q = jax.vmap(_q_values)(jlayers, obs.reshape(n_runs, episodes, -1).astype(jnp.float32))
-            action = epsilon_greedy(k_act, q.reshape(n, -1), eps)
-            stay = (obs, state, jnp.zeros((n,), jnp.float32), ~alive)
-            obs, state, r, done = lanes.where_lanes(alive, step, (jax.random.split(k_env, n), state, action), stay)
-            return obs, state, key, alive & ~done, ret + jnp.where(alive, r, 0.0)
-
-        carry = (obs, state, key, jnp.ones((n,), bool), jnp.zeros((n,), jnp.float32))
-        return jax.lax.while_loop(lambda c: jnp.any(c[3]), body, carry)[4]
-
-    return np.asarray(play(jax.random.key(seed))).reshape(n_runs, episodes)
+    program = _program(config, episodes)
+    runs = run_specs(config)
+    hparams = make_hparams(config, runs)
+    n = len(runs)
+    if seed is None:
+        eval_key = jax.vmap(lambda hp: run_keys(hp)[3])(hparams)
+    else:
+        eval_key = jax.vmap(jax.random.fold_in, in_axes=(None, 0))(jax.random.key(seed), jnp.arange(n))
+    slots = EvalSlots(
+        params=jax.tree.map(lambda p: jnp.asarray(p)[:, None], params),
+        episode=jnp.zeros((n, 1), jnp.int32),
+        env_step=jnp.full((n, 1), config.total_steps, jnp.int32),
+        flags=jnp.full((n, 1), EVAL_FINAL, jnp.int32),
+        count=jnp.ones((n,), jnp.int32),
+    )
+    return np.asarray(jax.jit(program.evaluate)(slots, eval_key, hparams))[:, 0]
 
 
-def gymnasium_returns(config: Config, layers: Layers, episodes: int, seed: int = 0) -> np.ndarray:
-    """Returns f64 [run, episodes] of the policies in gymnasium's environment, with our
-    episode cap. Episode e of run r is seeded seed + r * episodes + e."""
+def gymnasium_returns(config: Config, params, episodes: int, seed: int = 0) -> np.ndarray:
+    """Returns f64 [run, episodes] of the runs' policies (params leaves [run, ...]) in
+    gymnasium's environment, with our episode cap. Episode e of run r is seeded
+    seed + r * episodes + e; the Q-values come from the same network as in training."""
     try:
         import gymnasium
     except ImportError:
@@ -100,19 +91,20 @@ def gymnasium_returns(config: Config, layers: Layers, episodes: int, seed: int =
         raise UsageError(f"{config.env} has no gymnasium counterpart; gymnasium scoring knows {', '.join(GYMNASIUM_IDS)}")
     _, env_params = envs.make(config.env, config.episode_cap)
     cap = int(env_params.max_steps_in_episode)
+    q_values = jax.jit(_program(config, episodes).agent.q_values)
     vec = gymnasium.vector.SyncVectorEnv(
         [lambda: gymnasium.make(env_id, max_episode_steps=cap) for _ in range(episodes)]
     )
     rng = np.random.default_rng(seed)
-    n_runs = layers[0][0].shape[0]
+    n_runs = jax.tree.leaves(params)[0].shape[0]
     out = np.zeros((n_runs, episodes))
     try:
         for run in range(n_runs):
-            net = [(k[run], b[run]) for k, b in layers]
+            net = jax.tree.map(lambda p: jnp.asarray(p[run]), params)
             obs, _ = vec.reset(seed=[seed + run * episodes + e for e in range(episodes)])
             alive = np.ones(episodes, bool)
             while alive.any():
-                q = _q_values(net, np.asarray(obs, np.float32))
+                q = np.asarray(q_values(net, jnp.asarray(obs, jnp.float32)))
                 explore = rng.random(episodes) < config.eval_epsilon
                 action = np.where(explore, rng.integers(0, q.shape[-1], episodes), q.argmax(-1))
                 obs, reward, terminated, truncated, _ = vec.step(action)
@@ -123,21 +115,23 @@ def gymnasium_returns(config: Config, layers: Layers, episodes: int, seed: int =
     return out
 
 
-def _policies(run_dir: Path, config: Config) -> Layers:
-    layers = load_policies(run_dir)
-    if layers is not None:
-        return layers
+def _policies(run_dir: Path, config: Config):
+    params = load_policies(run_dir)
+    if params is not None:
+        return params
     ckpt = run_dir / "checkpoint.npz"
     if not ckpt.is_file():
         raise UsageError(f"{run_dir} has neither policies.npz nor checkpoint.npz, so there are no networks to score")
     from vbdsqn_jax import checkpoint
-    from vbdsqn_jax.sweep import _with_devices, final_policies
 
-    return final_policies(checkpoint.restore(ckpt, _with_devices(config)))
+    return checkpoint.restore(ckpt, with_devices(config)).final_params()
 
 
-def rescore(run_dir: Path, episodes: int, gymnasium: bool, seed: int = 0) -> pd.DataFrame:
-    """One row per run: its identity and the mean / std return in each environment."""
+def rescore(run_dir: Path, episodes: int | None, gymnasium: bool, seed: int | None = None) -> pd.DataFrame:
+    """One row per run: its identity and the mean / std return in each environment.
+
+    episodes None: the run's eval_episodes. seed None: the JAX side plays each run's
+    own evaluation episodes (`jax_returns`) and gymnasium's are seeded from 0."""
     if not (run_dir / CONFIG).is_file():
         raise UsageError(f"{run_dir} is not a run directory (it has no {CONFIG})")
     config = load(run_dir / CONFIG)
@@ -145,10 +139,12 @@ def rescore(run_dir: Path, episodes: int, gymnasium: bool, seed: int = 0) -> pd.
         envs.resolve_backend(config.env, config.backend)
     except ValueError as err:
         raise UsageError(f"{run_dir / CONFIG} asks for it: {err}") from None
-    layers = _policies(run_dir, config)
+    episodes = config.eval_episodes if episodes is None else episodes
+    params = _policies(run_dir, config)
     runs = run_specs(config)
-    if len(runs) != layers[0][0].shape[0]:
-        raise UsageError(f"{run_dir}: policies.npz holds {layers[0][0].shape[0]} networks but the config has {len(runs)} runs")
+    held = jax.tree.leaves(params)[0].shape[0]
+    if len(runs) != held:
+        raise UsageError(f"{run_dir}: policies.npz holds {held} networks but the config has {len(runs)} runs")
     table = pd.DataFrame({
         "run": [r.index for r in runs],
         "algorithm": [r.algorithm for r in runs],
@@ -157,10 +153,10 @@ def rescore(run_dir: Path, episodes: int, gymnasium: bool, seed: int = 0) -> pd.
         "seed": [r.seed for r in runs],
         "episodes": episodes,
     })
-    ours = jax_returns(config, layers, episodes, seed)
+    ours = jax_returns(config, params, episodes, seed)
     table["jax_mean"], table["jax_std"] = ours.mean(1), ours.std(1)
     if gymnasium:
-        theirs = gymnasium_returns(config, layers, episodes, seed)
+        theirs = gymnasium_returns(config, params, episodes, 0 if seed is None else seed)
         table["gymnasium_mean"], table["gymnasium_std"] = theirs.mean(1), theirs.std(1)
     return table
 
@@ -187,16 +183,20 @@ def summary(table: pd.DataFrame) -> str:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m vbdsqn_jax.evaluate", description=__doc__.split("\n\n")[0])
     p.add_argument("run_dir", help="a run directory written by the sweep")
-    p.add_argument("--episodes", type=int, default=50, help="episodes per run and environment (default 50)")
+    p.add_argument("--episodes", type=int, default=None,
+                   help="episodes per run and environment (default: the run's eval_episodes)")
     p.add_argument("--gymnasium", action="store_true", help="also score in the gymnasium environment")
-    p.add_argument("--seed", type=int, default=0, help="seed of the evaluation episodes (default 0)")
+    p.add_argument("--seed", type=int, default=None,
+                   help="seed of fresh evaluation episodes (default: each run's own evaluation keys, so the JAX side "
+                        "replays the run's final in-training evaluation when --episodes is its eval_episodes; "
+                        "gymnasium's episodes are seeded from 0)")
     return p
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        if args.episodes < 1:
+        if args.episodes is not None and args.episodes < 1:
             raise UsageError(f"--episodes is {args.episodes}, but it must be at least 1")
         run_dir = Path(args.run_dir)
         table = rescore(run_dir, args.episodes, args.gymnasium, args.seed)
@@ -204,7 +204,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return EXIT_USAGE
     table.to_csv(run_dir / RESCORED, index=False)
-    print(f"{run_dir}: final networks, {args.episodes} episodes per run and environment")
+    print(f"{run_dir}: final networks, {int(table.episodes.iloc[0])} episodes per run and environment")
     print(summary(table))
     print(f"per run: {run_dir / RESCORED}")
     return 0

@@ -11,7 +11,7 @@ import numpy as np
 
 from vbdsqn_jax.config import Config
 from vbdsqn_jax.devices import resolve_devices, split_runs, to_host
-from vbdsqn_jax.runs import make_hparams, run_specs
+from vbdsqn_jax.runs import make_budget, make_hparams, run_specs
 from vbdsqn_jax.state import ChunkMetrics, TrainState
 from vbdsqn_jax.train import Program, Static, compiled_init, compiled_run_chunk
 
@@ -27,8 +27,12 @@ class Experiment:
       config: the Config.
       runs: one RunSpec per (real) run, in the order of the [run] axis.
       hparams: HParams with leaves [padded runs].
+      budget: the Budget every run shares (total_steps, learning_starts).
       program: the Program (env, network and the pure step functions).
       num_devices: devices the runs axis is split over.
+      init_fn, chunk_fn: the compiled `Program.init(hparams)` and
+        `Program.run_chunk(state, hparams, budget, chunk_steps)`, placed on those
+        devices (for callers that pass their own hparams, e.g. profilers).
     """
 
     def __init__(self, config: Config):
@@ -41,13 +45,14 @@ class Experiment:
         hparams = make_hparams(config, specs)
         if self.num_devices > 1:
             devices = tuple(jax.devices()[: self.num_devices])
-            self._init, self._chunk, self.sharding = split_runs(self.program.init, self.program.run_chunk, devices)
+            self.init_fn, self.chunk_fn, self.sharding = split_runs(self.program.init, self.program.run_chunk, devices)
             hparams = jax.device_put(hparams, self.sharding)
         else:
-            self._init = functools.partial(compiled_init, self.program)
-            self._chunk = functools.partial(compiled_run_chunk, self.program)
+            self.init_fn = functools.partial(compiled_init, self.program)
+            self.chunk_fn = functools.partial(compiled_run_chunk, self.program)
             self.sharding = None
         self.hparams = hparams
+        self.budget = make_budget(config)
 
     @property
     def num_runs(self) -> int:
@@ -55,7 +60,7 @@ class Experiment:
 
     def init(self) -> TrainState:
         """The initial TrainState of every run (leaves [run, ...])."""
-        return self._init(self.hparams)
+        return self.init_fn(self.hparams)
 
     def place(self, state: TrainState) -> TrainState:
         """Puts a state (e.g. read from a checkpoint) where `run_chunk` expects it."""
@@ -68,20 +73,32 @@ class Experiment:
         (on several devices, per device). The input state is donated (its memory is
         reused): do not use it again.
         """
-        return self._chunk(state, self.hparams, jnp.int32(self.config.chunk_steps))
+        return self.chunk_fn(state, self.hparams, self.budget, jnp.int32(self.config.chunk_steps))
 
     def lower(self, state: TrainState):
         """`run_chunk` lowered for `state`; `.compile()` it to time compilation. The
-        compiled function takes `(state, hparams, chunk_steps)`."""
-        args = (state, self.hparams, jnp.int32(self.config.chunk_steps))
+        compiled function takes `(state, hparams, budget, chunk_steps)`."""
+        args = (state, self.hparams, self.budget, jnp.int32(self.config.chunk_steps))
         if self.sharding is None:
             return compiled_run_chunk.lower(self.program, *args)
-        return self._chunk.lower(*args)
+        return self.chunk_fn.lower(*args)
 
     def env_steps(self, state: TrainState) -> np.ndarray:
         """[run] env steps done by each (real) run."""
         return np.asarray(to_host(state.step))[: self.num_runs]
 
+    def episodes(self, state: TrainState) -> np.ndarray:
+        """[run] training episodes completed by each (real) run."""
+        return np.asarray(to_host(state.episodes))[: self.num_runs]
+
+    def finished(self, env_steps: np.ndarray, episodes: np.ndarray) -> np.ndarray:
+        """bool [run]: the runs that have their budget (`total_steps`, or with an
+        episode budget `total_episodes` or the step cap)."""
+        done = env_steps >= self.config.total_steps
+        if self.config.episode_budget:
+            done |= episodes >= self.config.total_episodes
+        return done
+
     def done(self, state: TrainState) -> bool:
-        """Whether every run has reached `total_steps`."""
-        return int(self.env_steps(state).min()) >= self.config.total_steps
+        """Whether every run has its budget."""
+        return bool(self.finished(self.env_steps(state), self.episodes(state)).all())

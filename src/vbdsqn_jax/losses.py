@@ -211,13 +211,18 @@ def mixed_td_error(
 
 
 class BetaInputs(NamedTuple):
-    """What a β rule may look at, for one transition (all shape [], no gradient).
+    """What a β rule may look at, for one transition (no gradient in any of it).
 
-    q_taken: Q(s_j, a_j; θ).  q_next: Q(s_{j+1}, a_{j+1}; θ), the online network's
-    value of the Sarsa action; q_next_target: the target network's, Q̂(s_{j+1}, a_{j+1}).
-    td_off: y_off − Q(s_j, a_j), the off-policy TD error.
-    tau: the run's τ.  constant: the run's constant β (`fixed_beta`, or the
-    algorithm's own).
+    The whole transition, so a new rule reads what it needs without a change here:
+      r_t [], discount_t [], a_t [] (the Sarsa action a_{j+1});
+      q_t_value [A]: the target network at s_{j+1}, Q̂(s_{j+1}, ·);
+      q_t_selector [A]: the online network at s_{j+1}, Q(s_{j+1}, ·).
+    And what the paper's rules use, precomputed (shape []):
+      q_taken: Q(s_j, a_j; θ).  q_next: Q(s_{j+1}, a_{j+1}; θ), the online network's
+      value of the Sarsa action; q_next_target: the target network's, Q̂(s_{j+1}, a_{j+1}).
+      td_off: y_off − Q(s_j, a_j), the off-policy TD error.
+      tau: the run's τ.  constant: the run's constant β (`fixed_beta`, or the
+      algorithm's own).
     """
 
     q_taken: Array
@@ -226,6 +231,11 @@ class BetaInputs(NamedTuple):
     td_off: Array
     tau: Array
     constant: Array
+    r_t: Array
+    discount_t: Array
+    q_t_value: Array
+    q_t_selector: Array
+    a_t: Array
 
 
 @dataclasses.dataclass(frozen=True)
@@ -321,6 +331,11 @@ def adaptive_td_error(
         td_off=jax.lax.stop_gradient(y_off - q_taken),
         tau=c.tau,
         constant=c.beta_constant,
+        r_t=r_t,
+        discount_t=discount_t,
+        q_t_value=jax.lax.stop_gradient(q_t_value),
+        q_t_selector=jax.lax.stop_gradient(q_t_selector),
+        a_t=a_t,
     )
     chex.assert_shape(c.beta_weights, (len(BETA_RULES),))
     rules = [rule.fn(inputs) for rule in BETA_RULES.values()]

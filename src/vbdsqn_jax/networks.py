@@ -88,6 +88,20 @@ def _accumulate_in_float32(lhs, rhs, dimension_numbers, precision=None, preferre
 # One forward pass for Q(s; θ) and Q(s'; θ), backward only through Q(s; θ).
 
 
+def q_pair(network: nn.Module, params, obs: jax.Array, next_obs: jax.Array):
+    """`(Q(obs; θ), stop_gradient(Q(next_obs; θ)))` of any flax Q-network.
+
+    obs, next_obs: [B, obs_dim] -> two arrays [B, A]. The update needs both (the
+    second selects the double / Sarsa actions and carries no gradient). For a
+    `QNetwork` they come from one fused pass over both batches (`online_pair`, an
+    optimisation tested equal to `jax.grad` of two `network.apply` calls); any other
+    module takes this generic path: two applies.
+    """
+    if isinstance(network, QNetwork):
+        return online_pair(params, obs, next_obs, network.matmul_dtype)
+    return network.apply(params, obs), jax.lax.stop_gradient(network.apply(params, next_obs))
+
+
 def dense_layers(params) -> list[tuple[jax.Array, jax.Array]]:
     """The (kernel [in, out], bias [out]) pairs of a QNetwork's params, input layer first."""
     p = params["params"]

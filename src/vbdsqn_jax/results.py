@@ -6,76 +6,83 @@ episodes), so the arrays are padded: NaN for returns, -1 for indices.
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Sequence
 
 import numpy as np
 import pandas as pd
 
+from vbdsqn_jax.agent import METRICS
 from vbdsqn_jax.config import ALGORITHMS, Config
 from vbdsqn_jax.runs import RunSpec
-from vbdsqn_jax.state import EVAL_BY_EPISODE, EVAL_BY_STEP, EVAL_FINAL, ChunkMetrics
+from vbdsqn_jax.schedule import SCHEDULES
+from vbdsqn_jax.state import ChunkMetrics
 
-SCHEDULES = {EVAL_BY_EPISODE: "episode", EVAL_BY_STEP: "step", EVAL_FINAL: "final"}
+# The columns each record table keeps (besides its "run" column), by the names the
+# compiled chunk gives them. "updates" holds the agent's metrics, averaged over the
+# chunk's updates: one column per name of `agent.METRICS`.
+RECORD_COLUMNS = {
+    "evaluations": ("episode", "env_step", "flags", "returns"),
+    "episodes": ("return", "length", "end_step"),
+    "updates": ("env_step", "updates", *METRICS),
+}
+# Record names of checkpoints written before the records were keyed by table.
+_LEGACY_NAMES = {
+    "eval_run": "evaluations/run", "eval_episode": "evaluations/episode", "eval_env_step": "evaluations/env_step",
+    "eval_flags": "evaluations/flags", "eval_returns": "evaluations/returns", "ep_run": "episodes/run",
+    "ep_return": "episodes/return", "ep_length": "episodes/length", "ep_end_step": "episodes/end_step",
+    "diag_run": "updates/run", "diag_env_step": "updates/env_step", "diag_updates": "updates/updates",
+    "diag_loss": "updates/loss", "diag_beta": "updates/beta", "diag_q": "updates/q",
+}
 
 
-@dataclasses.dataclass
 class Records:
-    """Flat records, one entry per evaluation point / training episode / chunk and run."""
+    """Flat records gathered chunk by chunk: per table ("evaluations", "episodes",
+    "updates"), one list per column, one entry per evaluation point / training
+    episode / chunk and run. `records["evaluations"]["returns"]` holds arrays
+    [eval_episodes]."""
 
-    eval_run: list = dataclasses.field(default_factory=list)
-    eval_episode: list = dataclasses.field(default_factory=list)
-    eval_env_step: list = dataclasses.field(default_factory=list)
-    eval_flags: list = dataclasses.field(default_factory=list)
-    eval_returns: list = dataclasses.field(default_factory=list)  # each [eval_episodes]
-    ep_run: list = dataclasses.field(default_factory=list)
-    ep_return: list = dataclasses.field(default_factory=list)
-    ep_length: list = dataclasses.field(default_factory=list)
-    ep_end_step: list = dataclasses.field(default_factory=list)
-    diag_run: list = dataclasses.field(default_factory=list)
-    diag_env_step: list = dataclasses.field(default_factory=list)
-    diag_updates: list = dataclasses.field(default_factory=list)
-    diag_loss: list = dataclasses.field(default_factory=list)
-    diag_beta: list = dataclasses.field(default_factory=list)
-    diag_q: list = dataclasses.field(default_factory=list)
+    def __init__(self):
+        self.tables: dict[str, dict[str, list]] = {
+            table: {name: [] for name in ("run", *columns)} for table, columns in RECORD_COLUMNS.items()
+        }
+
+    def __getitem__(self, table: str) -> dict[str, list]:
+        return self.tables[table]
 
     def add_chunk(self, metrics: ChunkMetrics, env_steps: np.ndarray) -> None:
         """Appends the valid entries of one chunk's metrics (numpy or jax arrays);
         `env_steps` [run] are the runs' step counts at the chunk's end."""
-        m = ChunkMetrics(*(np.asarray(x) for x in metrics))
-        num_runs = m.eval_count.shape[0]
-        slot = np.arange(m.eval_flags.shape[1])
-        run, idx = np.nonzero(slot[None, :] < m.eval_count[:, None])
-        self.eval_run.extend(run.tolist())
-        self.eval_episode.extend(m.eval_episode[run, idx].tolist())
-        self.eval_env_step.extend(m.eval_env_step[run, idx].tolist())
-        self.eval_flags.extend(m.eval_flags[run, idx].tolist())
-        self.eval_returns.extend(list(m.eval_returns[run, idx]))
-        slot = np.arange(m.episode_returns.shape[1])
-        run, idx = np.nonzero(slot[None, :] < m.episode_count[:, None])
-        self.ep_run.extend(run.tolist())
-        self.ep_return.extend(m.episode_returns[run, idx].tolist())
-        self.ep_length.extend(m.episode_lengths[run, idx].tolist())
-        self.ep_end_step.extend(m.episode_end_step[run, idx].tolist())
-        updates = np.maximum(m.updates, 1.0)
-        for r in range(num_runs):
-            if m.updates[r] > 0:
-                self.diag_run.append(r)
-                self.diag_env_step.append(int(env_steps[r]))
-                self.diag_updates.append(int(m.updates[r]))
-                self.diag_loss.append(float(m.loss_sum[r] / updates[r]))
-                self.diag_beta.append(float(m.beta_sum[r] / updates[r]))
-                self.diag_q.append(float(m.q_sum[r] / updates[r]))
+        for table in ("evaluations", "episodes"):
+            m = {k: np.asarray(v) for k, v in metrics[table].items()}
+            columns = [c for c in RECORD_COLUMNS[table]]
+            slot = np.arange(m[columns[0]].shape[1])
+            run, idx = np.nonzero(slot[None, :] < m["count"][:, None])
+            out = self.tables[table]
+            out["run"].extend(run.tolist())
+            for name in columns:
+                values = m[name][run, idx]
+                out[name].extend(list(values) if values.ndim > 1 else values.tolist())
+        sums = {k: np.asarray(v) for k, v in metrics["updates"].items()}
+        out = self.tables["updates"]
+        for r in np.nonzero(sums["updates"] > 0)[0]:
+            out["run"].append(int(r))
+            out["env_step"].append(int(env_steps[r]))
+            out["updates"].append(int(sums["updates"][r]))
+            for name in METRICS:
+                out[name].append(float(sums[name][r] / sums["updates"][r]))
 
     def to_dict(self) -> dict[str, np.ndarray]:
-        return {k: np.asarray(v) for k, v in dataclasses.asdict(self).items()}
+        """{"table/column": array}: the form checkpoints store."""
+        return {f"{t}/{c}": np.asarray(v) for t, cols in self.tables.items() for c, v in cols.items()}
 
     @classmethod
     def from_dict(cls, arrays: dict[str, np.ndarray]) -> "Records":
+        """The inverse of `to_dict`; also reads the names of older checkpoints."""
         out = cls()
-        for f in dataclasses.fields(cls):
-            value = arrays[f.name]
-            setattr(out, f.name, list(value) if f.name == "eval_returns" else value.tolist())
+        for name, value in arrays.items():
+            table, _, column = _LEGACY_NAMES.get(name, name).partition("/")
+            if table in out.tables and column in out.tables[table]:
+                out.tables[table][column] = list(value) if value.ndim > 1 else value.tolist()
         return out
 
 
@@ -117,19 +124,19 @@ class Results:
         A snapshot taken for two schedules at once (e.g. the untrained policy) gives
         one row per schedule.
         """
-        r = self.records
+        r = self.records["evaluations"]
         rows = []
-        flags = np.asarray(r.eval_flags, dtype=int)
-        returns = np.asarray(r.eval_returns, dtype=float).reshape(len(flags), -1)
+        flags = np.asarray(r["flags"], dtype=int)
+        returns = np.asarray(r["returns"], dtype=float).reshape(len(flags), -1)
         for bit, name in SCHEDULES.items():
             sel = np.nonzero(flags & bit)[0]
             if sel.size == 0:
                 continue
-            run_index = np.asarray(r.eval_run, dtype=int)[sel]
+            run_index = np.asarray(r["run"], dtype=int)[sel]
             frame = pd.DataFrame(self._run_columns(run_index))
             frame["schedule"] = name
-            frame["episode"] = np.asarray(r.eval_episode, dtype=int)[sel]
-            frame["env_step"] = np.asarray(r.eval_env_step, dtype=int)[sel]
+            frame["episode"] = np.asarray(r["episode"], dtype=int)[sel]
+            frame["env_step"] = np.asarray(r["env_step"], dtype=int)[sel]
             frame["eval_return"] = returns[sel].mean(axis=1)
             frame["eval_std"] = returns[sel].std(axis=1)
             frame["eval_returns"] = list(returns[sel])
@@ -142,26 +149,26 @@ class Results:
 
     def episodes(self) -> pd.DataFrame:
         """Tidy table of training episodes: run, algorithm, label, tau, seed, episode, return, length, end_step."""
-        r = self.records
-        run_index = np.asarray(r.ep_run, dtype=int)
+        r = self.records["episodes"]
+        run_index = np.asarray(r["run"], dtype=int)
         frame = pd.DataFrame(self._run_columns(run_index))
-        frame["return"] = np.asarray(r.ep_return, dtype=float)
-        frame["length"] = np.asarray(r.ep_length, dtype=int)
-        frame["end_step"] = np.asarray(r.ep_end_step, dtype=int)
+        frame["return"] = np.asarray(r["return"], dtype=float)
+        frame["length"] = np.asarray(r["length"], dtype=int)
+        frame["end_step"] = np.asarray(r["end_step"], dtype=int)
         frame = frame.sort_values(["run", "end_step"], kind="stable").reset_index(drop=True)
         frame.insert(5, "episode", frame.groupby("run").cumcount() + 1)
         return frame
 
     def diagnostics(self) -> pd.DataFrame:
-        """Per run and chunk: mean loss, mean β and mean Q(s, a) over the chunk's updates."""
-        r = self.records
-        run_index = np.asarray(r.diag_run, dtype=int)
+        """Per run and chunk: env_step, updates, and the mean of every metric of
+        `agent.METRICS` (loss, β, Q(s, a)) over the chunk's updates."""
+        r = self.records["updates"]
+        run_index = np.asarray(r["run"], dtype=int)
         frame = pd.DataFrame(self._run_columns(run_index))
-        frame["env_step"] = np.asarray(r.diag_env_step, dtype=int)
-        frame["updates"] = np.asarray(r.diag_updates, dtype=int)
-        frame["loss"] = np.asarray(r.diag_loss, dtype=float)
-        frame["beta"] = np.asarray(r.diag_beta, dtype=float)
-        frame["q"] = np.asarray(r.diag_q, dtype=float)
+        frame["env_step"] = np.asarray(r["env_step"], dtype=int)
+        frame["updates"] = np.asarray(r["updates"], dtype=int)
+        for name in METRICS:
+            frame[name] = np.asarray(r[name], dtype=float)
         return frame.sort_values(["run", "env_step"], kind="stable").reset_index(drop=True)
 
     # -- padded arrays ----------------------------------------------------------------

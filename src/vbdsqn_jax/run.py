@@ -79,16 +79,18 @@ class Runner:
         self._count_steps()
 
     def _count_steps(self) -> None:
-        """Reads the runs' step counters, once per chunk (with several processes this
+        """Reads the runs' counters, once per chunk (with several processes this
         gathers from all of them, so it is never read anywhere else).
 
         Sets env_steps ([run] env steps done by each run; runs on different devices
-        may differ between chunks, all reach total_steps), env_step (those of the
-        run furthest behind) and done (every run has reached total_steps).
+        may differ between chunks), episodes ([run] training episodes), env_step
+        (the env steps of the run furthest behind) and done (every run has its
+        budget: `Experiment.finished`).
         """
         self.env_steps: np.ndarray = self.experiment.env_steps(self.state)
+        self.episodes: np.ndarray = self.experiment.episodes(self.state)
         self.env_step = int(self.env_steps.min())
-        self.done = self.env_step >= self.config.total_steps
+        self.done = bool(self.experiment.finished(self.env_steps, self.episodes).all())
 
     def run_chunk(self) -> ChunkMetrics:
         """Runs one compiled chunk and records its metrics."""
@@ -104,16 +106,23 @@ class Runner:
         self.records.add_chunk(metrics, self.env_steps)
         return metrics
 
+    def final_params(self):
+        """The runs' final online Q-network parameters as numpy, without padding runs:
+        a params pytree with leaves [run, ...] (what `rundir.save_policies` writes).
+        With several processes every process must call it (it gathers)."""
+        n = self.experiment.num_runs
+        return jax.tree.map(lambda x: np.asarray(x)[:n], to_host(self.state.params))
+
     def results(self) -> Results:
         return Results(self.config, self.experiment.runs, self.records)
 
     def latest_scores(self) -> dict[str, float]:
         """Mean of each algorithm's runs' latest evaluation return (for progress bars)."""
-        r = self.records
-        if not r.eval_run:
+        r = self.records["evaluations"]
+        if not r["run"]:
             return {}
         latest: dict[int, float] = {}
-        for run, returns in zip(r.eval_run, r.eval_returns):
+        for run, returns in zip(r["run"], r["returns"]):
             latest[run] = float(np.mean(returns))
         by_algo: dict[str, list[float]] = {}
         for run, score in latest.items():
@@ -128,22 +137,32 @@ class Progress:
     def __init__(self, runner: Runner, enabled: bool = True):
         self.runner = runner
         n = runner.experiment.num_runs
+        c = runner.config
+        # With an episode budget the bar counts training episodes: that is the budget.
+        self.by_episodes = c.episode_budget
         self.bar = tqdm(
-            total=runner.config.total_steps * n,
-            initial=int(runner.env_steps.sum()),
-            unit="step",
+            total=(c.total_episodes if self.by_episodes else c.total_steps) * n,
+            initial=self._done(),
+            unit="episode" if self.by_episodes else "step",
             unit_scale=True,
             desc=f"{runner.config.name} [{n} runs]",
             disable=not enabled,
             dynamic_ncols=True,
             smoothing=0.1,
         )
-        self._last = int(runner.env_steps.sum())
+        self._last = self._done()
         # The bar moves once per chunk, and the first chunk also compiles the program.
         self.bar.set_postfix_str("compiling, then the first chunk", refresh=True)
 
+    def _done(self) -> int:
+        """Progress summed over runs, capped per run at its budget."""
+        r = self.runner
+        if self.by_episodes:
+            return int(np.minimum(r.episodes, r.config.total_episodes).sum())
+        return int(r.env_steps.sum())
+
     def update(self) -> None:
-        done = int(self.runner.env_steps.sum())
+        done = self._done()
         self.bar.update(done - self._last)
         self._last = done
         scores = self.runner.latest_scores()
@@ -162,7 +181,8 @@ def run_experiment(
     on_chunk: Callable[[Runner], None] | None = None,
     runner: Runner | None = None,
 ) -> Results:
-    """Trains every run of `config` to `total_steps` and returns the Results.
+    """Trains every run of `config` to its budget (`total_steps`, or `total_episodes`)
+    and returns the Results.
 
     Args:
       config: the experiment.

@@ -20,10 +20,12 @@ import dataclasses
 import os
 import secrets
 from pathlib import Path
+from typing import Any, Callable
 
 import numpy as np
 import pandas as pd
 import yaml
+from flax import traverse_util
 
 from vbdsqn_jax import config as config_lib
 from vbdsqn_jax.config import Config, ConfigError
@@ -34,6 +36,16 @@ EPISODES = "episodes.parquet"
 DIAGNOSTICS = "diagnostics.parquet"
 TABLE_FILES = (EVALUATIONS, EPISODES, DIAGNOSTICS)
 POLICIES = "policies.npz"  # the final Q-network of every run (numpy), for re-scoring
+# Written while training (the sweep):
+CHECKPOINT = "checkpoint.npz"  # the full state; with several processes checkpoint.p{i}.npz
+STATUS = "status.json"  # progress, wall time, CPU kinds
+LOCK = ".lock"  # the OS lock of the sweep writing the directory
+# Written by the report and the re-scorer:
+REPORT = "report.md"
+FIGURES = "figures"
+TABLES = "tables"
+RANDOM_CACHE = "random_policy.json"  # the measured random-policy baseline
+RESCORED = "rescored.csv"  # `python -m vbdsqn_jax.evaluate`
 
 RUN_COLUMNS = ["run", "algorithm", "label", "tau", "seed"]
 COLUMNS = {
@@ -58,13 +70,42 @@ class RunTables:
     diagnostics: pd.DataFrame
 
 
-def _atomic_write(path: Path, write) -> None:
+def atomic_write(path: Path, write: Callable[[Path], object], *, durable: bool = False,
+                 previous: Path | None = None) -> None:
+    """Calls `write(tmp)` on a temporary name beside `path`, then renames it over
+    `path`: a crash mid-write leaves the previous file intact. The one atomic write of
+    the project's files.
+
+    durable: fsync the file and its directory (checkpoints). previous: where the old
+    file is moved first, so a file damaged later still has its predecessor.
+    """
+    path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}")
     try:
         write(tmp)
+        if durable:
+            with open(tmp, "rb+") as f:
+                os.fsync(f.fileno())
+        if previous is not None and path.exists():
+            os.replace(path, previous)
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
+    if durable:
+        _fsync_dir(path.parent)
+
+
+def _fsync_dir(directory: Path) -> None:
+    try:
+        fd = os.open(directory, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
 
 
 def _to_arrow_ready(frame: pd.DataFrame) -> pd.DataFrame:
@@ -88,45 +129,47 @@ def save_tables(results, run_dir: str | Path) -> Path:
         lines = old.read_text().splitlines(keepends=True)
         header = "".join(ln for ln in lines[: next((i for i, ln in enumerate(lines) if not ln.startswith("#")), len(lines))])
         text = header + text
-    _atomic_write(run_dir / CONFIG, lambda p: p.write_text(text))
+    atomic_write(run_dir / CONFIG, lambda p: p.write_text(text))
     for name, frame in (
         (EVALUATIONS, results.evaluations()),
         (EPISODES, results.episodes()),
         (DIAGNOSTICS, results.diagnostics()),
     ):
         frame = _to_arrow_ready(frame)
-        _atomic_write(run_dir / name, lambda p, f=frame: f.to_parquet(p, index=False))
+        atomic_write(run_dir / name, lambda p, f=frame: f.to_parquet(p, index=False))
     return run_dir
 
 
-def save_policies(run_dir: str | Path, layers: list[tuple[np.ndarray, np.ndarray]], name: str = POLICIES) -> Path:
-    """Writes the runs' final Q-networks: `layers` as from `networks.dense_layers` with
-    a leading [run] axis (kernel [run, in, out], bias [run, out]), input layer first."""
+def save_policies(run_dir: str | Path, params: Any, name: str = POLICIES) -> Path:
+    """Writes the runs' final Q-network parameters: a flax params pytree whose leaves
+    have a leading [run] axis, one array per leaf named by its path
+    ("params/Dense_0/kernel"), so any network's parameters round-trip."""
     path = Path(run_dir) / name
-    arrays = {}
-    for i, (kernel, bias) in enumerate(layers):
-        arrays[f"layer{i}/kernel"] = np.asarray(kernel, np.float32)
-        arrays[f"layer{i}/bias"] = np.asarray(bias, np.float32)
+    arrays = {k: np.asarray(v) for k, v in traverse_util.flatten_dict(params, sep="/").items()}
 
     def write(p: Path) -> None:
         with open(p, "wb") as f:  # a file object: np.savez would append ".npz" to the name
             np.savez(f, **arrays)
 
-    _atomic_write(path, write)
+    atomic_write(path, write)
     return path
 
 
-def load_policies(run_dir: str | Path, name: str = POLICIES) -> list[tuple[np.ndarray, np.ndarray]] | None:
-    """The layers `save_policies` wrote, or None when the run directory has none."""
+def load_policies(run_dir: str | Path, name: str = POLICIES) -> dict | None:
+    """The params pytree `save_policies` wrote (leaves [run, ...]), or None when the
+    run directory has none. Files from before parameters were stored by path (entries
+    "layer{i}/kernel") are read as the MLP's `Dense_{i}` layers they were."""
     path = Path(run_dir) / name
     if not path.is_file():
         return None
     try:
         with np.load(path, allow_pickle=False) as data:
-            n = len({k.split("/")[0] for k in data.files})
-            return [(data[f"layer{i}/kernel"], data[f"layer{i}/bias"]) for i in range(n)]
+            arrays = {k: data[k] for k in data.files}
     except (OSError, ValueError, KeyError, EOFError) as err:
         raise RunDirError(f"{path}: cannot be read ({err}).") from None
+    if all(k.startswith("layer") for k in arrays):
+        arrays = {"params/Dense_" + k.removeprefix("layer"): v for k, v in arrays.items()}
+    return traverse_util.unflatten_dict(arrays, sep="/")
 
 
 def load_tables(run_dir: str | Path) -> RunTables:

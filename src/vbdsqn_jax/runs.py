@@ -3,7 +3,8 @@
 An experiment's runs are `algorithms × τ values (τ-using algorithms only) × seeds`
 (`run_specs`). Everything that differs between runs, and everything the compiled
 program should not be specialised on, is a leaf of `HParams` with a leading [run]
-axis (`make_hparams`), so all runs share one program.
+axis (`make_hparams`), so all runs share one program; what all runs share (the step
+budget) is a `Budget` of scalars (`make_budget`).
 """
 
 from __future__ import annotations
@@ -70,8 +71,6 @@ class HParams:
     eps_end: jax.Array = _leaf(jnp.float32)
     eps_decay_steps: jax.Array = _leaf(jnp.float32)
     target_period: jax.Array = _leaf(jnp.int32)
-    total_steps: jax.Array = _leaf(jnp.int32)  # shared by all runs (the loop's budget)
-    learning_starts: jax.Array = _leaf(jnp.int32)  # shared by all runs (it gates the vmapped update)
     eval_every_episodes: jax.Array = _leaf(jnp.int32)  # 0 = off
     eval_every_steps: jax.Array = _leaf(jnp.int32)  # 0 = off
     eval_final: jax.Array = _leaf(jnp.bool_)
@@ -80,6 +79,26 @@ class HParams:
     def target_coefficients(self) -> losses.TargetCoefficients:
         """The numbers that select this run's algorithm of the TD family."""
         return losses.TargetCoefficients(self.max_weight, self.beta_weights, self.beta_constant, self.tau)
+
+
+@struct.dataclass
+class Budget:
+    """The numbers every run shares: traced scalars with no [run] axis (not HParams
+    leaves), so they cannot differ between runs by mistake. They bound the one loop
+    all runs step in and gate the vmapped update.
+    """
+
+    total_steps: jax.Array  # int32 []: env steps of every run (with an episode budget, the cap)
+    learning_starts: jax.Array  # int32 []: the first env step followed by an update
+    total_episodes: jax.Array  # int32 []: training episodes per run (0: no episode budget)
+
+
+def make_budget(config: Config) -> Budget:
+    return Budget(
+        total_steps=jnp.int32(config.total_steps),
+        learning_starts=jnp.int32(config.learning_starts),
+        total_episodes=jnp.int32(config.total_episodes or 0),
+    )
 
 
 def _run_values(config: Config, run: RunSpec) -> dict:

@@ -1,31 +1,21 @@
-"""The pytrees the compiled program carries and returns: a run's training state,
-its pending evaluation snapshots, its episode log and diagnostics, and what one
-chunk hands to the host."""
+"""The pytrees the compiled program carries and returns: a run's training state with
+its pending evaluation snapshots (`schedule.EvalSlots`), its episode log and its
+summed update metrics, and what one chunk hands to the host.
+
+The leaves of `TrainState` are a checkpoint's entries, in this order: a change of
+fields, order, shapes or dtypes makes old checkpoints unreadable (they are refused,
+never misread).
+"""
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple
+from typing import Any
 
 import jax
 from flax import struct
 
 from vbdsqn_jax import buffer as replay
-
-# Bits of `EvalSlots.flags`: why a snapshot was taken.
-EVAL_BY_EPISODE = 1
-EVAL_BY_STEP = 2
-EVAL_FINAL = 4
-
-
-@struct.dataclass
-class EvalSlots:
-    """Parameter snapshots waiting for evaluation. Leaves [slots, ...] per run."""
-
-    params: Any
-    episode: jax.Array  # int32 [slots]: training episodes completed at the snapshot
-    env_step: jax.Array  # int32 [slots]: env steps done at the snapshot
-    flags: jax.Array  # int32 [slots]: EVAL_* bits
-    count: jax.Array  # int32 []: slots in use
+from vbdsqn_jax.schedule import EvalSlots
 
 
 @struct.dataclass
@@ -39,16 +29,6 @@ class EpisodeLog:
 
 
 @struct.dataclass
-class Diagnostics:
-    """Sums over the gradient updates of the current chunk (per run, shape [])."""
-
-    updates: jax.Array
-    loss: jax.Array
-    beta: jax.Array
-    q_taken: jax.Array  # mean Q(s_j, a_j) of the minibatch: watches over-estimation
-
-
-@struct.dataclass
 class TrainState:
     """Everything that changes during training, for one run ([run, ...] stacked)."""
 
@@ -59,35 +39,22 @@ class TrainState:
     env_state: Any
     obs: jax.Array
     key: jax.Array  # the training stream: split once per env step
-    eval_key: jax.Array  # constant; snapshot at step t is evaluated with fold_in(eval_key, t)
-    step: jax.Array  # int32: env steps done
+    eval_key: jax.Array  # constant; snapshot at step t is evaluated with rollout.snapshot_keys(eval_key, t)
+    step: jax.Array  # int32: env steps done (every run steps together: equal across runs)
     episodes: jax.Array  # int32: training episodes completed
     episode_return: jax.Array
     episode_length: jax.Array  # int32
     eval_slots: EvalSlots
     episode_log: EpisodeLog
-    diagnostics: Diagnostics
+    # Sums over the current chunk's updates: "updates" (their count) and every name
+    # of `agent.METRICS`, each f32 [] per run.
+    metric_sums: dict[str, jax.Array]
 
 
-class ChunkMetrics(NamedTuple):
-    """What one chunk returns to the host. Leading axes: [run, ...].
-
-    eval_returns [run, eval_slots, eval_episodes]; eval_episode, eval_env_step,
-    eval_flags [run, eval_slots]; eval_count [run] (slots valid, first ones).
-    episode_returns, episode_lengths, episode_end_step [run, episode_slots];
-    episode_count [run]. updates, loss_sum, beta_sum, q_sum [run].
-    """
-
-    eval_returns: jax.Array
-    eval_episode: jax.Array
-    eval_env_step: jax.Array
-    eval_flags: jax.Array
-    eval_count: jax.Array
-    episode_returns: jax.Array
-    episode_lengths: jax.Array
-    episode_end_step: jax.Array
-    episode_count: jax.Array
-    updates: jax.Array
-    loss_sum: jax.Array
-    beta_sum: jax.Array
-    q_sum: jax.Array
+# What one chunk returns to the host: a dict of dicts of arrays with leading [run]
+# axes, carried by name into `results.Records`:
+#   "evaluations": returns [run, eval_slots, eval_episodes]; episode, env_step,
+#                  flags [run, eval_slots]; count [run] (the first `count` are valid);
+#   "episodes":    return, length, end_step [run, episode_slots]; count [run];
+#   "updates":     the chunk's `TrainState.metric_sums` ([run] each).
+ChunkMetrics = dict[str, dict[str, jax.Array]]

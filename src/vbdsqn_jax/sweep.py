@@ -39,16 +39,11 @@ import yaml
 
 from vbdsqn_jax import checkpoint, divergence, envs
 from vbdsqn_jax.config import Config, ConfigError, evaluates, load, warnings_for
-from vbdsqn_jax.devices import DeviceError, cpu_kind, to_host, use_cpu_cores, use_unrolled_threefry
+from vbdsqn_jax.devices import DeviceError, cpu_kind, use_unrolled_threefry, with_devices
 from vbdsqn_jax.experiment import Experiment
-from vbdsqn_jax.networks import dense_layers
 from vbdsqn_jax.run import Runner, estimate_memory, machine_memory, run_experiment
-from vbdsqn_jax.rundir import save_policies, save_tables
+from vbdsqn_jax.rundir import CHECKPOINT, CONFIG, LOCK, STATUS, atomic_write, save_policies, save_tables
 
-CONFIG_FILE = "config.yaml"
-CHECKPOINT_FILE = "checkpoint.npz"
-STATUS_FILE = "status.json"
-LOCK_FILE = ".lock"
 MEMORY_FRACTION = 0.75  # of the machine's memory, the most an experiment's state may take
 EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130
@@ -107,11 +102,11 @@ class Layout:
 
     @property
     def checkpoint(self) -> str:
-        return self._name(CHECKPOINT_FILE)
+        return self._name(CHECKPOINT)
 
     @property
     def lock(self) -> str:
-        return self._name(LOCK_FILE)
+        return self._name(LOCK)
 
 
 SINGLE = Layout()
@@ -125,15 +120,15 @@ def _write_status(run_dir: Path, runner: Runner, chunks: int, elapsed: float, co
         "complete": complete,
         "env_step": runner.env_step,
         "total_steps": runner.config.total_steps,
+        "episodes": int(runner.episodes.min()),
+        "total_episodes": runner.config.total_episodes,
         "runs": n,
         "chunks": chunks,
         "elapsed_s": round(elapsed, 3),
         "compile_s": None if runner.compile_seconds is None else round(runner.compile_seconds, 3),
         "cpus": cpus,
     }
-    tmp = run_dir / f".{STATUS_FILE}.tmp-{os.getpid()}"
-    tmp.write_text(json.dumps(status, indent=2) + "\n")
-    tmp.replace(run_dir / STATUS_FILE)
+    atomic_write(run_dir / STATUS, lambda p: p.write_text(json.dumps(status, indent=2) + "\n"))
 
 
 def config_text(config: Config) -> str:
@@ -145,17 +140,9 @@ def config_text(config: Config) -> str:
 
 def _read_status(run_dir: Path) -> dict:
     try:
-        return json.loads((run_dir / STATUS_FILE).read_text())
+        return json.loads((run_dir / STATUS).read_text())
     except (OSError, ValueError):
         return {}
-
-
-def _with_devices(config: Config) -> Config:
-    """Creates the CPU devices the config asks for (0: one per core) before JAX runs
-    anything, and records the count in the config, so a resumed or repeated run
-    splits its runs the same way and reproduces the same bits."""
-    count = use_cpu_cores(config.devices or None)
-    return config if config.devices else config.replace(devices=count)
 
 
 def _with_backend(config: Config, trained: dict | None = None) -> Config:
@@ -200,7 +187,7 @@ def _split_config_argument(args) -> None:
             args.overrides = [o for o in args.overrides if "=" in o]
 
 
-def _lock(run_dir: Path, name: str = LOCK_FILE) -> IO:
+def _lock(run_dir: Path, name: str = LOCK) -> IO:
     """An exclusive OS lock on the run directory (or, with several processes, on this
     process's part of it) for the life of this process (the OS releases it when the
     process ends, even by kill -9)."""
@@ -224,12 +211,12 @@ def _create_run_dir(run_dir: Path, force: bool) -> IO:
     one sentence and nothing left behind."""
     if run_dir.exists() and not run_dir.is_dir():
         raise UsageError(f"--out {run_dir} is a file, not a directory; give a directory path")
-    if run_dir.is_dir() and any(not p.name.startswith(LOCK_FILE) for p in run_dir.iterdir()):
+    if run_dir.is_dir() and any(not p.name.startswith(LOCK) for p in run_dir.iterdir()):
         if not force:
             raise UsageError(f"run directory {run_dir} already exists; use --resume {run_dir} to continue it or --force to overwrite it")
         lock = _lock(run_dir)  # never empty a directory another sweep is writing
         for p in run_dir.iterdir():
-            if not p.name.startswith(LOCK_FILE):
+            if not p.name.startswith(LOCK):
                 shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink()
         return lock
     missing = [d for d in (run_dir, *run_dir.parents) if not d.exists()]
@@ -323,7 +310,7 @@ def _check_layout(run_dir: Path, layout: Layout) -> None:
     parts = sorted(p.name for p in run_dir.glob("checkpoint.p*.npz") if ".prev." not in p.name and ".corrupt." not in p.name)
     if layout.count == 1 and parts:
         raise UsageError(f"{run_dir} was trained by {len(parts)} processes; resume it with --distributed on as many")
-    if layout.count > 1 and (run_dir / CHECKPOINT_FILE).is_file():
+    if layout.count > 1 and (run_dir / CHECKPOINT).is_file():
         raise UsageError(f"{run_dir} was trained by one process; resume it without --distributed")
 
 
@@ -350,13 +337,13 @@ def _prepare(args) -> _Start:
         if args.config or args.overrides or args.out or args.force:
             raise UsageError("--resume takes only the run directory: a resumed run keeps its saved config")
         run_dir = Path(args.resume)
-        if not (run_dir / CONFIG_FILE).is_file():
-            raise UsageError(f"{run_dir} is not a run directory (it has no {CONFIG_FILE})")
-        config = load(run_dir / CONFIG_FILE)
+        if not (run_dir / CONFIG).is_file():
+            raise UsageError(f"{run_dir} is not a run directory (it has no {CONFIG})")
+        config = load(run_dir / CONFIG)
         if args.distributed:
             config, layout = _start_distributed(config)
         else:
-            config = _with_devices(config)
+            config = with_devices(config)
         lock = _lock(run_dir, layout.lock)
         _check_layout(run_dir, layout)
         ckpt = run_dir / layout.checkpoint
@@ -377,7 +364,7 @@ def _prepare(args) -> _Start:
                   file=sys.stderr)
         changes = _describe_changes(checkpoint.saved_config(used), config)
         if changes:
-            print(f"note: {run_dir / CONFIG_FILE} was edited since the checkpoint ({changes}); "
+            print(f"note: {run_dir / CONFIG} was edited since the checkpoint ({changes}); "
                   "the run continues with the edited values", file=sys.stderr)
         return _Start(config, run_dir, lock, layout, runner=runner)
     _split_config_argument(args)
@@ -392,25 +379,18 @@ def _prepare(args) -> _Start:
             raise UsageError("--distributed needs --out: every process must name the same run directory")
         config, layout = _start_distributed(config)
     else:
-        config = _with_devices(config)
+        config = with_devices(config)
     config = _with_backend(config)
     experiment = Experiment(config)
     state_bytes = _check_memory(experiment, args.force)
     run_dir = Path(args.out) if args.out else Path("runs") / f"{config.name}-{time.strftime('%Y%m%d-%H%M%S')}"
     if layout.index == 0:
         lock = _create_run_dir(run_dir, args.force)
-        (run_dir / CONFIG_FILE).write_text(config_text(config))
+        (run_dir / CONFIG).write_text(config_text(config))
     _barrier(layout, "run directory ready")
     if layout.index != 0:
         lock = _lock(run_dir, layout.lock)
     return _Start(config, run_dir, lock, layout, experiment=experiment, state_bytes=state_bytes)
-
-
-def final_policies(runner: Runner) -> list:
-    """The runs' final online Q-networks as numpy (kernel [run, in, out], bias [run, out])."""
-    n = runner.experiment.num_runs  # without the padding runs
-    params = to_host(runner.state.params)
-    return [(np.asarray(k)[:n], np.asarray(b)[:n]) for k, b in dense_layers(params)]
 
 
 def _finish(run_dir: Path, runner: Runner, policies: list, write_report: bool) -> None:
@@ -464,7 +444,8 @@ def _time_estimate(config: Config, runs: int) -> str:
     if key not in MEASURED_RATES or (key == "LunarLander" and config.backend != "native"):
         return "time: no measured rate for this env and backend"
     rate, where = MEASURED_RATES[key]
-    return (f"time: about {runs * config.total_steps / rate / 3600:.1f} h at {rate:,} env-steps/s summed, as measured "
+    at_most = "at most " if config.episode_budget else ""  # the step cap; episodes end it sooner
+    return (f"time: {at_most}about {runs * config.total_steps / rate / 3600:.1f} h at {rate:,} env-steps/s summed, as measured "
             f"for this env's sweep ({where}); machines differ by up to 3x")
 
 
@@ -473,7 +454,7 @@ def dry_run(args) -> int:
     _split_config_argument(args)
     if args.resume or not args.config:
         raise UsageError("--dry-run takes a config file (and --set overrides), not --resume")
-    config = _with_backend(_with_devices(load(args.config, args.overrides)))
+    config = _with_backend(with_devices(load(args.config, args.overrides)))
     experiment = Experiment(config)
     bytes_ = estimate_memory(experiment)
     have = machine_memory()
@@ -483,8 +464,12 @@ def dry_run(args) -> int:
     print("# resolved config\n" + yaml.safe_dump(config.to_dict(), sort_keys=False))
     print(f"runs: {experiment.num_runs} ({', '.join(f'{a} {n}' for a, n in counts.items())}; τ {list(config.taus)}; "
           f"{config.seeds} seeds) on {experiment.num_devices} device(s), {cpu_kind()}")
-    print(f"env steps: {experiment.num_runs * config.total_steps:,} ({config.total_steps:,} per run), "
-          f"in chunks of {config.chunk_steps:,}")
+    if config.episode_budget:
+        print(f"budget: {config.total_episodes:,} training episodes per run, at most {config.total_steps:,} env steps "
+              f"({experiment.num_runs * config.total_steps:,} in all), in chunks of {config.chunk_steps:,}")
+    else:
+        print(f"env steps: {experiment.num_runs * config.total_steps:,} ({config.total_steps:,} per run), "
+              f"in chunks of {config.chunk_steps:,}")
     print(f"memory: state ≈ {_size(bytes_)}" + (f" of {_size(have)}" if have else ""))
     print(_time_estimate(config, experiment.num_runs))
     for warning in warnings_for(config):
@@ -553,7 +538,9 @@ def run(args) -> int:
         run_experiment(config, progress=not args.no_progress, on_chunk=on_chunk, runner=runner)
     except _Stopped:
         again = " --distributed" if layout.count > 1 else ""
-        print(f"stopped at env step {runner.env_step} of {config.total_steps}; "
+        print(f"stopped at env step {runner.env_step} of {config.total_steps}"
+              + (f" ({int(runner.episodes.min())} of {config.total_episodes} episodes)" if config.episode_budget else "")
+              + "; "
               f"continue with: python -m vbdsqn_jax.sweep --resume {run_dir}{again}", file=sys.stderr)
         return stop["code"]
     except KeyboardInterrupt:  # the second signal
@@ -565,7 +552,7 @@ def run(args) -> int:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
     checkpoint.previous(run_dir / layout.checkpoint).unlink(missing_ok=True)  # only a fallback while training
-    policies = final_policies(runner)  # every process takes part in gathering them
+    policies = runner.final_params()  # every process takes part in gathering them
     if layout.index == 0:  # the results are the same in every process; one writes them
         _write_status(run_dir, runner, chunks, elapsed0 + time.perf_counter() - start, True)
         _finish(run_dir, runner, policies, write_report=not args.no_report)

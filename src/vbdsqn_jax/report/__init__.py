@@ -29,7 +29,8 @@ from pathlib import Path
 from typing import Sequence
 
 from vbdsqn_jax import stats
-from vbdsqn_jax.report.context import CURVE_REPS, FIGURES, RANDOM_EPISODES, REPORT, Context, _label, _uses_tau
+from vbdsqn_jax.report.context import CURVE_REPS, RANDOM_EPISODES, Context, algorithm_label, uses_tau
+from vbdsqn_jax.rundir import FIGURES, REPORT, STATUS, atomic_write
 from vbdsqn_jax.report.figures import diagnostics, learning_curves, tau_sensitivity, training_returns
 from vbdsqn_jax.report.tables import main_scores, random_policy, tables_md
 from vbdsqn_jax.rundir import RunDirError, load_tables, save_tables
@@ -47,7 +48,7 @@ def _backend_line(c) -> str:
 
 def _machine_line(ctx: Context) -> str:
     try:
-        cpus = json.loads((ctx.dir / "status.json").read_text()).get("cpus", [])
+        cpus = json.loads((ctx.dir / STATUS).read_text()).get("cpus", [])
     except (OSError, ValueError):
         cpus = []
     where = ", then ".join(cpus) if cpus else "not recorded"
@@ -56,19 +57,32 @@ def _machine_line(ctx: Context) -> str:
             "(XLA:CPU vectorises per instruction set)")
 
 
+def _budget_line(c, reached: int, episodes) -> str:
+    """The budget as the config states it: env steps, or training episodes per run."""
+    if c.episode_budget:
+        fewest = int(episodes.min()) if len(episodes) else 0
+        capped = bool(len(episodes)) and fewest < c.total_episodes and reached >= c.total_steps
+        done = fewest >= c.total_episodes or capped
+        return (f"- **Budget**: {c.total_episodes:,} training episodes per run (at most {c.total_steps:,} env steps); "
+                f"fewest reached {fewest:,}"
+                + (" — some runs stopped at the step cap first" if capped else "")
+                + ("" if done else " — **training not finished; this report is provisional**"))
+    return (f"- **Budget**: {c.total_steps:,} env steps per run; reached {reached:,}"
+            + ("" if reached >= c.total_steps else " — **training not finished; this report is provisional**"))
+
+
 def header(ctx: Context) -> list[str]:
     c, ev = ctx.c, ctx.t.evaluations
     runs = ev["run"].nunique() if len(ev) else 0
     reached = int(max(ev["env_step"].max() if len(ev) else 0, ctx.t.diagnostics["env_step"].max() if len(ctx.t.diagnostics) else 0))
     episodes = ctx.t.episodes.groupby("run").size()
     taus = ", ".join(f"{t:g}" for t in c.taus)
-    groups = [f"{_label(a)} × {len(c.taus)} τ ({taus})" if _uses_tau(a) and len(c.taus) > 1 else _label(a) for a in c.algorithms]
+    groups = [f"{algorithm_label(a)} × {len(c.taus)} τ ({taus})" if uses_tau(a) and len(c.taus) > 1 else algorithm_label(a) for a in c.algorithms]
     lines = [
         f"# {c.name}: {c.env}",
         "",
         f"- **Runs**: {runs} = ({', '.join(groups)}) × {c.seeds} seeds",
-        f"- **Budget**: {c.total_steps:,} env steps per run; reached {reached:,}"
-        + ("" if reached >= c.total_steps else " — **training not finished; this report is provisional**"),
+        _budget_line(c, reached, episodes),
         f"- **Environment step**: {_backend_line(c)}",
         f"- **Machine**: {_machine_line(ctx)}",
         f"- **Training episodes per run**: {int(episodes.min()) if len(episodes) else 0}–{int(episodes.max()) if len(episodes) else 0}",
@@ -88,7 +102,7 @@ def header(ctx: Context) -> list[str]:
 
 
 def definitions(ctx: Context) -> list[str]:
-    tested = _label(ctx.tested) if ctx.tested else "VBDSQN"
+    tested = algorithm_label(ctx.c.tested)
     bands = ("mean ± 1 sample std across seeds" if ctx.ci == "std"
              else f"percentile 95% CI of the mean across seeds ({CURVE_REPS:,} bootstrap resamples of seeds)")
     return [
@@ -150,9 +164,7 @@ def write(ctx: Context) -> Path:
     if ctx.notes:
         md += ["## Notes", ""] + [f"- {n}" for n in dict.fromkeys(ctx.notes)] + [""]
     path = ctx.dir / REPORT
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text("\n".join(md))
-    tmp.replace(path)
+    atomic_write(path, lambda p: p.write_text("\n".join(md)))
     return path
 
 

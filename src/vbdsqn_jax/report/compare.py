@@ -26,7 +26,7 @@ import numpy as np
 import pandas as pd
 
 from vbdsqn_jax import paper, stats
-from vbdsqn_jax.report.context import _label, _main_runs, _uses_tau, schedules
+from vbdsqn_jax.report.context import algorithm_label, main_runs, schedules
 from vbdsqn_jax.rundir import RunDirError, load_tables
 
 
@@ -43,7 +43,7 @@ def run_scores(run_dir: str | Path, window: float = stats.DEFAULT_WINDOW,
     present = schedules(ev)
     if not present:
         return pd.DataFrame(columns=["algorithm", "seed", "score"]), None
-    ev = _main_runs(tables.config, ev[ev["schedule"] == present[0]])
+    ev = main_runs(tables.config, ev[ev["schedule"] == present[0]])
     if max_episode is not None:
         short = ev.groupby("run")["episode"].max() < max_episode
         if short.any():
@@ -59,9 +59,9 @@ def compare(run_dirs: Sequence[str | Path], baseline: str | Path | None = None, 
 
     Scores: one row per (run directory, algorithm) with runs, mean, std, iqm, ci_low,
     ci_high, paper_mean, and diff / p_two_sided against the same algorithm in
-    `baseline` (default: the first directory). Table 3: per directory, the tested
-    (first τ-using) algorithm against DQN and DSN, one-sided Welch p. max_episode: as
-    `run_scores`.
+    `baseline` (default: the first directory). Table 3: per directory, its config's
+    `tested` algorithm against each of its `baselines`, one-sided Welch p.
+    max_episode: as `run_scores`.
     """
     run_dirs = [Path(d) for d in run_dirs]
     baseline = Path(baseline) if baseline is not None else run_dirs[0]
@@ -70,7 +70,8 @@ def compare(run_dirs: Sequence[str | Path], baseline: str | Path | None = None, 
     rows, tests = [], []
     for d in run_dirs:
         scores, schedule = scored[d]
-        env = paper.paper_env(load_tables(d).config.env)
+        config = load_tables(d).config
+        env = paper.paper_env(config.env)
         ref = paper.TABLE2.get(env or "", {})
         by_algo = {a: g.sort_values("seed")["score"].to_numpy() for a, g in scores.groupby("algorithm", sort=False)}
         for algo, x in by_algo.items():
@@ -78,17 +79,17 @@ def compare(run_dirs: Sequence[str | Path], baseline: str | Path | None = None, 
             b = base_scores[base_scores["algorithm"] == algo]["score"].to_numpy()
             w = stats.welch(x, b) if d != baseline else stats.Welch(math.nan, math.nan, math.nan)
             rows.append(dict(
-                run_dir=d.name, schedule=schedule, algorithm=_label(algo), runs=len(x), mean=float(x.mean()),
+                run_dir=d.name, schedule=schedule, algorithm=algorithm_label(algo), runs=len(x), mean=float(x.mean()),
                 std=float(x.std(ddof=1)) if len(x) > 1 else math.nan, iqm=iqm.estimate, ci_low=iqm.low, ci_high=iqm.high,
-                paper_mean=ref.get(_label(algo), (math.nan, None))[0],
+                paper_mean=ref.get(algorithm_label(algo), (math.nan, None))[0],
                 diff_vs_baseline=float(x.mean() - b.mean()) if len(b) and d != baseline else math.nan,
                 p_two_sided=w.pvalue,
             ))
-        tested = next((a for a in by_algo if _uses_tau(a)), None)
-        for other in ("dqn", "dsn"):
+        tested = config.tested if config.tested in by_algo else None
+        for other in config.baselines:
             if tested is not None and other in by_algo:
                 w = stats.welch_greater(by_algo[tested], by_algo[other])
-                tests.append(dict(run_dir=d.name, hypothesis=f"{_label(tested)} > {_label(other)}",
+                tests.append(dict(run_dir=d.name, hypothesis=f"{algorithm_label(tested)} > {algorithm_label(other)}",
                                   mean_difference=float(by_algo[tested].mean() - by_algo[other].mean()),
                                   t=w.statistic, df=w.df, p_value=w.pvalue))
     return pd.DataFrame(rows), pd.DataFrame(tests)
@@ -99,7 +100,7 @@ def curves(run_dirs: Sequence[str | Path], *, max_episode: int | None = None, se
     learning curve per algorithm on the paper's episode schedule (τ-using algorithms at
     each config's main τ), mean and 95% bootstrap CI across seeds, up to the last
     evaluation every seed reached (or `max_episode`). Algorithms in first-seen order."""
-    from vbdsqn_jax.report.figures import _episode_curve
+    from vbdsqn_jax.report.figures import episode_curve
 
     out: dict[str, list] = {}
     for d in map(Path, run_dirs):
@@ -107,11 +108,11 @@ def curves(run_dirs: Sequence[str | Path], *, max_episode: int | None = None, se
         ev = tables.evaluations
         if "episode" not in schedules(ev):
             raise RunDirError(f"{d}: no evaluation every N training episodes (`eval_every_episodes: 0`), so no curve to draw.")
-        ev = _main_runs(tables.config, ev[ev["schedule"] == "episode"])
+        ev = main_runs(tables.config, ev[ev["schedule"] == "episode"])
         if max_episode is not None:
             ev = ev[ev["episode"] <= max_episode]
         for algo, rows in ev.groupby("algorithm", sort=False):
-            curve, _ = _episode_curve(rows, "eval_return", "bootstrap", np.random.default_rng(seed))
+            curve, _ = episode_curve(rows, "eval_return", "bootstrap", np.random.default_rng(seed))
             if curve is not None:
                 out.setdefault(algo, []).append((d.name, curve))
     return out
@@ -123,7 +124,7 @@ def figure(run_dirs: Sequence[str | Path], path: str | Path, *, max_episode: int
     from matplotlib import colormaps
     from matplotlib.figure import Figure
 
-    from vbdsqn_jax.report.figures import _plot
+    from vbdsqn_jax.report.figures import plot
 
     curves_ = curves(run_dirs, max_episode=max_episode, seed=seed)
     if not curves_:
@@ -134,8 +135,8 @@ def figure(run_dirs: Sequence[str | Path], path: str | Path, *, max_episode: int
     axes = fig.subplots(1, len(curves_), sharey=True, squeeze=False)[0]
     for ax, (algo, panel) in zip(axes, curves_.items()):
         for name, curve in panel:
-            _plot(ax, curve, colors(names.index(name) % 10), name, lw=1.4)
-        ax.set_title(_label(algo))
+            plot(ax, curve, colors(names.index(name) % 10), name, lw=1.4)
+        ax.set_title(algorithm_label(algo))
         ax.set_xlabel("training episodes")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)

@@ -8,12 +8,8 @@ import pandas as pd
 
 from vbdsqn_jax import paper, stats
 from vbdsqn_jax.config import ALGORITHMS, Config
-from vbdsqn_jax.rundir import RunTables
+from vbdsqn_jax.rundir import FIGURES, TABLES, RunTables
 
-REPORT = "report.md"
-FIGURES = "figures"
-TABLES = "tables"
-RANDOM_CACHE = "random_policy.json"
 RANDOM_EPISODES = 100
 
 COLORS = {"dqn": "#1f77b4", "dsn": "#ff7f0e", "vbdsqn": "#2ca02c", "ddqn": "#d62728", "mix": "#9467bd",
@@ -26,11 +22,11 @@ CURVE_REPS = 2_000
 # Which runs are compared.
 
 
-def _uses_tau(algorithm: str) -> bool:
+def uses_tau(algorithm: str) -> bool:
     return ALGORITHMS[algorithm].uses_tau if algorithm in ALGORITHMS else False
 
 
-def _label(algorithm: str) -> str:
+def algorithm_label(algorithm: str) -> str:
     return ALGORITHMS[algorithm].label if algorithm in ALGORITHMS else algorithm
 
 
@@ -41,21 +37,21 @@ def _algorithms(config: Config, table: pd.DataFrame) -> list[str]:
     return order + sorted(present - set(order))
 
 
-def _main_runs(config: Config, table: pd.DataFrame) -> pd.DataFrame:
+def main_runs(config: Config, table: pd.DataFrame) -> pd.DataFrame:
     """Rows of τ-free algorithms, and of τ-using ones at τ = config.tau only."""
     if not len(table):
         return table
-    uses = table["algorithm"].map(_uses_tau).astype(bool)
+    uses = table["algorithm"].map(uses_tau).astype(bool)
     at_tau = np.isclose(table["tau"].to_numpy(dtype=float), float(config.tau))
     return table[~uses | at_tau]
 
 
-def _legend(config: Config, algorithm: str) -> str:
-    return f"{_label(algorithm)} (τ = {config.tau:g})" if _uses_tau(algorithm) else _label(algorithm)
+def legend(config: Config, algorithm: str) -> str:
+    return f"{algorithm_label(algorithm)} (τ = {config.tau:g})" if uses_tau(algorithm) else algorithm_label(algorithm)
 
 
 def _tau_values(config: Config, table: pd.DataFrame) -> list[float]:
-    rows = table[table["algorithm"].map(_uses_tau).astype(bool)] if len(table) else table
+    rows = table[table["algorithm"].map(uses_tau).astype(bool)] if len(table) else table
     present = set(np.round(rows["tau"].dropna().astype(float), 12)) if len(rows) else set()
     return [t for t in config.taus if round(t, 12) in present]
 
@@ -66,7 +62,7 @@ def schedules(evaluations: pd.DataFrame) -> list[str]:
     return [s for s in ("episode", "step", "final") if (evaluations["schedule"] == s).any()]
 
 
-def _band_text(ci: str) -> str:
+def band_text(ci: str) -> str:
     return "mean ± 1 std across seeds" if ci == "std" else "mean and 95% bootstrap CI across seeds"
 
 
@@ -96,10 +92,12 @@ class Context:
         self.schedule = self.schedules[0] if self.schedules else None
         self.ev = ev[ev["schedule"] == self.schedule] if self.schedule else ev.iloc[:0]
         self.algorithms = _algorithms(self.c, tables.evaluations)
-        # τ-using algorithms get the τ figure, the τ table and the β panel; the first
-        # of them (VBDSQN in the paper's configs) is the one Table 3 tests.
-        self.tau_algorithms = [a for a in self.algorithms if _uses_tau(a)]
-        self.tested = self.tau_algorithms[0] if self.tau_algorithms else None
+        # The comparison is the config's: `tested` against `baselines` (Table 3, the
+        # probability of improvement); the τ figure and table are of `tested` when it
+        # uses τ. τ-using algorithms get the β panel.
+        self.tau_algorithms = [a for a in self.algorithms if uses_tau(a)]
+        self.tested = self.c.tested if self.c.tested in self.algorithms else None
+        self.baselines = [a for a in self.c.baselines if a in self.algorithms]
         self.taus = _tau_values(self.c, self.ev)
         self.scores = stats.after_convergence(self.ev, window) if len(self.ev) else None
 

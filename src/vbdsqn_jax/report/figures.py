@@ -13,8 +13,9 @@ from matplotlib.figure import Figure
 
 from vbdsqn_jax import stats
 from vbdsqn_jax.report.context import (
-    COLORS, CURVE_GRID, CURVE_REPS, FIGURES, Context, _band_text, _label, _legend, _main_runs,
+    COLORS, CURVE_GRID, CURVE_REPS, Context, algorithm_label, band_text, legend, main_runs, uses_tau,
 )
+from vbdsqn_jax.rundir import FIGURES
 
 
 class Curve:
@@ -26,7 +27,7 @@ class Curve:
         self.mean, self.low, self.high = stats.mean_band(values, ci, reps=CURVE_REPS, rng=rng)
 
 
-def _episode_curve(rows: pd.DataFrame, y: str, ci: str, rng) -> tuple[Curve | None, int]:
+def episode_curve(rows: pd.DataFrame, y: str, ci: str, rng) -> tuple[Curve | None, int]:
     x, values, dropped = stats.align_on(rows, "episode", y)
     return (Curve(x, values, ci, rng) if values.shape[1] else None), dropped
 
@@ -49,7 +50,7 @@ def _step_curve(rows: pd.DataFrame, x: str, y: str, ci: str, rng) -> Curve | Non
     return Curve(grid, values, ci, rng)
 
 
-def _plot(ax, curve: Curve, color: str, label: str, lw: float = 1.8, steps: bool = False, style: str = "-") -> None:
+def plot(ax, curve: Curve, color: str, label: str, lw: float = 1.8, steps: bool = False, style: str = "-") -> None:
     """Mean line and band; `steps` draws a held-last-value curve as steps."""
     draw = dict(drawstyle="steps-post") if steps else {}
     ax.plot(curve.x, curve.mean, style, color=color, lw=lw, label=f"{label} (n={curve.seeds})", **draw)
@@ -62,7 +63,7 @@ def _return_axes(ax, ctx: Context, xlabel: str, title: str) -> None:
     ax.set_xlabel(xlabel)
     ax.set_ylabel("evaluation return (mean over eval episodes)")
     ax.set_title(title)
-    ax.legend(title=_band_text(ctx.ci), fontsize=9, title_fontsize=8)
+    ax.legend(title=band_text(ctx.ci), fontsize=9, title_fontsize=8)
     ax.grid(alpha=0.3)
 
 
@@ -71,7 +72,7 @@ def _finish(fig: Figure, path: Path) -> str:
     return path.name
 
 
-def _tau_colors(taus: Sequence[float]) -> dict[float, tuple]:
+def tau_colors(taus: Sequence[float]) -> dict[float, tuple]:
     from matplotlib import colormaps
 
     cmap = colormaps["viridis"]
@@ -82,24 +83,24 @@ def _tau_colors(taus: Sequence[float]) -> dict[float, tuple]:
 
 def learning_curves(ctx: Context) -> list[tuple[str, str]]:
     out = []
-    main = _main_runs(ctx.c, ctx.ev)
+    main = main_runs(ctx.c, ctx.ev)
     if ctx.schedule == "episode":
         fig = Figure(figsize=(7.5, 4.6), layout="constrained")
         ax = fig.add_subplot()
         ends = []
         for algo in ctx.algorithms:
             rows = main[main["algorithm"] == algo]
-            curve, dropped = _episode_curve(rows, "eval_return", ctx.ci, ctx.rng())
+            curve, dropped = episode_curve(rows, "eval_return", ctx.ci, ctx.rng())
             if curve is None:
                 continue
-            _plot(ax, curve, COLORS.get(algo, "gray"), _legend(ctx.c, algo))
+            plot(ax, curve, COLORS.get(algo, "gray"), legend(ctx.c, algo))
             later = f" ({dropped} later point{'s' * (dropped != 1)} reached by only some seeds)" if dropped else ""
-            ends.append(f"{_label(algo)} at episode {curve.x[-1]:.0f}{later}")
+            ends.append(f"{algorithm_label(algo)} at episode {curve.x[-1]:.0f}{later}")
         _return_axes(ax, ctx, "training episodes",
                      f"{ctx.c.env}: greedy policy every {ctx.c.eval_every_episodes} training episodes{ctx.fig_ref('curve')}")
         name = _finish(fig, ctx.dir / FIGURES / "learning_curve_episodes.png")
         caption = (
-            f"Evaluation return against training episodes, {_band_text(ctx.ci)}. "
+            f"Evaluation return against training episodes, {band_text(ctx.ci)}. "
             f"Each curve stops at the last evaluation every seed reached: {'; '.join(ends)}."
         )
         out.append((name, caption))
@@ -111,11 +112,11 @@ def learning_curves(ctx: Context) -> list[tuple[str, str]]:
     ax = fig.add_subplot()
     if "step" in ctx.schedules:
         ev = ctx.t.evaluations
-        rows_all = _main_runs(ctx.c, ev[ev["schedule"] == "step"])
+        rows_all = main_runs(ctx.c, ev[ev["schedule"] == "step"])
         how = f"every {ctx.c.eval_every_steps} env steps (step schedule)"
     else:
         ev = ctx.t.evaluations
-        rows_all = _main_runs(ctx.c, ev[ev["schedule"].isin(["episode", "final"])])
+        rows_all = main_runs(ctx.c, ev[ev["schedule"].isin(["episode", "final"])])
         how = "latest evaluation so far (episode schedule, plus the final one)"
     plotted = False
     for algo in ctx.algorithms:
@@ -128,40 +129,42 @@ def learning_curves(ctx: Context) -> list[tuple[str, str]]:
         if curve is None:
             continue
         plotted = True
-        _plot(ax, curve, COLORS.get(algo, "gray"), _legend(ctx.c, algo), steps="step" not in ctx.schedules)
+        plot(ax, curve, COLORS.get(algo, "gray"), legend(ctx.c, algo), steps="step" not in ctx.schedules)
     if not plotted:
         ctx.notes.append("Too few evaluation points per run for a curve against env steps.")
         return out
     _return_axes(ax, ctx, "env steps", f"{ctx.c.env}: evaluation return vs env steps")
     name = _finish(fig, ctx.dir / FIGURES / "learning_curve_steps.png")
-    out.append((name, f"Evaluation return against env steps: {how}, {_band_text(ctx.ci)}."))
+    out.append((name, f"Evaluation return against env steps: {how}, {band_text(ctx.ci)}."))
     return out
 
 
 def tau_sensitivity(ctx: Context) -> list[tuple[str, str]]:
-    if ctx.tested is None:
-        ctx.notes.append("No τ-using algorithm (such as VBDSQN) ran, so there is no τ-sensitivity figure.")
+    if ctx.tested is None or not uses_tau(ctx.tested):
+        what = f"The tested algorithm ({algorithm_label(ctx.c.tested)}) did not run" if ctx.tested is None else \
+            f"The tested algorithm ({algorithm_label(ctx.tested)}) has no τ"
+        ctx.notes.append(f"{what}, so there is no τ-sensitivity figure.")
         return []
     if len(ctx.taus) < 2:
         taus = ", ".join(f"{t:g}" for t in ctx.taus)
-        ctx.notes.append(f"{_label(ctx.tested)} ran with one τ only ({taus}), so there is no τ-sensitivity figure; set `tau_sweep` for one.")
+        ctx.notes.append(f"{algorithm_label(ctx.tested)} ran with one τ only ({taus}), so there is no τ-sensitivity figure; set `tau_sweep` for one.")
         return []
-    colors = _tau_colors(ctx.taus)
+    colors = tau_colors(ctx.taus)
     fig = Figure(figsize=(11, 4.4), layout="constrained")
     ax, ax2 = fig.subplots(1, 2, width_ratios=[1.6, 1])
     vb = ctx.ev[ctx.ev["algorithm"] == ctx.tested]
     for tau in sorted(ctx.taus):
         rows = vb[np.isclose(vb["tau"], tau)]
         if ctx.schedule == "episode":
-            curve, _ = _episode_curve(rows, "eval_return", ctx.ci, ctx.rng())
+            curve, _ = episode_curve(rows, "eval_return", ctx.ci, ctx.rng())
         else:
             x, values, _ = stats.align_on(rows, "env_step", "eval_return")
             curve = Curve(x, values, ctx.ci, ctx.rng()) if values.shape[1] else None
         if curve is not None:
             main = math.isclose(tau, ctx.c.tau)
-            _plot(ax, curve, colors[tau], f"τ = {tau:g}" + (", main" if main else ""), lw=2.4 if main else 1.5)
+            plot(ax, curve, colors[tau], f"τ = {tau:g}" + (", main" if main else ""), lw=2.4 if main else 1.5)
     _return_axes(ax, ctx, "training episodes" if ctx.schedule == "episode" else "env steps",
-                 f"{_label(ctx.tested)} on {ctx.c.env}, one curve per τ{ctx.fig_ref('tau')}")
+                 f"{algorithm_label(ctx.tested)} on {ctx.c.env}, one curve per τ{ctx.fig_ref('tau')}")
 
     s = ctx.scores[ctx.scores["algorithm"] == ctx.tested]
     for tau in ctx.taus:
@@ -180,7 +183,7 @@ def tau_sensitivity(ctx: Context) -> list[tuple[str, str]]:
     ax2.set_title(f"score over the last {ctx.window:.0%} of evaluations\nper seed (dots), mean ± 1 std (black)", fontsize=10)
     ax2.grid(alpha=0.3)
     name = _finish(fig, ctx.dir / FIGURES / "tau_sensitivity.png")
-    return [(name, f"{_label(ctx.tested)} for each τ: learning curves ({_band_text(ctx.ci)}) and the after-convergence score per τ.")]
+    return [(name, f"{algorithm_label(ctx.tested)} for each τ: learning curves ({band_text(ctx.ci)}) and the after-convergence score per τ.")]
 
 
 def diagnostics(ctx: Context) -> list[tuple[str, str]]:
@@ -194,14 +197,14 @@ def diagnostics(ctx: Context) -> list[tuple[str, str]]:
     # the others' β is a constant of the algorithm.
     tau_runs = d[d["algorithm"].isin(ctx.tau_algorithms)]
     if len(tau_runs) and ctx.taus:
-        colors = _tau_colors(ctx.taus)
+        colors = tau_colors(ctx.taus)
         for algo, style in zip(ctx.tau_algorithms, ("-", "--", ":", "-.")):
             for tau in sorted(ctx.taus):
                 rows = tau_runs[(tau_runs["algorithm"] == algo) & np.isclose(tau_runs["tau"], tau)]
                 x, values = stats.align_on_chunks(rows, "beta")
                 if values.shape[1]:
-                    name = f"τ = {tau:g}" if len(ctx.tau_algorithms) == 1 else f"{_label(algo)}, τ = {tau:g}"
-                    _plot(ax, Curve(x, values, ctx.ci, ctx.rng()), colors[tau], name, style=style)
+                    name = f"τ = {tau:g}" if len(ctx.tau_algorithms) == 1 else f"{algorithm_label(algo)}, τ = {tau:g}"
+                    plot(ax, Curve(x, values, ctx.ci, ctx.rng()), colors[tau], name, style=style)
                     ax.plot(x, values.mean(0), "o", color=colors[tau], ms=3)
         ax.legend(fontsize=9)
     else:
@@ -209,14 +212,14 @@ def diagnostics(ctx: Context) -> list[tuple[str, str]]:
     ax.set_xlabel("env steps")
     ax.set_ylabel("β (mean over the chunk's updates)")
     ax.set_ylim(bottom=0)
-    ax.set_title(f"{', '.join(map(_label, ctx.tau_algorithms)) or 'VBDSQN'}: Sarsa weight β per update")
+    ax.set_title(f"{', '.join(map(algorithm_label, ctx.tau_algorithms)) or 'VBDSQN'}: Sarsa weight β per update")
     ax.grid(alpha=0.3)
-    main = _main_runs(ctx.c, d)
+    main = main_runs(ctx.c, d)
     for algo in ctx.algorithms:
         rows = main[main["algorithm"] == algo]
         x, values = stats.align_on_chunks(rows, "q")
         if values.shape[1]:
-            _plot(ax2, Curve(x, values, ctx.ci, ctx.rng()), COLORS.get(algo, "gray"), _legend(ctx.c, algo))
+            plot(ax2, Curve(x, values, ctx.ci, ctx.rng()), COLORS.get(algo, "gray"), legend(ctx.c, algo))
     ax2.set_xlabel("env steps")
     ax2.set_ylabel("mean Q(s, a) of sampled batches")
     ax2.set_title("Value estimates during training")
@@ -226,11 +229,11 @@ def diagnostics(ctx: Context) -> list[tuple[str, str]]:
     return [(name, "One point per compiled chunk (at most "
                    f"{ctx.c.chunk_steps:,} env steps; a chunk ends early when evaluations are due), "
                    "averaged over the chunk's updates and placed at the chunk's mean env step over the "
-                   f"seeds; {_band_text(ctx.ci)}.")]
+                   f"seeds; {band_text(ctx.ci)}.")]
 
 
 def training_returns(ctx: Context) -> list[tuple[str, str]]:
-    ep = _main_runs(ctx.c, ctx.t.episodes)
+    ep = main_runs(ctx.c, ctx.t.episodes)
     if not len(ep):
         ctx.notes.append("No training episode finished, so there is no training-return figure.")
         return []
@@ -242,13 +245,13 @@ def training_returns(ctx: Context) -> list[tuple[str, str]]:
     ax, ax2 = fig.subplots(1, 2)
     for algo in ctx.algorithms:
         rows = ep[ep["algorithm"] == algo]
-        color, label = COLORS.get(algo, "gray"), _legend(ctx.c, algo)
-        curve, _ = _episode_curve(rows, "smoothed", ctx.ci, ctx.rng())
+        color, label = COLORS.get(algo, "gray"), legend(ctx.c, algo)
+        curve, _ = episode_curve(rows, "smoothed", ctx.ci, ctx.rng())
         if curve is not None:
-            _plot(ax, curve, color, label)
+            plot(ax, curve, color, label)
         curve = _step_curve(rows, "end_step", "smoothed", ctx.ci, ctx.rng())
         if curve is not None:
-            _plot(ax2, curve, color, label)
+            plot(ax2, curve, color, label)
     ax.set_xlabel("training episodes")
     ax2.set_xlabel("env steps")
     for a in (ax, ax2):
@@ -259,4 +262,4 @@ def training_returns(ctx: Context) -> list[tuple[str, str]]:
     ax2.set_title("the same against env steps")
     name = _finish(fig, ctx.dir / FIGURES / "training_returns.png")
     return [(name, f"Returns of the ε-greedy training episodes, a running mean over {k} episodes per run, "
-                   f"{_band_text(ctx.ci)}; curves end where the first seed ends.")]
+                   f"{band_text(ctx.ci)}; curves end where the first seed ends.")]

@@ -10,7 +10,8 @@ import numpy as np
 import pandas as pd
 
 from vbdsqn_jax import divergence, paper, stats
-from vbdsqn_jax.report.context import RANDOM_CACHE, TABLES, Context, _label, _legend, _main_runs
+from vbdsqn_jax.report.context import Context, algorithm_label, legend, main_runs, uses_tau
+from vbdsqn_jax.rundir import RANDOM_CACHE, TABLES, atomic_write
 
 
 def random_policy(ctx: Context) -> dict | None:
@@ -34,14 +35,12 @@ def random_policy(ctx: Context) -> dict | None:
 
     returns = random_policy_returns(ctx.c.env, ctx.random_episodes, ctx.c.seed, ctx.c.episode_cap)
     out = {**want, "mean": float(returns.mean()), "std": float(returns.std(ddof=1)), "returns": returns.tolist()}
-    tmp = cache.with_name(f".{cache.name}.tmp")
-    tmp.write_text(json.dumps(out, indent=1))
-    tmp.replace(cache)
+    atomic_write(cache, lambda p: p.write_text(json.dumps(out, indent=1)))
     return out
 
 
 def main_scores(ctx: Context) -> dict[str, np.ndarray]:
-    main = _main_runs(ctx.c, ctx.scores)
+    main = main_runs(ctx.c, ctx.scores)
     return {a: main[main["algorithm"] == a].sort_values("seed")["score"].to_numpy() for a in ctx.algorithms if (main["algorithm"] == a).any()}
 
 
@@ -55,7 +54,7 @@ def table2(ctx: Context, scores: dict[str, np.ndarray], random: dict | None) -> 
             mean=random["mean"] if random else math.nan, std=random["std"] if random else math.nan,
             paper_mean=p[0], paper_std=math.nan if p[1] is None else p[1],
         ))
-    first = _main_runs(ctx.c, ctx.ev).sort_values("env_step", kind="stable").groupby("run").head(1)
+    first = main_runs(ctx.c, ctx.ev).sort_values("env_step", kind="stable").groupby("run").head(1)
     if len(first):
         x = first["eval_return"].to_numpy(dtype=float)
         rows.append(dict(
@@ -64,9 +63,9 @@ def table2(ctx: Context, scores: dict[str, np.ndarray], random: dict | None) -> 
             paper_mean=math.nan, paper_std=math.nan,
         ))
     for algo, x in scores.items():
-        p = ref.get(_label(algo), (math.nan, math.nan))
+        p = ref.get(algorithm_label(algo), (math.nan, math.nan))
         rows.append(dict(
-            algorithm=_legend(ctx.c, algo), runs=len(x), episodes=math.nan,
+            algorithm=legend(ctx.c, algo), runs=len(x), episodes=math.nan,
             mean=float(x.mean()), std=float(x.std(ddof=1)) if len(x) > 1 else math.nan,
             paper_mean=p[0], paper_std=math.nan if p[1] is None else p[1],
         ))
@@ -77,22 +76,22 @@ def iqm_table(ctx: Context, scores: dict[str, np.ndarray]) -> pd.DataFrame:
     rows = []
     for algo, x in scores.items():
         i = stats.iqm_interval(x, reps=ctx.reps, rng=ctx.rng())
-        rows.append(dict(algorithm=_legend(ctx.c, algo), runs=len(x), iqm=i.estimate, ci_low=i.low, ci_high=i.high, mean=float(x.mean())))
+        rows.append(dict(algorithm=legend(ctx.c, algo), runs=len(x), iqm=i.estimate, ci_low=i.low, ci_high=i.high, mean=float(x.mean())))
     return pd.DataFrame(rows, columns=["algorithm", "runs", "iqm", "ci_low", "ci_high", "mean"])
 
 
 def table3(ctx: Context, scores: dict[str, np.ndarray]) -> pd.DataFrame | None:
+    tested = algorithm_label(ctx.c.tested)
     if ctx.tested not in scores:
-        ctx.notes.append("No τ-using algorithm (such as VBDSQN) ran, so Table 3 (VBDSQN > DQN, VBDSQN > DSN) is skipped.")
+        ctx.notes.append(f"The tested algorithm ({tested}, the config's `tested`) did not run, so Table 3 is skipped.")
         return None
-    tested = _label(ctx.tested)
-    others = [a for a in ("dqn", "dsn") if a in scores]
+    others = [a for a in ctx.c.baselines if a in scores]
     if not others:
-        ctx.notes.append("Neither DQN nor DSN ran, so Table 3 is skipped.")
+        ctx.notes.append(f"None of the baselines ({', '.join(map(algorithm_label, ctx.c.baselines))}) ran, so Table 3 is skipped.")
         return None
-    for a in ("dqn", "dsn"):
+    for a in ctx.c.baselines:
         if a not in scores:
-            ctx.notes.append(f"No {_label(a)} runs, so Table 3 has no {tested} > {_label(a)} row.")
+            ctx.notes.append(f"No {algorithm_label(a)} runs, so Table 3 has no {tested} > {algorithm_label(a)} row.")
     ref = paper.TABLE3.get(ctx.paper_env or "", {})
     v = scores[ctx.tested]
     rows = []
@@ -100,9 +99,9 @@ def table3(ctx: Context, scores: dict[str, np.ndarray]) -> pd.DataFrame | None:
         x = scores[a]
         w = stats.welch_greater(v, x)
         poi = stats.probability_of_improvement(v, x, reps=ctx.reps, rng=ctx.rng())
-        h, sig = ref.get(_label(a), (None, math.nan))
+        h, sig = ref.get(algorithm_label(a), (None, math.nan))
         rows.append(dict(
-            hypothesis=f"{tested} > {_label(a)}", runs_tested=len(v), runs_other=len(x),
+            hypothesis=f"{tested} > {algorithm_label(a)}", runs_tested=len(v), runs_other=len(x),
             mean_difference=float(v.mean() - x.mean()), t=w.statistic, df=w.df, p_value=w.pvalue,
             reject_at_0_05=(w.pvalue < paper.TABLE3_ALPHA) if not math.isnan(w.pvalue) else None,
             paper_H=h, paper_significance=sig,
@@ -114,7 +113,7 @@ def table3(ctx: Context, scores: dict[str, np.ndarray]) -> pd.DataFrame | None:
 
 
 def tau_table(ctx: Context) -> pd.DataFrame | None:
-    if len(ctx.taus) < 2:
+    if len(ctx.taus) < 2 or ctx.tested is None or not uses_tau(ctx.tested):
         return None
     s = ctx.scores[ctx.scores["algorithm"] == ctx.tested]
     rows = []
@@ -148,8 +147,8 @@ def _diverged(ctx: Context) -> pd.DataFrame:
 
 def _divergence_marks(ctx: Context) -> dict[str, str]:
     """Table labels of the main runs' algorithms with a diverged run -> " †"."""
-    d = _main_runs(ctx.c, _diverged(ctx))
-    return {_legend(ctx.c, a): " †" for a in d["algorithm"].unique()}
+    d = main_runs(ctx.c, _diverged(ctx))
+    return {legend(ctx.c, a): " †" for a in d["algorithm"].unique()}
 
 
 def _divergence_note(ctx: Context) -> str:
@@ -214,7 +213,7 @@ def tables_md(ctx: Context, scores: dict[str, np.ndarray], random: dict | None) 
             "runs": tt["runs"].map(fi), "mean": tt["mean"].map(f1), "std": tt["std"].map(f1), "IQM": tt["iqm"].map(f1),
             "95% CI": [f"[{f1(lo)}, {f1(hi)}]" if not math.isnan(lo) else "—" for lo, hi in zip(tt["ci_low"], tt["ci_high"])],
         })
-        out += [f"## {_label(ctx.tested)} after-convergence score per τ", "", write_table(ctx, "tau", tt, shown), ""]
+        out += [f"## {algorithm_label(ctx.tested)} after-convergence score per τ", "", write_table(ctx, "tau", tt, shown), ""]
 
     ctx.scores.to_csv(ctx.dir / TABLES / "scores.csv", index=False)
     out += [f"Per-run scores, with each run's n and window: [`{TABLES}/scores.csv`]({TABLES}/scores.csv).", ""]
