@@ -31,7 +31,7 @@ import jax  # noqa: E402
 
 from vbdsqn_jax.config import load  # noqa: E402
 from vbdsqn_jax.devices import cpu_kind  # noqa: E402
-from vbdsqn_jax.run import Runner  # noqa: E402
+from vbdsqn_jax.runner import Runner  # noqa: E402
 
 
 def load_average() -> str:

@@ -1,10 +1,17 @@
 """Test session setup: two CPU devices, and one on-disk XLA cache so that the CLI
-subprocesses that compile the same program as an earlier test skip most of it."""
+subprocesses that compile the same program as an earlier test skip most of it.
+
+The cache lives in `.pytest_cache/xla` (ignored by git, removed by `make clean`), so a
+second `make test` skips most compilation; `JAX_COMPILATION_CACHE_DIR` overrides it.
+XLA keys its entries by the program, the flags and the jaxlib version, so a stale
+entry is never used."""
 
 import os
-import tempfile
+from pathlib import Path
 
-_CACHE = os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", tempfile.mkdtemp(prefix="vbdsqn-jax-xla-"))
+_DEFAULT = Path(__file__).resolve().parent.parent / ".pytest_cache" / "xla"
+_CACHE = os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(_DEFAULT))
+Path(_CACHE).mkdir(parents=True, exist_ok=True)
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 
 import jax  # noqa: E402

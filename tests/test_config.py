@@ -51,6 +51,22 @@ def test_shipped_configs_load(name):
     assert set(config.algorithms) >= {"dqn", "dsn", "vbdsqn"}
 
 
+@pytest.mark.parametrize("name", ["lunar-10k-episodes", "mountaincar-fig9"])
+def test_shipped_reproduction_arms_load(name):
+    _needs_registered_env(name.split("-")[0])
+    config = load(CONFIGS / f"{name}.yaml")
+    assert config.name == name
+
+
+def test_the_episode_arm_follows_the_step_runs_epsilon():
+    # Its seeds replay configs/lunar.yaml's for their first 1M steps: same ε schedule.
+    _needs_registered_env("lunar")
+    arm, base = load(CONFIGS / "lunar-10k-episodes.yaml"), load(CONFIGS / "lunar.yaml")
+    assert arm.total_episodes == 10_000 and arm.decay_steps == base.decay_steps == 1_000_000
+    changed = {k for k, v in arm.to_dict().items() if base.to_dict()[k] != v}
+    assert changed == {"name", "seeds", "total_steps", "total_episodes", "eps_decay_steps", "tau_sweep"}
+
+
 def test_paper_protocol_in_configs():
     _needs_registered_env("lunar")
     cartpole, mountaincar, lunar = (load(CONFIGS / f"{n}.yaml") for n in ("cartpole", "mountaincar", "lunar"))

@@ -22,6 +22,7 @@ def test_an_episode_budget_needs_a_stated_epsilon_schedule():
         Config(total_episodes=0, eps_decay_steps=100)
 
 
+@pytest.mark.slow
 def test_runs_stop_at_their_episode_budget_and_match_the_step_budget_run_until_then():
     budget = run_experiment(Config(**BASE, total_episodes=12, total_steps=5_000), progress=False)
     steps = run_experiment(Config(**BASE, total_steps=1_500), progress=False)
@@ -56,6 +57,7 @@ def test_the_report_states_the_episode_budget(tmp_path):
     from vbdsqn_jax.rundir import save_tables
 
     results = run_experiment(Config(**BASE, total_episodes=6, total_steps=5_000), progress=False)
+    assert (results.episodes().groupby("run").size() == 6).all()  # each run stopped at its budget
     save_tables(results, tmp_path)
     text = report.write_report(tmp_path, reps=50).read_text()
     assert "6 training episodes per run (at most 5,000 env steps)" in text

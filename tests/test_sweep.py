@@ -140,7 +140,7 @@ def test_ctrl_c_saves_and_exits_cleanly(tmp_path, reference):
     assert_same_tables(reference, run_dir)
 
 
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGUSR1])
+@pytest.mark.parametrize("sig", [signal.SIGTERM, pytest.param(signal.SIGUSR1, marks=pytest.mark.slow)])
 def test_sigterm_saves_says_how_to_resume_and_resumes_bit_identically(tmp_path, reference, sig):
     """What SLURM, Kubernetes and `timeout` send before a kill: the chunk in flight
     finishes, a checkpoint is saved, one line says how to resume, exit code 75."""

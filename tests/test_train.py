@@ -197,6 +197,7 @@ def test_different_seeds_differ():
     assert not np.array_equal(np.asarray(other.params["params"]["Dense_0"]["kernel"][0]), kernels[0])
 
 
+@pytest.mark.slow
 def test_vmapped_runs_equal_runs_trained_alone():
     # On one device (on several, XLA:CPU rounds the last bits per layout: README).
     # Every registered algorithm, so a new β rule is covered without touching this test.
@@ -301,6 +302,7 @@ def test_smoke_two_seeds_three_algorithms():
     assert beta["dqn"] == 0 and beta["dsn"] == 1 and 0 < beta["vbdsqn"] < 1
 
 
+@pytest.mark.slow
 def test_evaluation_waves_do_not_change_returns():
     """The used snapshots are evaluated `wave` at a time; a snapshot's returns must
     not depend on the wave size or on which other slots are filled, and unused
@@ -332,6 +334,7 @@ def test_evaluation_waves_do_not_change_returns():
     np.testing.assert_array_equal(np.asarray(evaluate(*run_2, None))[0], pooled[2])
 
 
+@pytest.mark.slow
 def test_episode_cap_truncates_as_a_shorter_registered_cap_does():
     """`episode_cap` gives the very runs an env registered with that cap gives."""
     capped = run_experiment(tiny(algorithms=("vbdsqn",), episode_cap=6), progress=False)

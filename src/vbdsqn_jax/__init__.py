@@ -28,7 +28,7 @@ from vbdsqn_jax.losses import (
     vbdsqn,
 )
 from vbdsqn_jax.results import Results
-from vbdsqn_jax.run import Runner, run_experiment
+from vbdsqn_jax.runner import Runner, run_experiment
 
 __version__ = "0.1.0"
 

@@ -24,7 +24,7 @@ import numpy as np
 from vbdsqn_jax.config import Config
 from vbdsqn_jax.results import Records
 from vbdsqn_jax.rundir import atomic_write
-from vbdsqn_jax.run import Runner
+from vbdsqn_jax.runner import Runner
 from vbdsqn_jax.experiment import Experiment
 
 FORMAT_VERSION = 1

@@ -41,7 +41,7 @@ from vbdsqn_jax import checkpoint, divergence, envs
 from vbdsqn_jax.config import Config, ConfigError, evaluates, load, warnings_for
 from vbdsqn_jax.devices import DeviceError, cpu_kind, use_unrolled_threefry, with_devices
 from vbdsqn_jax.experiment import Experiment
-from vbdsqn_jax.run import Runner, estimate_memory, machine_memory, run_experiment
+from vbdsqn_jax.runner import Runner, estimate_memory, machine_memory, run_experiment
 from vbdsqn_jax.rundir import CHECKPOINT, CONFIG, LOCK, STATUS, atomic_write, save_policies, save_tables
 
 MEMORY_FRACTION = 0.75  # of the machine's memory, the most an experiment's state may take
