@@ -14,11 +14,12 @@ $(BIN)/activate: pyproject.toml
 install: $(BIN)/activate
 
 # The fast tier: lint, unit tests, every public surface as a tiny jitted smoke test,
-# the CLI end to end (a few minutes). test-all adds the slow tier (pytest -m slow):
+# the CLI end to end (a few minutes), on every core (pytest-xdist: one process per core,
+# each test single-core). test-all adds the slow tier (pytest -m slow, one process):
 # fidelity, learning, distributed and narrow-phase tests. CI runs both tiers.
 test: install
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -m "not slow"
+	$(BIN)/python -m pytest -m "not slow" -n auto
 
 test-slow: install
 	$(BIN)/python -m pytest -m slow
