@@ -17,7 +17,7 @@ import pytest
 from vbdsqn_jax import checkpoint, stats
 from vbdsqn_jax.config import INT32_MAX, Config, ConfigError, from_dict, warnings_for
 from vbdsqn_jax.rundir import CHECKPOINT, LOCK
-from vbdsqn_jax.sweep import UsageError, _lock, _split_config_argument, build_parser, main
+from vbdsqn_jax.sweep import UsageError, build_parser, lock_run_dir, main, split_config_argument
 
 from test_sweep import MANY_CHUNKS, SMOKE, assert_same_tables, reference  # noqa: F401 (a fixture)
 
@@ -157,15 +157,15 @@ def test_a_failed_mkdir_removes_the_parents_it_made(tmp_path, capsys, monkeypatc
 
 def test_a_locked_run_directory_is_refused(stopped, tmp_path, capsys):
     run_dir = _copy(stopped, tmp_path / "run")
-    held = _lock(run_dir)
+    held = lock_run_dir(run_dir)
     try:
         code, err = run_cli(["--resume", run_dir], capsys)
         assert code == 2 and "in use by another sweep" in err
         with pytest.raises(UsageError):
-            _lock(run_dir)
+            lock_run_dir(run_dir)
     finally:
         held.close()
-    _lock(run_dir).close()  # free again once the holder is gone
+    lock_run_dir(run_dir).close()  # free again once the holder is gone
 
 
 def test_the_lock_dies_with_its_process(tmp_path):
@@ -202,7 +202,7 @@ def test_a_config_file_without_keys_is_an_error(tmp_path, capsys, text):
 
 def test_the_config_may_come_after_set():
     args = build_parser().parse_args(["--set", "seeds=2", "total_steps=100", "configs/smoke.yaml"])
-    _split_config_argument(args)
+    split_config_argument(args)
     assert args.config == "configs/smoke.yaml" and args.overrides == ["seeds=2", "total_steps=100"]
 
 

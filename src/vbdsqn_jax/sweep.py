@@ -177,7 +177,7 @@ def _trained_config(ckpt: Path) -> dict:
     return {}
 
 
-def _split_config_argument(args) -> None:
+def split_config_argument(args) -> None:
     """`--set k=v CONFIG` puts the config among the overrides (`--set` takes one or
     more values): take it back out."""
     if args.config is None:
@@ -187,7 +187,7 @@ def _split_config_argument(args) -> None:
             args.overrides = [o for o in args.overrides if "=" in o]
 
 
-def _lock(run_dir: Path, name: str = LOCK) -> IO:
+def lock_run_dir(run_dir: Path, name: str = LOCK) -> IO:
     """An exclusive OS lock on the run directory (or, with several processes, on this
     process's part of it) for the life of this process (the OS releases it when the
     process ends, even by kill -9)."""
@@ -214,7 +214,7 @@ def _create_run_dir(run_dir: Path, force: bool) -> IO:
     if run_dir.is_dir() and any(not p.name.startswith(LOCK) for p in run_dir.iterdir()):
         if not force:
             raise UsageError(f"run directory {run_dir} already exists; use --resume {run_dir} to continue it or --force to overwrite it")
-        lock = _lock(run_dir)  # never empty a directory another sweep is writing
+        lock = lock_run_dir(run_dir)  # never empty a directory another sweep is writing
         for p in run_dir.iterdir():
             if not p.name.startswith(LOCK):
                 shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink()
@@ -222,7 +222,7 @@ def _create_run_dir(run_dir: Path, force: bool) -> IO:
     missing = [d for d in (run_dir, *run_dir.parents) if not d.exists()]
     try:
         run_dir.mkdir(parents=True, exist_ok=True)
-        return _lock(run_dir)
+        return lock_run_dir(run_dir)
     except OSError as err:
         for d in missing:  # innermost first
             try:
@@ -344,7 +344,7 @@ def _prepare(args) -> _Start:
             config, layout = _start_distributed(config)
         else:
             config = with_devices(config)
-        lock = _lock(run_dir, layout.lock)
+        lock = lock_run_dir(run_dir, layout.lock)
         _check_layout(run_dir, layout)
         ckpt = run_dir / layout.checkpoint
         if not ckpt.is_file() and not checkpoint.previous(ckpt).is_file():
@@ -367,7 +367,7 @@ def _prepare(args) -> _Start:
             print(f"note: {run_dir / CONFIG} was edited since the checkpoint ({changes}); "
                   "the run continues with the edited values", file=sys.stderr)
         return _Start(config, run_dir, lock, layout, runner=runner)
-    _split_config_argument(args)
+    split_config_argument(args)
     if not args.config:
         raise UsageError("give a config file (e.g. configs/cartpole.yaml) or --resume RUN_DIR")
     config = load(args.config, args.overrides)
@@ -389,7 +389,7 @@ def _prepare(args) -> _Start:
         (run_dir / CONFIG).write_text(config_text(config))
     _barrier(layout, "run directory ready")
     if layout.index != 0:
-        lock = _lock(run_dir, layout.lock)
+        lock = lock_run_dir(run_dir, layout.lock)
     return _Start(config, run_dir, lock, layout, experiment=experiment, state_bytes=state_bytes)
 
 
@@ -451,7 +451,7 @@ def _time_estimate(config: Config, runs: int) -> str:
 
 def dry_run(args) -> int:
     """What a sweep would do, without creating a run directory or training."""
-    _split_config_argument(args)
+    split_config_argument(args)
     if args.resume or not args.config:
         raise UsageError("--dry-run takes a config file (and --set overrides), not --resume")
     config = _with_backend(with_devices(load(args.config, args.overrides)))
