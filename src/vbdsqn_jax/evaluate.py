@@ -31,7 +31,7 @@ from tabulate import tabulate
 from vbdsqn_jax import envs
 from vbdsqn_jax.config import ALGORITHMS, Config, ConfigError, load
 from vbdsqn_jax.devices import with_devices
-from vbdsqn_jax.rundir import CONFIG, RESCORED, RunDirError, load_policies
+from vbdsqn_jax.rundir import CHECKPOINT, CONFIG, RESCORED, RunDirError, load_policies
 from vbdsqn_jax.runs import make_hparams, run_specs
 from vbdsqn_jax.schedule import EVAL_FINAL, EvalSlots
 from vbdsqn_jax.train import Program, Static, run_keys
@@ -119,7 +119,7 @@ def _policies(run_dir: Path, config: Config):
     params = load_policies(run_dir)
     if params is not None:
         return params
-    ckpt = run_dir / "checkpoint.npz"
+    ckpt = run_dir / CHECKPOINT
     if not ckpt.is_file():
         raise UsageError(f"{run_dir} has neither policies.npz nor checkpoint.npz, so there are no networks to score")
     from vbdsqn_jax import checkpoint

@@ -54,7 +54,7 @@ class Records:
         `env_steps` [run] are the runs' step counts at the chunk's end."""
         for table in ("evaluations", "episodes"):
             m = {k: np.asarray(v) for k, v in metrics[table].items()}
-            columns = [c for c in RECORD_COLUMNS[table]]
+            columns = RECORD_COLUMNS[table]
             slot = np.arange(m[columns[0]].shape[1])
             run, idx = np.nonzero(slot[None, :] < m["count"][:, None])
             out = self.tables[table]
