@@ -155,6 +155,59 @@ def test_native_step_is_one_call_whatever_the_batch_nesting():
     assert np.all(np.isfinite(np.asarray(nested[0])))
 
 
+@pytest.fixture
+def unrolled_threefry():
+    """The PRNG lowering the sweep runs with (`use_unrolled_threefry`): its draws fuse
+    with the float arithmetic after them, where contexts can differ."""
+    from vbdsqn_jax import use_unrolled_threefry
+
+    use_unrolled_threefry(True)
+    yield
+    use_unrolled_threefry(False)
+
+
+def _in_every_context(fn, keys):
+    """fn over a batch of keys under plain vmap, and per lane inside `lanes.where_lanes`
+    at two sub-batch widths (a while loop, gathers and scatters around the same call)."""
+    from vbdsqn_jax import lanes
+
+    n = keys.shape[0]
+    shapes = jax.eval_shape(jax.vmap(fn), keys)
+    blank = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
+    alive = jnp.ones((n,), bool)
+    plain = jax.jit(jax.vmap(fn))(keys)
+    looped = [jax.jit(lambda a, k, c=c: lanes.where_lanes(a, fn, (k,), blank, c))(alive, keys) for c in (16, 64)]
+    return plain, looped
+
+
+def test_env_draws_are_the_same_bits_in_every_compiled_context(unrolled_threefry):
+    """The JAX-side draws of a reset (terrain, initial force) must not depend on how
+    XLA compiles the code around them. uniform(-1000, 1000) did: u * 2000 - 1000 was
+    fused into one multiply-add inside the loop and not outside, one ulp apart in
+    half the forces."""
+    from vbdsqn_jax.envs.lunar_lander import env as E
+
+    def draws(key):  # reset_env's draws, keyed as reset_env keys them
+        k_terrain, k_force, _ = jax.random.split(key, 3)
+        return E.draw_terrain(k_terrain), E.draw_force(k_force), E.draw_dispersion(k_force)
+
+    plain, looped = _in_every_context(draws, jax.random.split(jax.random.key(5), 200))
+    for other in looped:
+        for a, b in zip(jax.tree.leaves(plain), jax.tree.leaves(other)):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+@needs_native
+def test_native_reset_is_the_same_bits_inside_the_evaluation_loop(unrolled_threefry):
+    """The evaluation resets its episodes inside `lanes.where_lanes`, at a width that
+    follows from the runs per device: every width must give the reset of plain vmap."""
+    env = LunarLander(backend="native")
+    plain, looped = _in_every_context(lambda k: env.reset(k, env.default_params), jax.random.split(jax.random.key(5), 200))
+    for other in looped:
+        for a, b in zip(jax.tree.leaves(plain), jax.tree.leaves(other)):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
 TINY_LUNAR = dict(
     env="LunarLander-v3", backend="native", total_steps=300, chunk_steps=150, hidden=(16, 16), buffer_size=256,
     batch_size=8, learning_starts=50, target_period=20, eval_every_episodes=0, eval_every_steps=150,

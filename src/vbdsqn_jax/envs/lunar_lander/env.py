@@ -61,13 +61,22 @@ class EnvParams(environment.EnvParams):
 
 
 def draw_terrain(key) -> jax.Array:
-    """The 12 terrain heights ~ U(0, H/2): f32 [12]."""
+    """The 12 terrain heights ~ U(0, H/2): f32 [12] (u * H/2 + 0: fused or not, the same
+    bits; see `draw_force`)."""
     return jax.random.uniform(key, (C.CHUNKS + 1,), minval=0.0, maxval=C.H / 2)
 
 
 def draw_force(key) -> jax.Array:
-    """The initial random force on the hull ~ U(-1000, 1000)^2: f32 [2]."""
-    return jax.random.uniform(key, (2,), minval=-C.INITIAL_RANDOM, maxval=C.INITIAL_RANDOM)
+    """The initial random force on the hull ~ U(-1000, 1000)^2: f32 [2].
+
+    Drawn as U(-1, 1) times 1000, not as `uniform(minval=-1000, maxval=1000)`:
+    that computes u * 2000 - 1000, which XLA:CPU fuses into one multiply-add in some
+    compiled contexts and not in others, so the same key gave forces one ulp apart
+    inside and outside a loop (and an evaluation's returns depended on its sub-batch
+    width). U(-1, 1) is u * 2 - 1, exact either way, and the product by 1000 is
+    one rounding, so every context gets the same bits.
+    """
+    return jax.random.uniform(key, (2,), minval=-1.0, maxval=1.0) * np.float32(C.INITIAL_RANDOM)
 
 
 def draw_dispersion(key) -> jax.Array:
