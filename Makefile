@@ -15,18 +15,18 @@ install: $(BIN)/activate
 
 # The fast tier: lint, unit tests, every public surface as a tiny jitted smoke test,
 # the CLI end to end (a few minutes), on every core (pytest-xdist: one process per core,
-# each test single-core). test-all adds the slow tier (pytest -m slow, one process):
-# fidelity, learning, distributed and narrow-phase tests. CI runs both tiers.
+# each test single-core). test-slow is the slow tier (pytest -m slow, also on every
+# core): fidelity, learning, distributed and narrow-phase tests. CI runs both tiers.
 test: install
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -m "not slow" -n auto
 
 test-slow: install
-	$(BIN)/python -m pytest -m slow
+	$(BIN)/python -m pytest -m slow -n auto
 
 test-all: install
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n auto
 
 # A real training job: DQN, DSN, VBDSQN × 4 seeds on CartPole-v1, with a report.
 train: install

@@ -433,8 +433,8 @@ def print_keys() -> None:
 # Measured sweep throughputs (env steps summed over runs per second, evaluation
 # included) behind --dry-run's time estimate: (rate, where it was measured).
 MEASURED_RATES = {
-    "CartPole-v1": (6_430, "20 runs, 2 cores, AMD EPYC (AVX2): benchmarks/results/lunar_sweep_speed_native.json"),
-    "LunarLander": (5_218, "20 runs, native step, 2 cores, AMD EPYC (AVX2): benchmarks/results/lunar_sweep_speed_native.json"),
+    "CartPole-v1": (6_430, "20 runs, 2 cores, AMD EPYC (AVX2): benchmarks/results/lunar_sweep_speed.json"),
+    "LunarLander": (5_218, "20 runs, native step, 2 cores, AMD EPYC (AVX2): benchmarks/results/lunar_sweep_speed.json"),
     "MountainCar-v0": (19_100, "30 runs, 2 cores, a faster machine: docs/results/readings/mountaincar-cap600 (1,570 s)"),
 }
 
