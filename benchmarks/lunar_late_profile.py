@@ -170,7 +170,7 @@ def main(argv=None) -> int:
         # The same-shaped program on CartPole-v1 (learning starts at once): its env is
         # nearly free, so this is what the update costs at this shape.
         cp = Experiment(load(args.run_dir / CONFIG, [f"chunk_steps={args.steps}", f"devices={args.devices}", "env=CartPole-v1",
-                                                      "learning_starts=1"]))
+                                                      "learning_starts=1", "backend=auto"]))
         cp_state, cp_quiet = first(cp.init()), without_evaluation(first(cp.hparams))
         results["cartpole training"] = timed(
             "cartpole training", chained(lambda s: cp.chunk_fn(s, cp_quiet, cp.budget, n)[0], cp_state), args.repeats)

@@ -10,8 +10,11 @@
 # whole config took 5.5-5.8 h on 2 cores (docs/results/lunar-paper/). With the native
 # step a 20-run sweep of this config runs at 0.81x the same sweep on CartPole
 # (benchmarks/README.md), so the update, not the env, sets the time now; the compile
-# takes 15 s. `python -m vbdsqn_jax.sweep configs/lunar.yaml --dry-run` prints an
-# estimate. --resume continues after an interruption. For a first look (12 runs x 200k):
+# takes 15 s. Estimated from rates measured at 250k steps (2 cores, AMD EPYC, AVX2):
+# ~5.3 h on such a machine (update ~4.5 h, acting ~0.5 h, evaluation ~0.35 h), about
+# 2 h where the same-shaped CartPole update runs 3x faster (benchmarks/README.md).
+# `python -m vbdsqn_jax.sweep configs/lunar.yaml --dry-run` prints an estimate.
+# --resume continues after an interruption. For a first look (12 runs x 200k):
 #   python -m vbdsqn_jax.sweep configs/lunar.yaml --set seeds=4 total_steps=200000 "tau_sweep=[]"
 # and `eval_episodes=10` cuts the evaluation's work 5x (at the cost of noisier points).
 name: lunar
