@@ -22,7 +22,7 @@ test: install
 	$(BIN)/python -m pytest -m "not slow" -n auto
 
 test-slow: install
-	$(BIN)/python -m pytest -m slow -n auto
+	$(BIN)/python -m pytest -m slow -n auto --durations=10
 
 test-all: install
 	$(BIN)/ruff check .
