@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -57,6 +56,7 @@ def main(argv=None) -> int:
 
     from vbdsqn_jax import checkpoint
     from vbdsqn_jax.config import load
+    from vbdsqn_jax.devices import cpu_kind
     from vbdsqn_jax.experiment import Experiment
     from vbdsqn_jax.rundir import CHECKPOINT, CONFIG
 
@@ -89,7 +89,7 @@ def main(argv=None) -> int:
 
     from _timing import write_json
 
-    write_json(dict(cpu=platform.processor() or platform.machine(), run_dir=str(args.run_dir), runs=args.runs,
+    write_json(dict(cpu=cpu_kind(), run_dir=str(args.run_dir), runs=args.runs,
                     eval_slots=n_slots, eval_episodes=config.eval_episodes, rows=rows, load=os.getloadavg()[0]),
                args.out)
     return 0

@@ -166,8 +166,8 @@ def unrolled_threefry():
     use_unrolled_threefry(False)
 
 
-def _in_every_context(fn, keys):
-    """fn over a batch of keys under plain vmap, and per lane inside `lanes.where_lanes`
+def _assert_same_in_every_context(fn, keys):
+    """fn over a batch of keys gives plain vmap's bits per lane inside `lanes.where_lanes`
     at two sub-batch widths (a while loop, gathers and scatters around the same call)."""
     from vbdsqn_jax import lanes
 
@@ -176,8 +176,10 @@ def _in_every_context(fn, keys):
     blank = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
     alive = jnp.ones((n,), bool)
     plain = jax.jit(jax.vmap(fn))(keys)
-    looped = [jax.jit(lambda a, k, c=c: lanes.where_lanes(a, fn, (k,), blank, c))(alive, keys) for c in (16, 64)]
-    return plain, looped
+    for c in (16, 64):
+        looped = jax.jit(lambda a, k, c=c: lanes.where_lanes(a, fn, (k,), blank, c))(alive, keys)
+        for a, b in zip(jax.tree.leaves(plain), jax.tree.leaves(looped), strict=True):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
 def test_env_draws_are_the_same_bits_in_every_compiled_context(unrolled_threefry):
@@ -191,10 +193,7 @@ def test_env_draws_are_the_same_bits_in_every_compiled_context(unrolled_threefry
         k_terrain, k_force, _ = jax.random.split(key, 3)
         return E.draw_terrain(k_terrain), E.draw_force(k_force), E.draw_dispersion(k_force)
 
-    plain, looped = _in_every_context(draws, jax.random.split(jax.random.key(5), 200))
-    for other in looped:
-        for a, b in zip(jax.tree.leaves(plain), jax.tree.leaves(other)):
-            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    _assert_same_in_every_context(draws, jax.random.split(jax.random.key(5), 200))
 
 
 @needs_native
@@ -202,10 +201,7 @@ def test_native_reset_is_the_same_bits_inside_the_evaluation_loop(unrolled_three
     """The evaluation resets its episodes inside `lanes.where_lanes`, at a width that
     follows from the runs per device: every width must give the reset of plain vmap."""
     env = LunarLander(backend="native")
-    plain, looped = _in_every_context(lambda k: env.reset(k, env.default_params), jax.random.split(jax.random.key(5), 200))
-    for other in looped:
-        for a, b in zip(jax.tree.leaves(plain), jax.tree.leaves(other)):
-            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    _assert_same_in_every_context(lambda k: env.reset(k, env.default_params), jax.random.split(jax.random.key(5), 200))
 
 
 TINY_LUNAR = dict(
