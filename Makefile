@@ -19,14 +19,14 @@ install: $(BIN)/activate
 # core): fidelity, learning, distributed and narrow-phase tests. CI runs both tiers.
 test: install
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -m "not slow" -n auto
+	$(BIN)/python -m pytest -m "not slow" -n auto --dist loadgroup
 
 test-slow: install
-	$(BIN)/python -m pytest -m slow -n auto --durations=10
+	$(BIN)/python -m pytest -m slow -n auto --dist loadgroup --durations=10
 
 test-all: install
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -n auto
+	$(BIN)/python -m pytest -n auto --dist loadgroup
 
 # A real training job: DQN, DSN, VBDSQN × 4 seeds on CartPole-v1, with a report.
 train: install

@@ -21,3 +21,19 @@ jax.config.update("jax_compilation_cache_dir", _CACHE)
 # count is even are split over both, so the sharded program is what gets tested.
 jax.config.update("jax_num_cpu_devices", 2)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+
+import pytest  # noqa: E402
+
+# Module-scoped fixtures that cost a compile or a training run. Under pytest-xdist
+# (`-n auto --dist loadgroup`, as the Makefile runs the tiers) the tests that use one
+# go to one worker, so it is built once rather than once per worker; a fixture
+# parametrized by backend is one group per backend.
+_SHARED_FIXTURES = {"reference", "stopped", "real_run", "rollout", "random_run", "heuristic_run"}
+
+
+def pytest_collection_modifyitems(items):
+    for item in items:
+        if _SHARED_FIXTURES.intersection(item.fixturenames):
+            params = getattr(item, "callspec", None)
+            backend = params.params.get("backend", "") if params else ""
+            item.add_marker(pytest.mark.xdist_group(f"{item.module.__name__}{':' if backend else ''}{backend}"))
