@@ -19,7 +19,7 @@ install: $(BIN)/activate
 # core): fidelity, learning, distributed and narrow-phase tests. CI runs both tiers.
 test: install
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -m "not slow" -n auto --dist loadgroup
+	$(BIN)/python -m pytest -m "not slow" -n auto --dist loadgroup --durations=10
 
 test-slow: install
 	$(BIN)/python -m pytest -m slow -n auto --dist loadgroup --durations=10
