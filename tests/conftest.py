@@ -34,6 +34,6 @@ _SHARED_FIXTURES = {"reference", "stopped", "real_run", "rollout", "random_run",
 def pytest_collection_modifyitems(items):
     for item in items:
         if _SHARED_FIXTURES.intersection(item.fixturenames):
-            params = getattr(item, "callspec", None)
-            backend = params.params.get("backend", "") if params else ""
-            item.add_marker(pytest.mark.xdist_group(f"{item.module.__name__}{':' if backend else ''}{backend}"))
+            callspec = getattr(item, "callspec", None)
+            backend = callspec.params.get("backend", "") if callspec else ""
+            item.add_marker(pytest.mark.xdist_group(":".join(filter(None, (item.module.__name__, backend)))))
