@@ -1,5 +1,6 @@
-"""Test session setup: two CPU devices, and one on-disk XLA cache so that the CLI
-subprocesses that compile the same program as an earlier test skip most of it.
+"""Test session setup: two CPU devices, one on-disk XLA cache so that the CLI
+subprocesses that compile the same program as an earlier test skip most of it, and
+the optimisation level each test compiles at.
 
 The cache lives in `.pytest_cache/xla` (ignored by git, removed by `make clean`), so a
 second `make test` skips most compilation; `JAX_COMPILATION_CACHE_DIR` overrides it.
@@ -30,10 +31,47 @@ import pytest  # noqa: E402
 # parametrized by backend is one group per backend.
 _SHARED_FIXTURES = {"reference", "stopped", "real_run", "rollout", "random_run", "heuristic_run"}
 
+# The optimisation level. Most tests check logic on tiny programs that run a few hundred
+# steps, where XLA's optimisation passes cost more than they save: those compile with
+# `jax_disable_most_optimizations` (about half the compile time), and so do the CLI
+# subprocesses they start (the environment variable). A test whose claim is about the
+# bits of optimised code (two different programs rounding alike: batch widths, devices,
+# chunk boundaries, evaluation against training) or about what users run (fidelity,
+# learning, distributed: most of the slow tier) compiles as users compile: it is marked
+# `optimized`.
 
-def pytest_collection_modifyitems(items):
+
+def _optimized(item) -> bool:
+    return item.get_closest_marker("optimized") is not None
+
+
+def _group(item) -> str | None:
+    if not _SHARED_FIXTURES.intersection(item.fixturenames):
+        return None
+    callspec = getattr(item, "callspec", None)
+    backend = callspec.params.get("backend", "") if callspec else ""
+    return ":".join(filter(None, (item.module.__name__, backend)))
+
+
+def pytest_collection_modifyitems(config, items):
+    levels: dict[str, bool] = {}
     for item in items:
-        if _SHARED_FIXTURES.intersection(item.fixturenames):
-            callspec = getattr(item, "callspec", None)
-            backend = callspec.params.get("backend", "") if callspec else ""
-            item.add_marker(pytest.mark.xdist_group(":".join(filter(None, (item.module.__name__, backend)))))
+        group = _group(item)
+        if group is None:
+            continue
+        item.add_marker(pytest.mark.xdist_group(group))
+        # A shared fixture is built under the first test that asks for it.
+        if levels.setdefault(group, _optimized(item)) != _optimized(item):
+            raise pytest.UsageError(f"the tests sharing {group}'s fixtures must all be `optimized`, or none")
+    # The quickly compiled tests first, then the optimised ones: a worker switches level
+    # once or twice, not at every test (stable, so a module's tests stay together).
+    items.sort(key=_optimized)
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_runtest_setup(item):
+    quick = not _optimized(item)
+    if jax.config.values["jax_disable_most_optimizations"] != quick:
+        jax.config.update("jax_disable_most_optimizations", quick)
+        jax.clear_caches()  # the in-memory executables were compiled at the other level
+    os.environ["JAX_DISABLE_MOST_OPTIMIZATIONS"] = "1" if quick else "0"

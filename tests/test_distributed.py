@@ -103,4 +103,4 @@ def test_a_distributed_run_resumes_only_with_distributed(tmp_path, capsys):
 
 
 pytestmark = [pytest.mark.skipif(sys.platform == "win32", reason="fcntl locks and gloo: Linux and macOS"),
-              pytest.mark.slow]  # minutes: part of make test-all
+              pytest.mark.slow, pytest.mark.optimized]  # minutes: part of make test-all

@@ -22,6 +22,7 @@ def test_an_episode_budget_needs_a_stated_epsilon_schedule():
         Config(total_episodes=0, eps_decay_steps=100)
 
 
+@pytest.mark.optimized
 @pytest.mark.slow
 def test_runs_stop_at_their_episode_budget_and_match_the_step_budget_run_until_then():
     budget = run_experiment(Config(**BASE, total_episodes=12, total_steps=5_000), progress=False)

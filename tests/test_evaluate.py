@@ -66,6 +66,7 @@ def test_policies_of_the_earlier_layer_format_load(tmp_path):
         np.testing.assert_array_equal(a, b)
 
 
+@pytest.mark.optimized
 def test_evaluate_replays_the_final_in_training_evaluation(reference):  # noqa: F811
     """The same networks with the same keys score the same bits: the re-scorer plays
     the trainer's own evaluation, so each run's final evaluation comes back exactly."""
@@ -77,6 +78,7 @@ def test_evaluate_replays_the_final_in_training_evaluation(reference):  # noqa: 
     assert fresh.shape == ours.shape and not np.array_equal(fresh, ours)
 
 
+@pytest.mark.optimized
 def test_the_cli_rescores_a_sweep_run(reference, capsys):  # noqa: F811
     assert (reference / POLICIES).is_file()  # the sweep writes the final networks
     assert evaluate.main([str(reference), "--episodes", "3", "--gymnasium"]) == 0

@@ -60,6 +60,7 @@ def _train():
     return jax.tree.map(np.asarray, state.params), out
 
 
+@pytest.mark.optimized
 @pytest.mark.slow
 def test_unrolled_threefry_trains_to_the_same_bits():
     """The opt-in PRNG lowering is a faster lowering of the same function: a short

@@ -7,6 +7,9 @@ import pytest
 
 from vbdsqn_jax import lanes
 
+# Every claim here is about the bits of optimised code (a lane inside a loop against plain vmap).
+pytestmark = pytest.mark.optimized
+
 
 def _cond(c):
     return c["n"] > 0

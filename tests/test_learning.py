@@ -28,6 +28,7 @@ BUDGET = Config(
 
 
 @pytest.mark.slow
+@pytest.mark.optimized
 def test_every_algorithm_reaches_195_on_cartpole():
     table = run_experiment(BUDGET, progress=False).evaluations()
     curve = table.groupby(["algorithm", "env_step"]).eval_return.mean().unstack(0)

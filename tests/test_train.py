@@ -197,6 +197,7 @@ def test_different_seeds_differ():
     assert not np.array_equal(np.asarray(other.params["params"]["Dense_0"]["kernel"][0]), kernels[0])
 
 
+@pytest.mark.optimized
 @pytest.mark.slow
 def test_vmapped_runs_equal_runs_trained_alone():
     # On one device (on several, XLA:CPU rounds the last bits per layout: README).
@@ -220,6 +221,7 @@ def test_vmapped_runs_equal_runs_trained_alone():
                 np.testing.assert_array_equal(ca["episodes"]["return"][i], co["episodes"]["return"][j])
 
 
+@pytest.mark.optimized
 def test_runs_split_over_devices():
     """Six runs on the two test devices (conftest): three per device, all recorded;
     five runs are padded to six and the padding never reaches the results."""
@@ -239,6 +241,7 @@ def test_runs_split_over_devices():
         Experiment(tiny(devices=3))
 
 
+@pytest.mark.optimized
 def test_results_do_not_depend_on_chunk_boundaries():
     """Chunks end where the host asks or where any run's log fills up, so a run's
     randomness must not depend on them: one long chunk, many short ones and chunks
@@ -302,6 +305,7 @@ def test_smoke_two_seeds_three_algorithms():
     assert beta["dqn"] == 0 and beta["dsn"] == 1 and 0 < beta["vbdsqn"] < 1
 
 
+@pytest.mark.optimized
 @pytest.mark.slow
 def test_evaluation_waves_do_not_change_returns():
     """The used snapshots are evaluated `wave` at a time; a snapshot's returns must
@@ -334,6 +338,7 @@ def test_evaluation_waves_do_not_change_returns():
     np.testing.assert_array_equal(np.asarray(evaluate(*run_2, None))[0], pooled[2])
 
 
+@pytest.mark.optimized
 @pytest.mark.slow
 def test_episode_cap_truncates_as_a_shorter_registered_cap_does():
     """`episode_cap` gives the very runs an env registered with that cap gives."""

@@ -32,6 +32,9 @@ from vbdsqn_jax.envs.lunar_lander import env as E
 from vbdsqn_jax.envs.lunar_lander import native
 from vbdsqn_jax.envs.lunar_lander import reference as R
 
+# Fidelity is measured on the code users run: XLA's full optimisation level.
+pytestmark = pytest.mark.optimized
+
 BATCH = 200
 BACKENDS = ["jax", pytest.param("native", marks=pytest.mark.skipif(
     not native.available(), reason=f"native step unavailable: {native.unavailable_reason()}"))]

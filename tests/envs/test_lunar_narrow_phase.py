@@ -18,7 +18,8 @@ import pytest
 from vbdsqn_jax.envs.lunar_lander import constants as C
 from vbdsqn_jax.envs.lunar_lander import bodies, collide as G, native, toi
 
-pytestmark = pytest.mark.slow  # minutes: part of make test-all
+# Minutes (make test-all), against Box2D's own routines at the optimisation level users run.
+pytestmark = [pytest.mark.slow, pytest.mark.optimized]
 
 B2 = pytest.importorskip("Box2D")
 

@@ -98,33 +98,32 @@ LUNAR_SMOKE = ["env=LunarLander-v3", "total_steps=400", "chunk_steps=200", "hidd
 
 
 @needs_native
-def test_sweep_records_the_backend_and_resumes_only_on_it(tmp_path):
+def test_sweep_records_the_backend_and_resumes_only_on_it(tmp_path, capsys):
     """config.yaml, the checkpoint and the report name the backend used (`auto`
-    resolves to native here); a resume that asks for another backend is refused."""
+    resolves to native here); a resume that asks for another backend is refused.
+    (In process: the subprocess path of the CLI is tested in test_sweep.py.)"""
+    from vbdsqn_jax import checkpoint
+    from vbdsqn_jax.sweep import main
+
     run_dir = tmp_path / "run"
-    base = [sys.executable, "-m", "vbdsqn_jax.sweep", "configs/smoke.yaml", "--no-progress", "--out", str(run_dir),
-            "--set", *LUNAR_SMOKE]
-    res = subprocess.run([*base, "--stop-after-chunks", "1"], capture_output=True, text=True, cwd=ROOT, timeout=900)
-    assert res.returncode == 130, res.stderr
+    base = [str(ROOT / "configs" / "smoke.yaml"), "--no-progress", "--out", str(run_dir), "--set", *LUNAR_SMOKE]
+    assert main([*base, "--stop-after-chunks", "1"]) == 130, capsys.readouterr().err
     saved = yaml.safe_load((run_dir / "config.yaml").read_text())
     assert saved["backend"] == "native"
-    from vbdsqn_jax import checkpoint
-
     assert checkpoint.saved_config(run_dir / "checkpoint.npz")["backend"] == "native"
     (run_dir / "config.yaml").write_text(yaml.safe_dump({**saved, "backend": "jax"}, sort_keys=False))
-    resume = [sys.executable, "-m", "vbdsqn_jax.sweep", "--resume", str(run_dir), "--no-progress"]
-    res = subprocess.run(resume, capture_output=True, text=True, cwd=ROOT, timeout=900)
-    assert res.returncode == 2
-    assert res.stderr.strip().splitlines() == [
+    capsys.readouterr()
+    assert main(["--resume", str(run_dir), "--no-progress"]) == 2
+    assert capsys.readouterr().err.strip().splitlines() == [
         "error: this run was trained with the native backend and its config.yaml now asks for jax; "
         "a run resumes only on the backend it started with (native)"
     ]
     (run_dir / "config.yaml").write_text(yaml.safe_dump({**saved, "backend": "auto"}, sort_keys=False))
-    res = subprocess.run(resume, capture_output=True, text=True, cwd=ROOT, timeout=900)
-    assert res.returncode == 0, res.stderr
+    assert main(["--resume", str(run_dir), "--no-progress"]) == 0, capsys.readouterr().err
     assert "- **Environment step**: native (the C++ port through XLA FFI, CPU)" in (run_dir / "report.md").read_text()
 
 
+@pytest.mark.optimized
 @needs_native
 def test_native_step_is_one_call_whatever_the_batch_nesting():
     """Under nested vmaps, jit and scan (as a third-party trainer would call it) the
@@ -182,6 +181,7 @@ def _assert_same_in_every_context(fn, keys):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+@pytest.mark.optimized
 def test_env_draws_are_the_same_bits_in_every_compiled_context(unrolled_threefry):
     """The JAX-side draws of a reset (terrain, initial force) must not depend on how
     XLA compiles the code around them. uniform(-1000, 1000) did: u * 2000 - 1000 was
@@ -196,6 +196,7 @@ def test_env_draws_are_the_same_bits_in_every_compiled_context(unrolled_threefry
     _assert_same_in_every_context(draws, jax.random.split(jax.random.key(5), 200))
 
 
+@pytest.mark.optimized
 @needs_native
 def test_native_reset_is_the_same_bits_inside_the_evaluation_loop(unrolled_threefry):
     """The evaluation resets its episodes inside `lanes.where_lanes`, at a width that
@@ -211,6 +212,7 @@ TINY_LUNAR = dict(
 )
 
 
+@pytest.mark.optimized
 @needs_native
 @pytest.mark.slow
 def test_a_native_run_trained_alone_equals_the_run_among_others():
