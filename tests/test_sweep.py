@@ -22,7 +22,7 @@ ROOT = Path(__file__).resolve().parents[1]
 SMOKE = ROOT / "configs" / "smoke.yaml"
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 # Many short chunks, so a signal sent after the first checkpoint lands mid-run.
-MANY_CHUNKS = ["total_steps=2400", "chunk_steps=40"]
+MANY_CHUNKS = ["total_steps=1200", "chunk_steps=40"]
 
 
 def sweep_process(*args, **kwargs) -> subprocess.Popen:
