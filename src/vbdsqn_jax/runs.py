@@ -118,11 +118,7 @@ def _run_values(config: Config, run: RunSpec) -> dict:
 
 def make_hparams(config: Config, runs: tuple[RunSpec, ...]) -> HParams:
     """Stacks the traced numbers of every run: leaves of shape [run] (or [run, rules])."""
-    rows = []
-    for run in runs:
-        row = {f.name: getattr(config, f.name) for f in dataclasses.fields(HParams) if hasattr(config, f.name)}
-        rows.append(row | _run_values(config, run))
-    return HParams(**{
-        f.name: jnp.asarray(np.array([row[f.name] for row in rows]), f.metadata["dtype"])
-        for f in dataclasses.fields(HParams)
-    })
+    fields = dataclasses.fields(HParams)
+    shared = {f.name: getattr(config, f.name) for f in fields if hasattr(config, f.name)}
+    rows = [shared | _run_values(config, run) for run in runs]
+    return HParams(**{f.name: jnp.asarray(np.array([row[f.name] for row in rows]), f.metadata["dtype"]) for f in fields})
