@@ -63,9 +63,11 @@ def pytest_collection_modifyitems(config, items):
         # A shared fixture is built under the first test that asks for it.
         if levels.setdefault(group, _optimized(item)) != _optimized(item):
             raise pytest.UsageError(f"the tests sharing {group}'s fixtures must all be `optimized`, or none")
-    # The quickly compiled tests first, then the optimised ones: a worker switches level
-    # once or twice, not at every test (stable, so a module's tests stay together).
-    items.sort(key=_optimized)
+    # The optimised tests first (several of the longest are among them, and a long test
+    # handed out last keeps one worker busy while the other idles), then the quick ones: a
+    # worker switches level once or twice, not at every test (a stable sort, so a
+    # module's tests stay together).
+    items.sort(key=lambda item: not _optimized(item))
 
 
 @pytest.hookimpl(tryfirst=True)

@@ -120,9 +120,8 @@ def test_kill_between_chunks_then_resume_is_bit_identical(tmp_path, reference):
     proc.send_signal(signal.SIGKILL)
     proc.communicate(timeout=60)
     assert status(run_dir)["complete"] is False
-    resumed = sweep_process("--resume", run_dir, "--no-report")
-    _, err = resumed.communicate(timeout=600)
-    assert resumed.returncode == 0, err
+    # The kill needs a process; the resume does not (it reads only the run directory).
+    assert main(["--resume", str(run_dir), "--no-progress", "--no-report"]) == 0
     assert_same_tables(reference, run_dir)
 
 
