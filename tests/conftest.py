@@ -33,7 +33,7 @@ _SHARED_FIXTURES = {"reference", "stopped", "real_run", "rollout", "random_run",
 
 # The optimisation level. Most tests check logic on tiny programs that run a few hundred
 # steps, where XLA's optimisation passes cost more than they save: those compile with
-# `jax_disable_most_optimizations` (about half the compile time), and so do the CLI
+# `jax_disable_most_optimizations` (~40 % less compile time), and so do the CLI
 # subprocesses they start (the environment variable). A test whose claim is about the
 # bits of optimised code (two different programs rounding alike: batch widths, devices,
 # chunk boundaries, evaluation against training) or about what users run (fidelity,
