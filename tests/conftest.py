@@ -53,7 +53,7 @@ def _group(item) -> str | None:
     return ":".join(filter(None, (item.module.__name__, backend)))
 
 
-def pytest_collection_modifyitems(config, items):
+def pytest_collection_modifyitems(items):
     levels: dict[str, bool] = {}
     for item in items:
         group = _group(item)
