@@ -25,11 +25,30 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
 import pytest  # noqa: E402
 
-# Module-scoped fixtures that cost a compile or a training run. Under pytest-xdist
-# (`-n auto --dist loadgroup`, as the Makefile runs the tiers) the tests that use one
-# go to one worker, so it is built once rather than once per worker; a fixture
-# parametrized by backend is one group per backend.
+# Fixtures that cost a compile or a training run. Under pytest-xdist (`-n auto --dist
+# loadgroup`, as the Makefile runs the tiers) the tests that use one go to one worker,
+# so it is built once rather than once per worker: a module-scoped one groups its
+# module's tests (one group per backend, if parametrized by backend), and the
+# session-scoped smoke runs below group every test that uses them, whatever its module
+# (a module that defines its own fixture of the same name keeps it to itself).
 _SHARED_FIXTURES = {"reference", "stopped", "real_run", "rollout", "random_run", "heuristic_run"}
+
+
+@pytest.fixture(scope="session")
+def reference(tmp_path_factory) -> Path:
+    """The smoke config with many chunks, trained without interruption (smoke_runs)."""
+    from smoke_runs import train_reference
+
+    return train_reference(tmp_path_factory.mktemp("reference") / "run")
+
+
+@pytest.fixture(scope="session")
+def stopped(tmp_path_factory) -> Path:
+    """The same run stopped after 3 chunks: a checkpoint and its previous one."""
+    from smoke_runs import train_stopped
+
+    return train_stopped(tmp_path_factory.mktemp("stopped") / "run")
+
 
 # The optimisation level. Most tests check logic on tiny programs that run a few hundred
 # steps, where XLA's optimisation passes cost more than they save: those compile with
@@ -46,8 +65,11 @@ def _optimized(item) -> bool:
 
 
 def _group(item) -> str | None:
-    if not _SHARED_FIXTURES.intersection(item.fixturenames):
+    shared = {name: defs[-1] for name, defs in item._fixtureinfo.name2fixturedefs.items() if name in _SHARED_FIXTURES}
+    if not shared:
         return None
+    if any(fixture.scope == "session" for fixture in shared.values()):
+        return "smoke-runs"
     callspec = getattr(item, "callspec", None)
     backend = callspec.params.get("backend", "") if callspec else ""
     return ":".join(filter(None, (item.module.__name__, backend)))

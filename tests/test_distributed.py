@@ -14,7 +14,15 @@ import pytest
 
 from vbdsqn_jax import checkpoint
 
-from test_sweep import MANY_CHUNKS, ROOT, SMOKE, assert_same_tables, reference, status  # noqa: F401 (a fixture)
+from smoke_runs import MANY_CHUNKS, ROOT, SMOKE, train_reference
+from test_sweep import assert_same_tables, status
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """The smoke run of tests/conftest.py's `reference`, this module's own: it is
+    trained at full optimisation, the level of the tests that compare against it."""
+    return train_reference(tmp_path_factory.mktemp("reference") / "run")
 
 
 def _free_port() -> int:
@@ -43,7 +51,7 @@ def finish(procs, timeout=240):
         assert p.returncode == 0, err[-2000:]
 
 
-def test_two_processes_give_the_bits_of_one_process_with_two_devices(tmp_path, reference):  # noqa: F811
+def test_two_processes_give_the_bits_of_one_process_with_two_devices(tmp_path, reference):
     run_dir = tmp_path / "run"
     finish(start([SMOKE, "--set", *MANY_CHUNKS, "--out", run_dir]))
     assert_same_tables(reference, run_dir)  # evaluations, episodes, diagnostics
@@ -59,7 +67,7 @@ def _same_npz(a, b) -> bool:
     return sorted(x.files) == sorted(y.files) and all(np.array_equal(x[k], y[k]) for k in x.files)
 
 
-def test_a_killed_process_then_resume_is_bit_identical(tmp_path, reference):  # noqa: F811
+def test_a_killed_process_then_resume_is_bit_identical(tmp_path, reference):
     run_dir = tmp_path / "run"
     procs = start([SMOKE, "--set", *MANY_CHUNKS, "--out", run_dir])
     deadline = time.time() + 180
@@ -75,7 +83,7 @@ def test_a_killed_process_then_resume_is_bit_identical(tmp_path, reference):  # 
     assert_same_tables(reference, run_dir)
 
 
-def test_processes_resume_at_their_common_chunk(tmp_path, reference):  # noqa: F811
+def test_processes_resume_at_their_common_chunk(tmp_path, reference):
     # Process 1 was killed before writing its latest checkpoint: it is one chunk behind.
     run_dir = tmp_path / "run"
     procs = start([SMOKE, "--set", *MANY_CHUNKS, "--out", run_dir, "--stop-after-chunks", "3"])

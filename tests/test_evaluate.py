@@ -9,9 +9,16 @@ from vbdsqn_jax import evaluate
 from vbdsqn_jax.config import Config, load
 from vbdsqn_jax.rundir import CONFIG, POLICIES, RESCORED, load_policies, save_policies
 
-from test_sweep import reference  # noqa: F401 (a fixture)
+from smoke_runs import train_reference
 
 pytest.importorskip("gymnasium")
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """The smoke run of tests/conftest.py's `reference`, this module's own: it is
+    trained at full optimisation, the level of the tests that compare against it."""
+    return train_reference(tmp_path_factory.mktemp("reference") / "run")
 
 
 def _constant_policy(n_runs, action, obs_dim=4, num_actions=2):
@@ -67,7 +74,7 @@ def test_policies_of_the_earlier_layer_format_load(tmp_path):
 
 
 @pytest.mark.optimized
-def test_evaluate_replays_the_final_in_training_evaluation(reference):  # noqa: F811
+def test_evaluate_replays_the_final_in_training_evaluation(reference):
     """The same networks with the same keys score the same bits: the re-scorer plays
     the trainer's own evaluation, so each run's final evaluation comes back exactly."""
     config = load(reference / CONFIG)
@@ -79,7 +86,7 @@ def test_evaluate_replays_the_final_in_training_evaluation(reference):  # noqa: 
 
 
 @pytest.mark.optimized
-def test_the_cli_rescores_a_sweep_run(reference, capsys):  # noqa: F811
+def test_the_cli_rescores_a_sweep_run(reference, capsys):
     assert (reference / POLICIES).is_file()  # the sweep writes the final networks
     assert evaluate.main([str(reference), "--episodes", "3", "--gymnasium"]) == 0
     out = capsys.readouterr().out

@@ -19,7 +19,8 @@ from vbdsqn_jax.config import INT32_MAX, Config, ConfigError, from_dict, warning
 from vbdsqn_jax.rundir import CHECKPOINT, LOCK
 from vbdsqn_jax.sweep import UsageError, build_parser, lock_run_dir, main, split_config_argument
 
-from test_sweep import MANY_CHUNKS, SMOKE, assert_same_tables, reference  # noqa: F401 (a fixture)
+from smoke_runs import SMOKE
+from test_sweep import assert_same_tables
 
 
 def run_cli(args, capsys) -> tuple[int, str]:
@@ -64,13 +65,8 @@ def test_all_evaluation_off_is_refused_up_front(tmp_path, capsys):
 # -- 3. checkpoints -----------------------------------------------------------------
 
 
-@pytest.fixture(scope="module")
-def stopped(tmp_path_factory):
-    """A smoke run stopped after 3 chunks (a checkpoint and its previous one)."""
-    run_dir = tmp_path_factory.mktemp("stopped") / "run"
-    args = [str(SMOKE), "--set", *MANY_CHUNKS, "--out", str(run_dir), "--no-progress", "--no-report"]
-    assert main([*args, "--stop-after-chunks", "3"]) == 130
-    return run_dir
+# `stopped` (tests/conftest.py): the smoke run of `reference` stopped after 3 chunks,
+# with a checkpoint and its previous one. Tests copy it before they change anything.
 
 
 def _copy(run_dir, dest):

@@ -18,11 +18,9 @@ from vbdsqn_jax.rundir import load_tables
 from vbdsqn_jax.rundir import CHECKPOINT, STATUS
 from vbdsqn_jax.sweep import main
 
-ROOT = Path(__file__).resolve().parents[1]
-SMOKE = ROOT / "configs" / "smoke.yaml"
+from smoke_runs import MANY_CHUNKS, QUIET, ROOT, SMOKE, train_stopped
+
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-# Many short chunks, so a signal sent after the first checkpoint lands mid-run.
-MANY_CHUNKS = ["total_steps=1200", "chunk_steps=40"]
 
 
 def sweep_process(*args, **kwargs) -> subprocess.Popen:
@@ -54,12 +52,8 @@ def assert_same_tables(dir_a: Path, dir_b: Path) -> None:
         pd.testing.assert_frame_equal(getattr(a, name), getattr(b, name), check_exact=True, obj=name)
 
 
-@pytest.fixture(scope="module")
-def reference(tmp_path_factory) -> Path:
-    """The smoke config with MANY_CHUNKS, trained without interruption."""
-    run_dir = tmp_path_factory.mktemp("reference") / "run"
-    assert main([str(SMOKE), "--set", *MANY_CHUNKS, "--out", str(run_dir), "--no-progress", "--no-report"]) == 0
-    return run_dir
+# `reference` (tests/conftest.py) is the smoke config with MANY_CHUNKS, trained without
+# interruption: every resumed run must give its bits.
 
 
 def test_smoke_end_to_end_through_the_cli(tmp_path):
@@ -98,17 +92,15 @@ def test_smoke_end_to_end_through_the_cli(tmp_path):
 
 def test_same_seed_and_config_give_identical_results(tmp_path, reference):
     again = tmp_path / "again"
-    assert main([str(SMOKE), "--set", *MANY_CHUNKS, "--out", str(again), "--no-progress", "--no-report"]) == 0
+    assert main([str(SMOKE), "--set", *MANY_CHUNKS, "--out", str(again), *QUIET]) == 0
     assert_same_tables(reference, again)
 
 
 def test_stop_then_resume_is_bit_identical(tmp_path, reference):
-    run_dir = tmp_path / "stopped"
-    args = [str(SMOKE), "--set", *MANY_CHUNKS, "--out", str(run_dir), "--no-progress", "--no-report"]
-    assert main([*args, "--stop-after-chunks", "3"]) == 130
+    run_dir = train_stopped(tmp_path / "stopped")
     assert status(run_dir)["complete"] is False and status(run_dir)["chunks"] == 3
     assert not (run_dir / "evaluations.parquet").exists()
-    assert main(["--resume", str(run_dir), "--no-progress", "--no-report"]) == 0
+    assert main(["--resume", str(run_dir), *QUIET]) == 0
     assert_same_tables(reference, run_dir)
     assert status(run_dir)["chunks"] == status(reference)["chunks"]
 
@@ -121,7 +113,7 @@ def test_kill_between_chunks_then_resume_is_bit_identical(tmp_path, reference):
     proc.communicate(timeout=60)
     assert status(run_dir)["complete"] is False
     # The kill needs a process; the resume does not (it reads only the run directory).
-    assert main(["--resume", str(run_dir), "--no-progress", "--no-report"]) == 0
+    assert main(["--resume", str(run_dir), *QUIET]) == 0
     assert_same_tables(reference, run_dir)
 
 
@@ -135,7 +127,7 @@ def test_ctrl_c_saves_and_exits_cleanly(tmp_path, reference):
     assert "Traceback" not in err
     assert f"--resume {run_dir}" in err
     assert status(run_dir)["complete"] is False
-    assert main(["--resume", str(run_dir), "--no-progress", "--no-report"]) == 0
+    assert main(["--resume", str(run_dir), *QUIET]) == 0
     assert_same_tables(reference, run_dir)
 
 
@@ -154,7 +146,7 @@ def test_sigterm_saves_says_how_to_resume_and_resumes_bit_identically(tmp_path, 
     assert lines[-2] == f"{sig.name}: finishing the current chunk, then saving a checkpoint ({sig.name} again to stop at once)"
     assert lines[-1].startswith("stopped at env step ") and lines[-1].endswith(f"continue with: python -m vbdsqn_jax.sweep --resume {run_dir}")
     assert status(run_dir)["complete"] is False
-    assert main(["--resume", str(run_dir), "--no-progress", "--no-report"]) == 0
+    assert main(["--resume", str(run_dir), *QUIET]) == 0
     assert_same_tables(reference, run_dir)
 
 

@@ -16,6 +16,15 @@ from vbdsqn_jax.state import ChunkMetrics, TrainState
 from vbdsqn_jax.train import Program, Static, compiled_init, compiled_run_chunk
 
 
+@functools.lru_cache(maxsize=16)
+def _split_program(program: Program, devices: tuple) -> tuple:
+    """`split_runs` of the program, one per (Static, devices): a second experiment
+    with the same static config (a resume, a re-run in the same process, the tests)
+    reuses the jitted functions, and with them their traces and executables, rather
+    than tracing, lowering and loading the same program again."""
+    return split_runs(program.init, program.run_chunk, devices)
+
+
 class Experiment:
     """An experiment ready to run: its runs, their hyper-parameters, the program.
 
@@ -45,7 +54,7 @@ class Experiment:
         hparams = make_hparams(config, specs)
         if self.num_devices > 1:
             devices = tuple(jax.devices()[: self.num_devices])
-            self.init_fn, self.chunk_fn, self.sharding = split_runs(self.program.init, self.program.run_chunk, devices)
+            self.init_fn, self.chunk_fn, self.sharding = _split_program(self.program, devices)
             hparams = jax.device_put(hparams, self.sharding)
         else:
             self.init_fn = functools.partial(compiled_init, self.program)

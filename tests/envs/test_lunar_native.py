@@ -46,14 +46,18 @@ def test_library_builds_warnings_clean():
 
 
 def test_state_leaves_cover_the_env_state():
-    """The FFI's leaf list is exactly the EnvState pytree, shapes and dtypes included."""
-    _, st = LunarLander(backend="jax").reset_from_draws(jnp.ones(12), jnp.zeros(2))
-    leaves = native.state_leaves(st)
+    """The FFI's leaf list is exactly the EnvState pytree, shapes and dtypes included
+    (shapes only: nothing is computed)."""
+    _, st = jax.eval_shape(LunarLander(backend="jax").reset_from_draws, jnp.ones(12), jnp.zeros(2))
+    leaves = jax.eval_shape(native.state_leaves, st)
     assert len(leaves) == len(jax.tree.leaves(st)) == len(native.STATE_LEAVES)
     for (path, dtype, shape), leaf in zip(native.STATE_LEAVES, leaves):
         assert leaf.shape == shape and leaf.dtype == dtype, path
-    back = native.state_from_leaves(leaves)
+    # The way back gives the same tree with the same dtypes: a declared dtype that
+    # differed from the state's would have cast the leaf on the way in.
+    back = jax.eval_shape(native.state_from_leaves, leaves)
     assert jax.tree.structure(back) == jax.tree.structure(st)
+    assert jax.tree.map(lambda a: (a.shape, a.dtype), back) == jax.tree.map(lambda a: (a.shape, a.dtype), st)
 
 
 def test_unknown_backend_is_one_sentence():
