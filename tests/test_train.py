@@ -229,7 +229,10 @@ def test_runs_split_over_devices():
     exp = Experiment(tiny())
     assert exp.num_devices == 2 and exp.sharding is not None
     state_a, chunks_a = run_all(exp)
-    state_b, chunks_b = run_all(Experiment(tiny()))
+    again = Experiment(tiny())
+    # The same static config on the same devices reuses the jitted program (no retrace).
+    assert again.chunk_fn is exp.chunk_fn and Experiment(tiny(hidden=(8,))).chunk_fn is not exp.chunk_fn
+    state_b, chunks_b = run_all(again)
     assert tree_equal(state_a, state_b) and tree_equal(chunks_a, chunks_b)  # deterministic
     assert len({d for x in jax.tree.leaves(state_a) for d in x.devices()}) == 2
     odd = tiny(algorithms=("dqn",), seeds=5)
