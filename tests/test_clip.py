@@ -8,7 +8,9 @@ import pytest
 
 from vbdsqn_jax.config import Config, ConfigError
 from vbdsqn_jax.agent import clip_transform
-from vbdsqn_jax.experiment import Experiment
+from vbdsqn_jax.buffer import Transition
+from vbdsqn_jax.runs import make_hparams, run_specs
+from vbdsqn_jax.train import Program, Static
 
 from test_train import tiny
 
@@ -43,12 +45,25 @@ def test_config_default_and_unknown_mode():
         Config(clip="elementwise")
 
 
-def test_training_with_value_clipping_runs_and_differs():
-    states = {}
+def test_the_config_s_clip_mode_reaches_the_trainer_s_update():
+    """`clip` travels from the Config to the update the trainer runs: one update of
+    the same network on the same minibatch, at a threshold both modes hit, gives
+    finite and different parameters under the two modes. (The update, not a whole
+    trained chunk: the trainer calls `Agent.update` and nothing else depends on the
+    mode, and one update compiles in a fraction of the trainer's time.)"""
+    config = tiny(max_grad_norm=0.01)
+    hp = jax.tree.map(lambda x: x[0], make_hparams(config, run_specs(config)))
+    keys = jax.random.split(jax.random.key(0), 3)
+    obs = jax.random.normal(keys[0], (8, 4))
+    batch = Transition(obs=obs, action=jnp.arange(8) % 2, reward=jnp.ones(8), next_obs=obs + 0.1,
+                       terminated=jnp.zeros(8, bool))
+    params = {}
     for mode in ("global_norm", "value"):
-        exp = Experiment(tiny(clip=mode, max_grad_norm=0.01))  # a threshold both modes hit
-        state, _ = exp.run_chunk(exp.init())
-        states[mode] = jax.tree.map(np.asarray, state.params)
-    for leaf in jax.tree.leaves(states["value"]):
+        agent = Program(Static.from_config(config.replace(clip=mode))).agent
+        assert agent.clip == mode
+        net = agent.init(keys[1], (4,))
+        new, _, _ = jax.jit(agent.update)(net, net, agent.optimizer(hp).init(net), batch, keys[2], hp, jnp.float32(0.1))
+        params[mode] = jax.tree.map(np.asarray, new)
+    for leaf in jax.tree.leaves(params["value"]):
         assert np.all(np.isfinite(leaf))
-    assert not all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(states["value"]), jax.tree.leaves(states["global_norm"])))
+    assert not all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(params["value"]), jax.tree.leaves(params["global_norm"])))

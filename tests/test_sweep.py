@@ -1,6 +1,7 @@
 """The sweep CLI end to end: run directory, tables, report, checkpoints and resume."""
 
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -117,16 +118,24 @@ def test_kill_between_chunks_then_resume_is_bit_identical(tmp_path, reference):
     assert_same_tables(reference, run_dir)
 
 
-def test_ctrl_c_saves_and_exits_cleanly(tmp_path, reference):
+def test_ctrl_c_saves_and_exits_cleanly(tmp_path, reference, monkeypatch, capsys):
+    """A real SIGINT, sent to this process right after the first checkpoint is saved
+    (in process, so the moment is exact; the SIGTERM test below runs the CLI in a
+    process of its own)."""
     run_dir = tmp_path / "interrupted"
-    proc = sweep_process(SMOKE, "--set", *MANY_CHUNKS, "--out", run_dir, "--no-report")
-    wait_for_chunks(run_dir, proc, 1)
-    proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=120)
-    assert proc.returncode == 130, err
-    assert "Traceback" not in err
-    assert f"--resume {run_dir}" in err
-    assert status(run_dir)["complete"] is False
+    save = checkpoint.save
+
+    def save_then_interrupt(path, runner):
+        save(path, runner)
+        os.kill(os.getpid(), signal.SIGINT)  # handled here, between two Python bytecodes
+
+    monkeypatch.setattr(checkpoint, "save", save_then_interrupt)
+    assert main([str(SMOKE), "--set", *MANY_CHUNKS, "--out", str(run_dir), *QUIET]) == 130
+    monkeypatch.undo()
+    err = capsys.readouterr().err
+    assert "SIGINT: finishing the current chunk, then saving a checkpoint (Ctrl-C again to stop at once)" in err
+    assert f"--resume {run_dir}" in err.strip().splitlines()[-1]
+    assert status(run_dir)["complete"] is False and status(run_dir)["chunks"] == 1
     assert main(["--resume", str(run_dir), *QUIET]) == 0
     assert_same_tables(reference, run_dir)
 
