@@ -316,6 +316,45 @@ def test_compare_scores_run_directories_against_a_baseline(tmp_path, capsys):
     assert "ended before training episode 1,000" in capsys.readouterr().err
 
 
+def test_tau_pools_directories_and_tests_the_per_tau_groups(tmp_path, capsys):
+    """A main run and a τ sweep trained apart are pooled into one τ test; its numbers
+    are scipy's on the known groups (τ = 1: S, 2: Q, 5: V)."""
+    from vbdsqn_jax.report import tau
+
+    main_dir = synthetic_run(tmp_path, {("dqn", None): Q, ("vbdsqn", 5.0): V}, name="main")
+    sweep = synthetic_run(tmp_path, {("vbdsqn", 1.0): S, ("vbdsqn", 2.0): Q}, taus=(1.0, 2.0), name="sweep")
+    algorithm, scores = tau.tau_scores([main_dir, sweep], window=GOOD)
+    assert algorithm == "vbdsqn" and sorted(scores.tau.unique()) == [1.0, 2.0, 5.0] and len(scores) == len(S + Q + V)
+    test = tau.tau_test(scores)
+    want_f, want_h = scipy.stats.f_oneway(S, Q, V), scipy.stats.kruskal(S, Q, V)
+    assert (test.groups, test.runs) == (3, len(S + Q + V))
+    np.testing.assert_allclose([test.f, test.p_anova, test.h, test.p_kruskal],
+                               [want_f.statistic, want_f.pvalue, want_h.statistic, want_h.pvalue])
+    assert test.spread == pytest.approx(np.mean(V) - np.mean(S))  # the highest per-τ mean and the lowest
+    table = tau.per_tau(scores, reps=100).set_index("tau")
+    assert table.loc[1.0, "run_dir"] == "sweep" and table.loc[5.0, "run_dir"] == "main"
+    np.testing.assert_allclose(table["mean"], [np.mean(S), np.mean(Q), np.mean(V)])
+    assert tau.main([str(main_dir), str(sweep), "--window", str(GOOD), "--out", str(tmp_path / "t.md")]) == 0
+    text = (tmp_path / "t.md").read_text()
+    assert f"F(2, {len(S + Q + V) - 3}) = {want_f.statistic:.2f}, p = {want_f.pvalue:.3g}" in text
+
+
+def test_tau_refuses_what_cannot_be_pooled_in_one_sentence(tmp_path, capsys):
+    from vbdsqn_jax.report import tau
+
+    main_dir = synthetic_run(tmp_path, {("vbdsqn", 5.0): V}, name="main")
+    other = synthetic_run(tmp_path, {("vbdsqn", 1.0): S}, taus=(1.0,), name="other", gamma=0.9)
+    for args, needle in [
+        ([main_dir, main_dir], "pass each run once"),
+        ([main_dir, other], "trained with other gamma"),
+        ([main_dir], "one τ only"),
+        ([main_dir, "--algorithm", "dqn"], "dqn has no τ"),
+    ]:
+        assert tau.main(list(map(str, args))) == 2
+        err = capsys.readouterr().err
+        assert needle in err and err.count("\n") == 1, err
+
+
 def test_compare_figure_has_a_panel_per_algorithm_and_a_curve_per_directory(tmp_path, capsys):
     from vbdsqn_jax.report import compare
 

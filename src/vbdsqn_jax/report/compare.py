@@ -31,9 +31,10 @@ from vbdsqn_jax.rundir import RunDirError, load_tables
 
 
 def run_scores(run_dir: str | Path, window: float = stats.DEFAULT_WINDOW,
-               max_episode: int | None = None) -> tuple[pd.DataFrame, str | None]:
+               max_episode: int | None = None, *, every_tau: bool = False) -> tuple[pd.DataFrame, str | None]:
     """Per-run after-convergence scores of a run directory's main runs (τ-using
-    algorithms at the config's τ), and the evaluation schedule they use.
+    algorithms at the config's τ; at every τ of its sweep with `every_tau`), and the
+    evaluation schedule they use.
 
     max_episode: score each run on its evaluations up to this training episode (the
     paper's budgets are in episodes); a run that did not reach it raises RunDirError.
@@ -43,7 +44,8 @@ def run_scores(run_dir: str | Path, window: float = stats.DEFAULT_WINDOW,
     present = schedules(ev)
     if not present:
         return pd.DataFrame(columns=["algorithm", "seed", "score"]), None
-    ev = main_runs(tables.config, ev[ev["schedule"] == present[0]])
+    ev = ev[ev["schedule"] == present[0]]
+    ev = ev if every_tau else main_runs(tables.config, ev)
     if max_episode is not None:
         short = ev.groupby("run")["episode"].max() < max_episode
         if short.any():
