@@ -4,15 +4,15 @@
 # without wind v2 and v3 share them), 1000-step cap, stepped by the native C++ port on
 # CPU (`backend: auto`; `--set backend=jax` for the JAX port). Section 3 hyper-parameters
 # are the defaults.
-# Budget: 1,000,000 env steps per run: 1,647-2,914 training episodes measured (the
+# Budget: 1,000,000 env steps per run: 1,613-2,914 training episodes measured (the
 # paper's curves reach ~10,000 episodes; raise total_steps to get there).
-# Cost: 100 runs x 1M = 100M env steps plus the greedy evaluation. On the JAX port the
-# whole config took 5.5-5.8 h on 2 cores (docs/results/lunar-paper/). With the native
-# step a 20-run sweep of this config runs at 0.81x the same sweep on CartPole
-# (benchmarks/README.md), so the update, not the env, sets the time now; the compile
-# takes 15 s. Estimated from rates measured at 250k steps (2 cores, AMD EPYC, AVX2):
-# ~5.3 h on such a machine (update ~4.5 h, acting ~0.5 h, evaluation ~0.35 h), about
-# 2 h where the same-shaped CartPole update runs 3x faster (benchmarks/README.md).
+# Cost (2 cores, AMD EPYC, AVX2, native step; docs/results/lunar-paper/README.md):
+# 100 runs x 1M = 100M env steps plus the greedy evaluation, 907-1,057 s per chunk of
+# 5M env steps when nothing else ran: ~5.5 h for the 20 chunks, compile included
+# (measured 15 s alone). The update sets that time (90 % of a training step; the
+# native env step is 10 %): ~4.5 h update, ~0.5 h acting, ~0.35 h evaluation
+# (benchmarks/README.md). Where the same-shaped CartPole update runs 3x faster
+# (17-21k env-steps/s against 6.3k here) the split gives about 2 h.
 # `python -m vbdsqn_jax.sweep configs/lunar.yaml --dry-run` prints an estimate.
 # --resume continues after an interruption. For a first look (12 runs x 200k):
 #   python -m vbdsqn_jax.sweep configs/lunar.yaml --set seeds=4 total_steps=200000 "tau_sweep=[]"

@@ -7,6 +7,8 @@ algorithms:
 seeds: 20
 seed: 0
 total_steps: 1000000
+total_episodes: null
+episode_cap: null
 hidden:
 - 100
 - 100
@@ -39,4 +41,9 @@ chunk_steps: 50000
 eval_slots: 4
 episode_slots: 256
 matmul_dtype: float32
+backend: native
 devices: 2
+tested: vbdsqn
+baselines:
+- dqn
+- dsn
