@@ -176,17 +176,32 @@ def to_markdown(scores: pd.DataFrame, tests: pd.DataFrame, baseline: str) -> str
     return "\n".join(out) + "\n"
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m vbdsqn_jax.report.compare", description=__doc__.split("\n\n")[0])
-    parser.add_argument("run_dirs", nargs="+", help="run directories written by the sweep")
-    parser.add_argument("--baseline", help="the run directory the others are tested against (default: the first)")
+def scoring_parser(prog: str, doc: str, run_dirs_help: str, out_help: str) -> argparse.ArgumentParser:
+    """The arguments every command that scores run directories takes: the run
+    directories, --window, --episodes and --out."""
+    parser = argparse.ArgumentParser(prog=prog, description=doc.split("\n\n")[0])
+    parser.add_argument("run_dirs", nargs="+", help=run_dirs_help)
     parser.add_argument("--window", type=float, default=stats.DEFAULT_WINDOW, help="after-convergence window (default 0.2)")
     parser.add_argument("--episodes", type=int, help="score every run on its evaluations up to this training episode")
-    parser.add_argument("--out", help="also write the tables to this markdown file")
+    parser.add_argument("--out", help=out_help)
+    return parser
+
+
+def window_error(window: float) -> bool:
+    """Says in one sentence, and returns True, if `window` is not a fraction in (0, 1]."""
+    if 0 < window <= 1:
+        return False
+    print(f"error: --window is {window:g}, but it must be a fraction in (0, 1].", file=sys.stderr)
+    return True
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = scoring_parser("python -m vbdsqn_jax.report.compare", __doc__, "run directories written by the sweep",
+                            "also write the tables to this markdown file")
+    parser.add_argument("--baseline", help="the run directory the others are tested against (default: the first)")
     parser.add_argument("--figure", help="also draw the learning curves, one panel per algorithm, to this image file")
     args = parser.parse_args(argv)
-    if not 0 < args.window <= 1:
-        print(f"error: --window is {args.window:g}, but it must be a fraction in (0, 1].", file=sys.stderr)
+    if window_error(args.window):
         return 2
     try:
         scores, tests = compare(args.run_dirs, args.baseline, window=args.window, max_episode=args.episodes)

@@ -15,7 +15,6 @@ two of them is refused rather than counted twice.
 
 from __future__ import annotations
 
-import argparse
 import math
 import sys
 from pathlib import Path
@@ -26,7 +25,7 @@ import pandas as pd
 import scipy.stats
 
 from vbdsqn_jax import stats
-from vbdsqn_jax.report.compare import run_scores
+from vbdsqn_jax.report.compare import run_scores, scoring_parser, window_error
 from vbdsqn_jax.report.context import algorithm_label, uses_tau
 from vbdsqn_jax.rundir import RunDirError, load_tables
 
@@ -126,15 +125,11 @@ def to_markdown(algorithm: str, table: pd.DataFrame, test: TauTest) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m vbdsqn_jax.report.tau", description=__doc__.split("\n\n")[0])
-    parser.add_argument("run_dirs", nargs="+", help="run directories written by the sweep, pooled")
+    parser = scoring_parser("python -m vbdsqn_jax.report.tau", __doc__, "run directories written by the sweep, pooled",
+                            "also write the table and the tests to this markdown file")
     parser.add_argument("--algorithm", help="the τ-using algorithm (default: the first directory's tested one)")
-    parser.add_argument("--window", type=float, default=stats.DEFAULT_WINDOW, help="after-convergence window (default 0.2)")
-    parser.add_argument("--episodes", type=int, help="score every run on its evaluations up to this training episode")
-    parser.add_argument("--out", help="also write the table and the tests to this markdown file")
     args = parser.parse_args(argv)
-    if not 0 < args.window <= 1:
-        print(f"error: --window is {args.window:g}, but it must be a fraction in (0, 1].", file=sys.stderr)
+    if window_error(args.window):
         return 2
     try:
         algorithm, scores = tau_scores(args.run_dirs, args.algorithm, window=args.window, max_episode=args.episodes)
