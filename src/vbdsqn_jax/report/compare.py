@@ -27,19 +27,19 @@ import pandas as pd
 
 from vbdsqn_jax import paper, stats
 from vbdsqn_jax.report.context import algorithm_label, main_runs, schedules
-from vbdsqn_jax.rundir import RunDirError, load_tables
+from vbdsqn_jax.rundir import RunDirError, RunTables, load_tables
 
 
-def run_scores(run_dir: str | Path, window: float = stats.DEFAULT_WINDOW,
+def run_scores(run_dir: str | Path | RunTables, window: float = stats.DEFAULT_WINDOW,
                max_episode: int | None = None, *, every_tau: bool = False) -> tuple[pd.DataFrame, str | None]:
     """Per-run after-convergence scores of a run directory's main runs (τ-using
     algorithms at the config's τ; at every τ of its sweep with `every_tau`), and the
-    evaluation schedule they use.
+    evaluation schedule they use. run_dir: a path, or its tables already loaded.
 
     max_episode: score each run on its evaluations up to this training episode (the
     paper's budgets are in episodes); a run that did not reach it raises RunDirError.
     """
-    tables = load_tables(run_dir)
+    tables = run_dir if isinstance(run_dir, RunTables) else load_tables(run_dir)
     ev = tables.evaluations
     present = schedules(ev)
     if not present:
@@ -49,7 +49,7 @@ def run_scores(run_dir: str | Path, window: float = stats.DEFAULT_WINDOW,
     if max_episode is not None:
         short = ev.groupby("run")["episode"].max() < max_episode
         if short.any():
-            raise RunDirError(f"{run_dir}: {int(short.sum())} run(s) ended before training episode {max_episode:,}; "
+            raise RunDirError(f"{tables.run_dir}: {int(short.sum())} run(s) ended before training episode {max_episode:,}; "
                               "score on fewer episodes or train longer.")
         ev = ev[ev["episode"] <= max_episode]
     return stats.after_convergence(ev, window), present[0]
@@ -67,12 +67,13 @@ def compare(run_dirs: Sequence[str | Path], baseline: str | Path | None = None, 
     """
     run_dirs = [Path(d) for d in run_dirs]
     baseline = Path(baseline) if baseline is not None else run_dirs[0]
-    scored = {d: run_scores(d, window, max_episode) for d in dict.fromkeys([baseline, *run_dirs])}
+    loaded = {d: load_tables(d) for d in dict.fromkeys([baseline, *run_dirs])}
+    scored = {d: run_scores(tables, window, max_episode) for d, tables in loaded.items()}
     base_scores = scored[baseline][0]
     rows, tests = [], []
     for d in run_dirs:
         scores, schedule = scored[d]
-        config = load_tables(d).config
+        config = loaded[d].config
         env = paper.paper_env(config.env)
         ref = paper.TABLE2.get(env or "", {})
         by_algo = {a: g.sort_values("seed")["score"].to_numpy() for a, g in scores.groupby("algorithm", sort=False)}

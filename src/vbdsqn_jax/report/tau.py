@@ -52,7 +52,8 @@ def tau_scores(run_dirs: Sequence[str | Path], algorithm: str | None = None, *, 
     run_dir, tau, seed, score. Raises RunDirError for directories trained under
     different protocols, a run found twice, or no τ-using runs."""
     run_dirs = [Path(d) for d in run_dirs]
-    configs = {d: load_tables(d).config for d in run_dirs}
+    loaded = {d: load_tables(d) for d in run_dirs}
+    configs = {d: tables.config for d, tables in loaded.items()}
     first = configs[run_dirs[0]]
     algorithm = algorithm or first.tested
     if not algorithm or not uses_tau(algorithm):
@@ -66,7 +67,7 @@ def tau_scores(run_dirs: Sequence[str | Path], algorithm: str | None = None, *, 
                               "only runs of one protocol are pooled.")
     frames = []
     for d in run_dirs:
-        scores, _ = run_scores(d, window, max_episode, every_tau=True)
+        scores, _ = run_scores(loaded[d], window, max_episode, every_tau=True)
         scores = scores[scores["algorithm"] == algorithm]
         frames.append(scores.assign(run_dir=d.name, base_seed=configs[d].seed)[["run_dir", "base_seed", "tau", "seed", "score"]])
     pooled = pd.concat(frames, ignore_index=True)
