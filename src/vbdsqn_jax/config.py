@@ -85,6 +85,10 @@ class Config:
     env: str = "CartPole-v1"
     algorithms: tuple[str, ...] = ("dqn", "dsn", "vbdsqn")
     seeds: int = 10
+    # Run seeds are first_seed..first_seed+seeds-1: a shard of a larger seed set,
+    # trained on its own; `python -m vbdsqn_jax.merge` joins shards into one run
+    # directory (run seed s is the same run in every shard layout).
+    first_seed: int = 0
     seed: int = 0
     total_steps: int = 100_000
     # An episode budget: each run trains until it has completed this many training
@@ -179,7 +183,8 @@ KEY_HELP: dict[str, str] = {
     "env": "the environment: CartPole-v1, MountainCar-v0, LunarLander-v2 or LunarLander-v3",
     "algorithms": "the algorithms to train, each with every seed (and every τ for τ-using ones)",
     "seeds": "runs per algorithm and τ value",
-    "seed": "the root seed; run seeds are 0..seeds-1 under it",
+    "first_seed": "the first run seed: run seeds are first_seed..first_seed+seeds-1 (a shard; see vbdsqn_jax.merge)",
+    "seed": "the root seed; every run's key is derived from it and the run seed",
     "total_steps": "env steps per run (with total_episodes: the most a run may take)",
     "total_episodes": "training episodes per run; a run that has them stops (null: total_steps alone)",
     "episode_cap": "steps after which an episode is truncated (null: the env's registered cap)",
@@ -271,6 +276,8 @@ def validate(config: Config, source: str = "config") -> None:
             _fail(source, f"unknown algorithm {show(name)} in `algorithms`; valid algorithms are: {', '.join(ALGORITHMS)}.")
     need(len(set(c.algorithms)) == len(c.algorithms), "algorithms", "a list without repeats")
     need(c.seeds >= 1, "seeds", "at least 1")
+    need(c.first_seed >= 0, "first_seed", "a non-negative integer")
+    need(c.first_seed + c.seeds <= INT32_MAX, "first_seed", f"such that first_seed + seeds is at most {INT32_MAX:,}")
     need(c.seed >= 0, "seed", "a non-negative integer")
     need(c.total_steps >= 1, "total_steps", "at least 1")
     need(c.total_episodes is None or c.total_episodes >= 1, "total_episodes", "at least 1, or null for the step budget alone")

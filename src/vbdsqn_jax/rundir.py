@@ -120,22 +120,27 @@ def save_tables(results, run_dir: str | Path) -> Path:
 
     Creates the directory if needed and replaces the four files atomically.
     """
+    return save_frames(run_dir, results.config, {EVALUATIONS: results.evaluations(), EPISODES: results.episodes(),
+                                                 DIAGNOSTICS: results.diagnostics()})
+
+
+def save_frames(run_dir: str | Path, config: Config, frames: dict[str, pd.DataFrame], header: str = "") -> Path:
+    """Writes config.yaml and the three tables (`frames`, keyed by file name, with
+    the columns of COLUMNS) atomically; returns the directory's path.
+
+    header: comment lines to head config.yaml with; by default the ones it already
+    has are kept (the CPU kind the sweep started on).
+    """
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
-    text = yaml.safe_dump(results.config.to_dict(), sort_keys=False)
-    # Keep the comment lines the sweep heads config.yaml with (the CPU kind it started on).
+    text = yaml.safe_dump(config.to_dict(), sort_keys=False)
     old = run_dir / CONFIG
-    if old.is_file():
+    if not header and old.is_file():
         lines = old.read_text().splitlines(keepends=True)
         header = "".join(ln for ln in lines[: next((i for i, ln in enumerate(lines) if not ln.startswith("#")), len(lines))])
-        text = header + text
-    atomic_write(run_dir / CONFIG, lambda p: p.write_text(text))
-    for name, frame in (
-        (EVALUATIONS, results.evaluations()),
-        (EPISODES, results.episodes()),
-        (DIAGNOSTICS, results.diagnostics()),
-    ):
-        frame = _to_arrow_ready(frame)
+    atomic_write(run_dir / CONFIG, lambda p: p.write_text(header + text))
+    for name in TABLE_FILES:
+        frame = _to_arrow_ready(frames[name])
         atomic_write(run_dir / name, lambda p, f=frame: f.to_parquet(p, index=False))
     return run_dir
 

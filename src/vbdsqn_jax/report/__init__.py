@@ -81,7 +81,8 @@ def header(ctx: Context) -> list[str]:
     lines = [
         f"# {c.name}: {c.env}",
         "",
-        f"- **Runs**: {runs} = ({', '.join(groups)}) × {c.seeds} seeds",
+        f"- **Runs**: {runs} = ({', '.join(groups)}) × {c.seeds} seeds"
+        + (f" ({c.first_seed}–{c.first_seed + c.seeds - 1})" if c.first_seed else ""),
         _budget_line(c, reached, episodes),
         f"- **Environment step**: {_backend_line(c)}",
         f"- **Machine**: {_machine_line(ctx)}",

@@ -31,7 +31,7 @@ from vbdsqn_jax.rundir import RunDirError, load_tables
 
 # Keys that say which runs a directory holds or how they were laid out, not how a
 # run trains (results do not depend on chunks, slots or devices): they may differ.
-LAYOUT_KEYS = frozenset({"name", "algorithms", "seeds", "tau", "tau_sweep", "backend", "devices", "chunk_steps",
+LAYOUT_KEYS = frozenset({"name", "algorithms", "seeds", "first_seed", "tau", "tau_sweep", "backend", "devices", "chunk_steps",
                          "eval_slots", "episode_slots"})
 
 
