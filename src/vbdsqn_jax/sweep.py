@@ -232,6 +232,14 @@ def _create_run_dir(run_dir: Path, force: bool) -> IO:
         raise UsageError(f"cannot create run directory {run_dir}: {err.strerror or err}") from None
 
 
+def _seeds(config: Config) -> str:
+    """"10 seeds", or for a shard "2 seeds (4–5)" / "seed 4"."""
+    first, last = config.first_seed, config.first_seed + config.seeds - 1
+    if config.seeds == 1:
+        return f"seed {first}"
+    return f"{config.seeds} seeds" + (f" ({first}–{last})" if first else "")
+
+
 def _size(n: int) -> str:
     return f"{n / 2**30:.1f} GiB" if n >= 2**30 else f"{n / 2**20:.1f} MiB"
 
@@ -463,7 +471,7 @@ def dry_run(args) -> int:
         counts[spec.algorithm] = counts.get(spec.algorithm, 0) + 1
     print("# resolved config\n" + yaml.safe_dump(config.to_dict(), sort_keys=False))
     print(f"runs: {experiment.num_runs} ({', '.join(f'{a} {n}' for a, n in counts.items())}; τ {list(config.taus)}; "
-          f"{config.seeds} seeds) on {experiment.num_devices} device(s), {cpu_kind()}")
+          f"{_seeds(config)}) on {experiment.num_devices} device(s), {cpu_kind()}")
     if config.episode_budget:
         print(f"budget: {config.total_episodes:,} training episodes per run, at most {config.total_steps:,} env steps "
               f"({experiment.num_runs * config.total_steps:,} in all), in chunks of {config.chunk_steps:,}")
@@ -497,7 +505,7 @@ def run(args) -> int:
     memory = f"state ≈ {_size(state_bytes)}" + (f" of {_size(have)}" if have else "")
     where = f"process {layout.index} of {layout.count}, " if layout.count > 1 else ""
     print(f"run directory: {run_dir}  ({exp.num_runs} runs: {', '.join(config.algorithms)} × "
-          f"τ {list(config.taus)} × {config.seeds} seeds, {where}on {exp.num_devices} device(s); {memory})", file=sys.stderr)
+          f"τ {list(config.taus)} × {_seeds(config)}, {where}on {exp.num_devices} device(s); {memory})", file=sys.stderr)
 
     stop = {"requested": False, "code": EXIT_INTERRUPTED}
 
