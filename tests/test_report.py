@@ -305,8 +305,10 @@ def test_compare_scores_run_directories_against_a_baseline(tmp_path, capsys):
     t3 = tests.set_index(["run_dir", "hypothesis"])
     np.testing.assert_allclose(t3.loc[("base", "VBDSQN > DQN"), "p_value"],
                                ttest_ind(V, Q, equal_var=False, alternative="greater").pvalue)
+    ci = ttest_ind(V, Q, equal_var=False).confidence_interval(0.95)
+    np.testing.assert_allclose(t3.loc[("base", "VBDSQN > DQN"), ["diff_low", "diff_high"]].to_numpy(float), [ci.low, ci.high])
     assert compare.main([str(base), str(other), "--out", str(tmp_path / "c.md")]) == 0
-    assert "VBDSQN > DQN" in (tmp_path / "c.md").read_text()
+    assert f"| VBDSQN > DQN | {np.mean(V) - np.mean(Q):+.1f} [{ci.low:+.1f}, {ci.high:+.1f}] |" in (tmp_path / "c.md").read_text()
     assert compare.main([str(tmp_path / "missing")]) == 2
     assert "error:" in capsys.readouterr().err
     # The first 60 training episodes: points 0..6, whose last 20 % (2 points) are 0 and 0.

@@ -61,6 +61,22 @@ def test_welch_matches_the_textbook_formula_and_is_one_sided():
     assert stats.welch_greater(y, x).pvalue == pytest.approx(1 - w.pvalue)
 
 
+def test_the_difference_interval_is_the_one_welch_s_test_inverts():
+    x = np.array([10.0, 12.0, 9.0, 14.0, 11.0, 13.0])
+    y = np.array([8.0, 9.5, 7.0, 10.0])
+    diff, low, high = stats.mean_difference_interval(x, y)
+    assert diff == pytest.approx(x.mean() - y.mean())
+    want = scipy.stats.ttest_ind(x, y, equal_var=False).confidence_interval(0.95)
+    assert (low, high) == pytest.approx((want.low, want.high))
+    # Its ends are the differences a two-sided Welch test rejects at exactly α = 0.05.
+    for end in (low, high):
+        assert stats.welch(x - end, y).pvalue == pytest.approx(0.05)
+    wider = stats.mean_difference_interval(x, y, 0.99)
+    assert wider.low < low and wider.high > high
+    assert all(math.isnan(v) for v in stats.mean_difference_interval([1.0], [0.0, 1.0])[1:])
+    assert all(math.isnan(v) for v in stats.mean_difference_interval([2.0, 2.0], [1.0, 1.0])[1:])
+
+
 def test_welch_is_undefined_with_a_single_seed_or_identical_constants():
     assert all(math.isnan(v) for v in stats.welch_greater([1.0], [0.0, 1.0]))
     assert math.isnan(stats.welch_greater([3.0, 3.0], [3.0, 3.0]).pvalue)

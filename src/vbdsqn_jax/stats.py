@@ -119,6 +119,20 @@ def welch_greater(x, y) -> Welch:
     return welch(x, y, alternative="greater")
 
 
+def mean_difference_interval(x, y, confidence: float = CONFIDENCE) -> Interval:
+    """mean(x) − mean(y) with its two-sided Welch (Satterthwaite) confidence interval,
+    the interval `welch`'s two-sided test inverts; NaN bounds when `welch` is
+    undefined (fewer than 2 values in either sample, or no variance in either)."""
+    x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
+    diff = float(x.mean() - y.mean()) if x.size and y.size else math.nan
+    w = welch(x, y)
+    se = math.sqrt(x.var(ddof=1) / x.size + y.var(ddof=1) / y.size) if x.size > 1 and y.size > 1 else 0.0
+    if math.isnan(w.df) or se == 0.0:
+        return Interval(diff, math.nan, math.nan)
+    half = float(scipy.stats.t.ppf(0.5 + confidence / 2, w.df)) * se
+    return Interval(diff, diff - half, diff + half)
+
+
 def iqm(scores, axis=None) -> np.ndarray | float:
     """Interquartile mean: the mean of the middle 50% (`trim_mean(·, 0.25)`).
 

@@ -62,7 +62,8 @@ def compare(run_dirs: Sequence[str | Path], baseline: str | Path | None = None, 
     Scores: one row per (run directory, algorithm) with runs, mean, std, iqm, ci_low,
     ci_high, paper_mean, and diff / p_two_sided against the same algorithm in
     `baseline` (default: the first directory). Table 3: per directory, its config's
-    `tested` algorithm against each of its `baselines`, one-sided Welch p.
+    `tested` algorithm against each of its `baselines`: the mean difference with its
+    two-sided 95% Welch CI (diff_low, diff_high) and the one-sided Welch p.
     max_episode: as `run_scores`.
     """
     run_dirs = [Path(d) for d in run_dirs]
@@ -92,8 +93,9 @@ def compare(run_dirs: Sequence[str | Path], baseline: str | Path | None = None, 
         for other in config.baselines:
             if tested is not None and other in by_algo:
                 w = stats.welch_greater(by_algo[tested], by_algo[other])
+                diff = stats.mean_difference_interval(by_algo[tested], by_algo[other])
                 tests.append(dict(run_dir=d.name, hypothesis=f"{algorithm_label(tested)} > {algorithm_label(other)}",
-                                  mean_difference=float(by_algo[tested].mean() - by_algo[other].mean()),
+                                  mean_difference=diff.estimate, diff_low=diff.low, diff_high=diff.high,
                                   t=w.statistic, df=w.df, p_value=w.pvalue))
     return pd.DataFrame(rows), pd.DataFrame(tests)
 
@@ -170,7 +172,9 @@ def to_markdown(scores: pd.DataFrame, tests: pd.DataFrame, baseline: str) -> str
     out = [shown.to_markdown(index=False, disable_numparse=True)]
     if len(tests):
         shown = pd.DataFrame({
-            "run directory": tests["run_dir"], "H1": tests["hypothesis"], "mean diff": tests["mean_difference"].map(_f),
+            "run directory": tests["run_dir"], "H1": tests["hypothesis"],
+            "mean diff [95% CI]": [f"{_f(m, '+.1f')} [{_f(lo, '+.1f')}, {_f(hi, '+.1f')}]"
+                                   for m, lo, hi in zip(tests["mean_difference"], tests["diff_low"], tests["diff_high"])],
             "Welch t": tests["t"].map(lambda x: _f(x, ".2f")), "p (one-sided)": tests["p_value"].map(lambda x: _f(x, ".3g")),
         })
         out += ["", shown.to_markdown(index=False, disable_numparse=True)]
