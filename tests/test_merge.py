@@ -1,6 +1,7 @@
 """Seed shards: `first_seed` picks a slice of the seeds, and `merge` joins shards into
 the run directory one sweep of all their seeds writes."""
 
+import fcntl
 import json
 
 import jax
@@ -66,9 +67,7 @@ def _shard(tmp_path, first_seed: int, seeds: int, elapsed: float = 10.0, complet
     status = dict(complete=complete, env_step=100, total_steps=100, episodes=7 + first_seed, total_episodes=None, runs=len(specs),
                   chunks=2, elapsed_s=elapsed, compile_s=1.0, cpus=[f"cpu{first_seed}"])
     (run_dir / STATUS).write_text(json.dumps(status))
-    rescored = pd.DataFrame(dict(run=[s.index for s in specs], seed=[s.seed for s in specs], episodes=50,
-                                 jax_mean=[float(s.seed) for s in specs]))
-    rescored.to_csv(run_dir / RESCORED, index=False)
+    (run_dir / RESCORED).write_text("run,seed\n0,0\n")  # scored by run index: never carried over
     return run_dir
 
 
@@ -89,16 +88,24 @@ def test_merge_writes_what_one_sweep_of_all_seeds_writes(tmp_path):
     assert status["complete"] and status["runs"] == 9 and status["episodes"] == 7
     assert status["elapsed_s"] == 25.0 and status["cpus"] == ["cpu2", "cpu0"]
     assert [(s["first_seed"], s["seeds"]) for s in status["shards"]] == [(2, 1), (0, 2)]
-    rescored = pd.read_csv(out / RESCORED)
-    assert rescored["run"].tolist() == list(range(9))
-    assert rescored["seed"].tolist() == [s.seed for s in run_specs(merged.config)]
+    assert not (out / RESCORED).exists()
     assert (out / POLICIES).is_file() and "merged from seed shards" in (out / "config.yaml").read_text()
 
 
+def test_merge_passes_empty_tables_through(tmp_path):
+    shards = [_shard(tmp_path, 0, 1), _shard(tmp_path, 1, 1)]
+    for d in shards:
+        frame = pd.read_parquet(d / DIAGNOSTICS)
+        frame.iloc[:0].to_parquet(d / DIAGNOSTICS, index=False)
+    merged = load_tables(merge(tmp_path / "merged", shards, write_report=False))
+    assert merged.diagnostics.empty and len(merged.episodes) == 6
+
+
 @pytest.mark.parametrize("second, message", [
-    (dict(first_seed=1, seeds=1), "seed 1 is in shard 1 and in shard 2"),
+    (dict(first_seed=1, seeds=1), "seed 1 is in .*s0 and in .*s1"),
     (dict(first_seed=3, seeds=1), "no shard holds seed 2"),
-    (dict(first_seed=2, seeds=1, lr=0.5), "other lr than shard 1"),
+    (dict(first_seed=2, seeds=1, lr=0.5), "s2 was trained with other lr than .*s0"),
+    (dict(first_seed=2, seeds=1, chunk_steps=50), "other chunk_steps"),
     (dict(first_seed=2, seeds=1, complete=False), "has not finished training"),
 ])
 def test_merge_refuses_shards_that_do_not_join(tmp_path, second, message):
@@ -106,6 +113,14 @@ def test_merge_refuses_shards_that_do_not_join(tmp_path, second, message):
     with pytest.raises(RunDirError, match=message):
         merge(tmp_path / "merged", shards, write_report=False)
     assert not (tmp_path / "merged").exists()
+
+
+def test_merge_refuses_shards_whose_config_was_edited(tmp_path):
+    shards = [_shard(tmp_path, 0, 1), _shard(tmp_path, 1, 1)]
+    for d in shards:  # τ = 2 trained, τ = 3 claimed
+        (d / "config.yaml").write_text((d / "config.yaml").read_text().replace("- 2.0", "- 3.0"))
+    with pytest.raises(RunDirError, match="do not match the runs its config.yaml names"):
+        merge(tmp_path / "merged", shards, write_report=False)
 
 
 def test_merge_cli_errors_are_one_sentence_and_exit_2(tmp_path, capsys):
@@ -116,14 +131,24 @@ def test_merge_cli_errors_are_one_sentence_and_exit_2(tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.startswith("error: ") and "already exists; use --force" in err and err.count("\n") == 1
     assert merge_main([str(tmp_path / "m"), *shards, "--no-report", "--force"]) == 0
+    with open(tmp_path / "m" / ".lock.p1", "a+") as held:  # a sweep writing it
+        fcntl.flock(held, fcntl.LOCK_EX)
+        assert merge_main([str(tmp_path / "m"), *shards, "--no-report", "--force"]) == 2
+        assert "is in use by a sweep" in capsys.readouterr().err
+    (tmp_path / "notes").mkdir()
+    (tmp_path / "notes" / "a.txt").write_text("keep")
+    assert merge_main([str(tmp_path / "notes"), *shards, "--no-report", "--force"]) == 2
+    assert "not a finished run directory" in capsys.readouterr().err and (tmp_path / "notes" / "a.txt").exists()
+    assert merge_main([str(tmp_path), *shards, "--no-report", "--force"]) == 2
+    assert "holds the shard" in capsys.readouterr().err
     assert merge_main([shards[0], *shards, "--no-report"]) == 2
-    assert "is one of the shards" in capsys.readouterr().err
+    assert "is or holds the shard" in capsys.readouterr().err
     assert merge_main([str(tmp_path / "m2"), shards[0], shards[0], "--no-report"]) == 2
     assert "a shard is given twice" in capsys.readouterr().err
 
 
-def test_merged_config_keeps_the_first_shard_s_layout():
-    a, b = SHARD.replace(seeds=2, chunk_steps=50), SHARD.replace(first_seed=2, seeds=3, devices=1)
+def test_merged_config_keeps_the_first_shard_s_devices():
+    a, b = SHARD.replace(seeds=2, devices=2), SHARD.replace(first_seed=2, seeds=3, devices=1)
     assert merged_config([b, a]) == SHARD.replace(first_seed=0, seeds=5, devices=1)
 
 

@@ -12,16 +12,20 @@ A run's keys come from the root seed and its run seed alone (`train.run_keys`), 
 seed s trains the same way in any shard. The merged directory is what one sweep of
 the union of seeds writes: its config (seeds and first_seed spanning the shards),
 the three tables and `policies.npz` in that sweep's run order, `status.json` with
-the shards' summed wall time, `rescored.csv` when every shard has been re-scored
-alike, and the report. Shards must be finished, trained under the same config but
-for their seeds and layout (SHARD_KEYS), and together hold a contiguous range of
-seeds with none twice.
+the shards' summed wall time, and the report. Shards must be finished, trained under
+the same config but for their seeds and devices (SHARD_KEYS; chunking is shared, so
+diagnostics fall at the same steps as one sweep's), and together hold a contiguous
+range of seeds with none twice. A shard's `rescored.csv` is not carried over: the
+gymnasium re-scorer seeds its episodes by run index, so re-score the merged
+directory (`python -m vbdsqn_jax.evaluate OUT --gymnasium`).
 """
 
 from __future__ import annotations
 
 import argparse
+import fcntl
 import json
+import os
 import shutil
 import sys
 from pathlib import Path
@@ -31,14 +35,14 @@ import numpy as np
 import pandas as pd
 
 from vbdsqn_jax.config import Config
-from vbdsqn_jax.rundir import (CONFIG, DIAGNOSTICS, EPISODES, EVALUATIONS, LOCK, POLICIES, RESCORED, STATUS,
+from vbdsqn_jax.rundir import (CONFIG, DIAGNOSTICS, EPISODES, EVALUATIONS, LOCK, POLICIES, STATUS,
                                RunDirError, RunTables, atomic_write, load_policies, load_tables, save_frames,
                                save_policies)
 from vbdsqn_jax.runs import run_specs
 
-# Keys that may differ between shards: which seeds a shard holds and how its runs
-# were laid out on the machine, never how a run trains.
-SHARD_KEYS = frozenset({"name", "seeds", "first_seed", "devices", "chunk_steps", "eval_slots", "episode_slots"})
+# Keys that may differ between shards: which seeds a shard holds and how many devices
+# it ran on, never how a run trains or where its chunks (and so its diagnostics) end.
+SHARD_KEYS = frozenset({"name", "seeds", "first_seed", "devices"})
 EXIT_USAGE = 2
 
 
@@ -46,25 +50,27 @@ def _run_key(spec) -> tuple:
     return spec.algorithm, spec.tau, spec.seed
 
 
-def merged_config(configs: Sequence[Config], name: str | None = None) -> Config:
-    """The config of one sweep over the union of the shards' seeds.
+def merged_config(configs: Sequence[Config], name: str | None = None, labels: Sequence[str] | None = None) -> Config:
+    """The config of one sweep over the union of the shards' seeds. labels: how
+    errors name the shards (default "shard 1", "shard 2", ...).
 
     Raises RunDirError when the shards differ in a key outside SHARD_KEYS, hold a
     seed twice, or leave a gap in the seed range.
     """
+    labels = list(labels or (f"shard {i + 1}" for i in range(len(configs))))
     first = configs[0]
     protocol = {k: v for k, v in first.to_dict().items() if k not in SHARD_KEYS}
-    for i, c in enumerate(configs[1:], start=1):
+    for label, c in zip(labels[1:], configs[1:]):
         other = {k: v for k, v in c.to_dict().items() if k not in SHARD_KEYS}
         differ = sorted(k for k in protocol if protocol[k] != other[k])
         if differ:
-            raise RunDirError(f"shard {i + 1} ({c.name}) was trained with other {', '.join(differ)} than shard 1 "
-                              f"({first.name}); shards may differ only in {', '.join(sorted(SHARD_KEYS))}.")
+            raise RunDirError(f"{label} was trained with other {', '.join(differ)} than {labels[0]}; "
+                              f"shards may differ only in {', '.join(sorted(SHARD_KEYS))}.")
     owner: dict[int, int] = {}
     for i, c in enumerate(configs):
         for s in range(c.first_seed, c.first_seed + c.seeds):
             if s in owner:
-                raise RunDirError(f"seed {s} is in shard {owner[s] + 1} and in shard {i + 1}; give each seed once.")
+                raise RunDirError(f"seed {s} is in {labels[owner[s]]} and in {labels[i]}; give each seed once.")
             owner[s] = i
     low, high = min(owner), max(owner)
     gaps = [s for s in range(low, high + 1) if s not in owner]
@@ -80,10 +86,23 @@ def _placement(shard: Config, merged: Config) -> np.ndarray:
     return np.array([index[_run_key(spec)] for spec in run_specs(shard)], dtype=np.int64)
 
 
-def _merge_frames(frames: Sequence[pd.DataFrame], places: Sequence[np.ndarray]) -> pd.DataFrame:
+def _merge_frames(frames: Sequence[pd.DataFrame], places: Sequence[np.ndarray], merged: Config,
+                  shards: Sequence[Path]) -> pd.DataFrame:
     """The shards' rows with `run` renumbered to the merged order, sorted by run
-    (each run's rows keep their order)."""
-    parts = [f.assign(run=p[f["run"].to_numpy()]) for f, p in zip(frames, places)]
+    (each run's rows keep their order). Raises RunDirError for a row whose run is
+    not one of its shard's runs, or whose algorithm or seed is not that run's."""
+    specs = run_specs(merged)
+    parts = []
+    for f, p, d in zip(frames, places, shards):
+        run = f["run"].to_numpy(dtype=np.int64)
+        if len(run) and (run.min() < 0 or run.max() >= len(p)):
+            raise RunDirError(f"{d}: its tables name run {int(run.max())}, but its config has {len(p)} runs.")
+        f = f.assign(run=p[run])
+        want = [(specs[r].algorithm, specs[r].seed, -1.0 if specs[r].tau is None else specs[r].tau) for r in f["run"]]
+        held = zip(f["algorithm"], f["seed"].astype(int), f["tau"].astype(float).fillna(-1.0))
+        if want != list(held):
+            raise RunDirError(f"{d}: its tables do not match the runs its config.yaml names (was the config edited?).")
+        parts.append(f)
     return pd.concat(parts, ignore_index=True).sort_values("run", kind="stable", ignore_index=True)
 
 
@@ -96,16 +115,21 @@ def _merge_policies(shards: Sequence[Path], places: Sequence[np.ndarray], runs: 
     if missing:
         raise RunDirError(f"{missing[0]} has no {POLICIES}; merge finished shards only.")
 
+    for d, t, p in zip(shards, trees, places):
+        held = {leaf.shape[0] for leaf in jax.tree.leaves(t)}
+        if held != {len(p)}:
+            raise RunDirError(f"{d}/{POLICIES} holds {sorted(held)} networks where its config has {len(p)} runs.")
+
     def place(*leaves):
-        out = np.zeros((runs, *leaves[0].shape[1:]), leaves[0].dtype)
+        out = np.zeros((runs, *leaves[0].shape[1:]), np.result_type(*leaves))
         for leaf, p in zip(leaves, places):
             out[p] = leaf
         return out
 
     try:
         return jax.tree.map(place, *trees)
-    except ValueError as err:
-        raise RunDirError(f"the shards' {POLICIES} hold different networks ({err}).") from None
+    except ValueError:
+        raise RunDirError(f"the shards' {POLICIES} hold networks of different layers or shapes.") from None
 
 
 def _read_status(run_dir: Path) -> dict:
@@ -137,63 +161,71 @@ def _merged_status(shards: Sequence[Path], configs: Sequence[Config], statuses: 
     }
 
 
-def _merge_rescored(shards: Sequence[Path], places: Sequence[np.ndarray]) -> pd.DataFrame | None:
-    """The shards' rescored.csv joined, when every shard has one with the same
-    columns and episode count; else None (re-score the merged directory)."""
-    paths = [d / RESCORED for d in shards]
-    if not all(p.is_file() for p in paths):
-        return None
-    frames = [pd.read_csv(p) for p in paths]
-    columns, episodes = list(frames[0].columns), set(frames[0]["episodes"])
-    if any(list(f.columns) != columns or set(f["episodes"]) != episodes for f in frames):
-        return None
-    return _merge_frames(frames, places)
-
-
 def merge(out: str | Path, shards: Sequence[str | Path], *, name: str | None = None, force: bool = False,
           write_report: bool = True) -> Path:
     """Writes the run directory `out` that joins finished seed `shards`; returns its path.
 
-    Raises RunDirError (one sentence) for shards that cannot be joined or an `out`
-    that exists (without `force`) or is one of the shards.
+    Raises RunDirError (one sentence) for shards that cannot be joined, or an `out`
+    that is or holds a shard, exists (without `force`), or (with it) is not a
+    finished run directory or is in use by a sweep.
     """
     out, shards = Path(out), [Path(d) for d in shards]
     if len(set(d.resolve() for d in shards)) < len(shards):
         raise RunDirError("a shard is given twice; give each shard directory once.")
-    if out.exists() and out.resolve() in {d.resolve() for d in shards}:
-        raise RunDirError(f"{out} is one of the shards; write the merged directory elsewhere.")
+    inside = [d for d in shards if out.resolve() == d.resolve() or out.resolve() in d.resolve().parents]
+    if inside:
+        raise RunDirError(f"{out} is or holds the shard {inside[0]}; write the merged directory elsewhere.")
     tables: list[RunTables] = [load_tables(d) for d in shards]
     statuses = [_read_status(d) for d in shards]
     for d, s in zip(shards, statuses):
         if not s.get("complete"):
             raise RunDirError(f"{d} has not finished training (its {STATUS} does not say complete); "
                               f"finish it with `python -m vbdsqn_jax.sweep --resume {d}` first.")
-    merged = merged_config([t.config for t in tables], name)
+    merged = merged_config([t.config for t in tables], name, labels=[str(d) for d in shards])
     places = [_placement(t.config, merged) for t in tables]
-    runs = len(run_specs(merged))
-    params = _merge_policies(shards, places, runs)
-    rescored = _merge_rescored(shards, places)
-    if out.exists() and any(out.iterdir()):
+    frames = {file: _merge_frames([getattr(t, attr) for t in tables], places, merged, shards)
+              for file, attr in ((EVALUATIONS, "evaluations"), (EPISODES, "episodes"), (DIAGNOSTICS, "diagnostics"))}
+    params = _merge_policies(shards, places, len(run_specs(merged)))
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
         if not force:
             raise RunDirError(f"{out} already exists; use --force to overwrite it.")
-        if (out / LOCK).exists() or not (out / CONFIG).is_file():
-            raise RunDirError(f"{out} is not a finished run directory; --force overwrites only a run directory.")
-        shutil.rmtree(out)
-    frames = {name_: _merge_frames([getattr(t, attr) for t in tables], places)
-              for name_, attr in ((EVALUATIONS, "evaluations"), (EPISODES, "episodes"), (DIAGNOSTICS, "diagnostics"))}
-    shard_list = ", ".join(f"{d.name} (seeds {t.config.first_seed}–{t.config.first_seed + t.config.seeds - 1})"
-                           for d, t in zip(shards, tables))
-    save_frames(out, merged, frames, header=f"# merged from seed shards: {shard_list}\n")
-    save_policies(out, params)
-    status = _merged_status(shards, [t.config for t in tables], statuses, merged)
-    atomic_write(out / STATUS, lambda p: p.write_text(json.dumps(status, indent=2) + "\n"))
-    if rescored is not None:
-        rescored.to_csv(out / RESCORED, index=False)
+        if not (out.is_dir() and (out / CONFIG).is_file() and _read_status(out).get("complete")):
+            raise RunDirError(f"{out} is not a finished run directory; --force overwrites only a finished run directory.")
+        if _in_use(out):
+            raise RunDirError(f"{out} is in use by a sweep; wait for it to end or stop it first.")
+    # Written beside `out` and renamed over it, so a failure leaves `out` as it was.
+    tmp = out.with_name(f".{out.name}.merging-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    try:
+        shard_list = ", ".join(f"{d.name} (seeds {t.config.first_seed}–{t.config.first_seed + t.config.seeds - 1})"
+                               for d, t in zip(shards, tables))
+        save_frames(tmp, merged, frames, header=f"# merged from seed shards: {shard_list}\n")
+        save_policies(tmp, params)
+        status = _merged_status(shards, [t.config for t in tables], statuses, merged)
+        atomic_write(tmp / STATUS, lambda p: p.write_text(json.dumps(status, indent=2) + "\n"))
+        if out.exists():
+            shutil.rmtree(out) if out.is_dir() else out.unlink()
+        os.replace(tmp, out)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
     if write_report:
         from vbdsqn_jax import report  # matplotlib only when a report is wanted
 
         report.write_report(out)
     return out
+
+
+def _in_use(run_dir: Path) -> bool:
+    """Whether a live process holds one of the run directory's sweep locks (`.lock`,
+    `.lock.p{i}`); a lock file a finished sweep left behind is free."""
+    for path in run_dir.glob(LOCK + "*"):
+        with open(path, "a+") as handle:
+            try:
+                fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                return True
+            fcntl.flock(handle, fcntl.LOCK_UN)
+    return False
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -213,8 +245,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_USAGE
     status = _read_status(out)
     seeds = [entry["first_seed"] + i for entry in status["shards"] for i in range(entry["seeds"])]
-    print(f"{out}: {status['runs']} runs, seeds {min(seeds)}–{max(seeds)}, from {len(args.shards)} shards"
-          + ("" if (out / RESCORED).is_file() else "; re-score it with `python -m vbdsqn_jax.evaluate` if needed"))
+    print(f"{out}: {status['runs']} runs, seeds {min(seeds)}–{max(seeds)}, from {len(args.shards)} shards; "
+          f"re-score its final networks with `python -m vbdsqn_jax.evaluate {out} --gymnasium`")
     return 0
 
 
