@@ -245,7 +245,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_USAGE
     status = _read_status(out)
     seeds = [entry["first_seed"] + i for entry in status["shards"] for i in range(entry["seeds"])]
-    print(f"{out}: {status['runs']} runs, seeds {min(seeds)}–{max(seeds)}, from {len(args.shards)} shards; "
+    print(f"{out}: {status['runs']} runs, seeds {min(seeds)}–{max(seeds)}, from {len(args.shards)} shard{'s' if len(args.shards) > 1 else ''}; "
           f"re-score its final networks with `python -m vbdsqn_jax.evaluate {out} --gymnasium`")
     return 0
 
