@@ -64,7 +64,7 @@ def _shard(tmp_path, first_seed: int, seeds: int, elapsed: float = 10.0, complet
     run_dir = save_frames(tmp_path / config.name, config, _tables(config))
     specs = run_specs(config)
     save_policies(run_dir, {"params": {"Dense_0": {"kernel": np.array([[[s.seed, s.tau or 0]] for s in specs], np.float32)}}})
-    status = dict(complete=complete, env_step=100, total_steps=100, episodes=7 + first_seed, total_episodes=None, runs=len(specs),
+    status = dict(complete=complete, env_step=100 + first_seed, total_steps=100, episodes=7 + first_seed, total_episodes=None, runs=len(specs),
                   chunks=2, elapsed_s=elapsed, compile_s=1.0, cpus=[f"cpu{first_seed}"])
     (run_dir / STATUS).write_text(json.dumps(status))
     (run_dir / RESCORED).write_text("run,seed\n0,0\n")  # scored by run index: never carried over
@@ -85,7 +85,7 @@ def test_merge_writes_what_one_sweep_of_all_seeds_writes(tmp_path):
     kernel = load_policies(out)["params"]["Dense_0"]["kernel"]
     np.testing.assert_array_equal(kernel[:, 0], [[s.seed, s.tau or 0] for s in run_specs(merged.config)])
     status = json.loads((out / STATUS).read_text())
-    assert status["complete"] and status["runs"] == 9 and status["episodes"] == 7
+    assert status["complete"] and status["runs"] == 9 and status["episodes"] == 7 and status["env_step"] == 100
     assert status["elapsed_s"] == 25.0 and status["cpus"] == ["cpu2", "cpu0"]
     assert [(s["first_seed"], s["seeds"]) for s in status["shards"]] == [(2, 1), (0, 2)]
     assert not (out / RESCORED).exists()

@@ -146,7 +146,7 @@ def _merged_status(shards: Sequence[Path], configs: Sequence[Config], statuses: 
 
     return {
         "complete": True,
-        "env_step": max(s.get("env_step", 0) for s in statuses),
+        "env_step": min(s.get("env_step", 0) for s in statuses),  # as the sweep: the fewest of any run
         "total_steps": merged.total_steps,
         "episodes": min(s.get("episodes", 0) for s in statuses),
         "total_episodes": merged.total_episodes,
