@@ -36,7 +36,7 @@ import pandas as pd
 
 from vbdsqn_jax.config import Config
 from vbdsqn_jax.rundir import (CONFIG, DIAGNOSTICS, EPISODES, EVALUATIONS, LOCK, POLICIES, STATUS,
-                               RunDirError, RunTables, atomic_write, load_policies, load_tables, save_frames,
+                               RunDirError, RunTables, atomic_write, load_policies, load_tables, read_status, save_frames,
                                save_policies)
 from vbdsqn_jax.runs import run_specs
 
@@ -132,13 +132,6 @@ def _merge_policies(shards: Sequence[Path], places: Sequence[np.ndarray], runs: 
         raise RunDirError(f"the shards' {POLICIES} hold networks of different layers or shapes.") from None
 
 
-def _read_status(run_dir: Path) -> dict:
-    try:
-        return json.loads((run_dir / STATUS).read_text())
-    except (OSError, ValueError):
-        return {}
-
-
 def _merged_status(shards: Sequence[Path], configs: Sequence[Config], statuses: Sequence[dict], merged: Config) -> dict:
     def total(key):
         values = [s.get(key) for s in statuses]
@@ -175,8 +168,15 @@ def merge(out: str | Path, shards: Sequence[str | Path], *, name: str | None = N
     inside = [d for d in shards if out.resolve() == d.resolve() or out.resolve() in d.resolve().parents]
     if inside:
         raise RunDirError(f"{out} is or holds the shard {inside[0]}; write the merged directory elsewhere.")
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        if not force:
+            raise RunDirError(f"{out} already exists; use --force to overwrite it.")
+        if not (out.is_dir() and (out / CONFIG).is_file() and read_status(out).get("complete")):
+            raise RunDirError(f"{out} is not a finished run directory; --force overwrites only a finished run directory.")
+        if _in_use(out):
+            raise RunDirError(f"{out} is in use by a sweep; wait for it to end or stop it first.")
     tables: list[RunTables] = [load_tables(d) for d in shards]
-    statuses = [_read_status(d) for d in shards]
+    statuses = [read_status(d) for d in shards]
     for d, s in zip(shards, statuses):
         if not s.get("complete"):
             raise RunDirError(f"{d} has not finished training (its {STATUS} does not say complete); "
@@ -186,13 +186,6 @@ def merge(out: str | Path, shards: Sequence[str | Path], *, name: str | None = N
     frames = {file: _merge_frames([getattr(t, attr) for t in tables], places, merged, shards)
               for file, attr in ((EVALUATIONS, "evaluations"), (EPISODES, "episodes"), (DIAGNOSTICS, "diagnostics"))}
     params = _merge_policies(shards, places, len(run_specs(merged)))
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        if not force:
-            raise RunDirError(f"{out} already exists; use --force to overwrite it.")
-        if not (out.is_dir() and (out / CONFIG).is_file() and _read_status(out).get("complete")):
-            raise RunDirError(f"{out} is not a finished run directory; --force overwrites only a finished run directory.")
-        if _in_use(out):
-            raise RunDirError(f"{out} is in use by a sweep; wait for it to end or stop it first.")
     # Written beside `out` and renamed over it, so a failure leaves `out` as it was.
     tmp = out.with_name(f".{out.name}.merging-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
@@ -243,7 +236,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except RunDirError as err:
         print(f"error: {err}", file=sys.stderr)
         return EXIT_USAGE
-    status = _read_status(out)
+    status = read_status(out)
     seeds = [entry["first_seed"] + i for entry in status["shards"] for i in range(entry["seeds"])]
     print(f"{out}: {status['runs']} runs, seeds {min(seeds)}–{max(seeds)}, from {len(args.shards)} shard{'s' if len(args.shards) > 1 else ''}; "
           f"re-score its final networks with `python -m vbdsqn_jax.evaluate {out} --gymnasium`")

@@ -17,6 +17,7 @@ mid-write leaves the previous file intact (the sweep calls it after every chunk)
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import secrets
 from pathlib import Path
@@ -143,6 +144,14 @@ def save_frames(run_dir: str | Path, config: Config, frames: dict[str, pd.DataFr
         frame = _to_arrow_ready(frames[name])
         atomic_write(run_dir / name, lambda p, f=frame: f.to_parquet(p, index=False))
     return run_dir
+
+
+def read_status(run_dir: str | Path) -> dict:
+    """The run directory's status.json as a dict; {} when it is missing or unreadable."""
+    try:
+        return json.loads((Path(run_dir) / STATUS).read_text())
+    except (OSError, ValueError):
+        return {}
 
 
 def save_policies(run_dir: str | Path, params: Any, name: str = POLICIES) -> Path:

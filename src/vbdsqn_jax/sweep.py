@@ -42,7 +42,7 @@ from vbdsqn_jax.config import Config, ConfigError, evaluates, load, warnings_for
 from vbdsqn_jax.devices import DeviceError, cpu_kind, use_unrolled_threefry, with_devices
 from vbdsqn_jax.experiment import Experiment
 from vbdsqn_jax.runner import Runner, estimate_memory, machine_memory, run_experiment
-from vbdsqn_jax.rundir import CHECKPOINT, CONFIG, LOCK, STATUS, atomic_write, save_policies, save_tables
+from vbdsqn_jax.rundir import CHECKPOINT, CONFIG, LOCK, STATUS, atomic_write, read_status, save_policies, save_tables
 
 MEMORY_FRACTION = 0.75  # of the machine's memory, the most an experiment's state may take
 EXIT_USAGE = 2
@@ -115,7 +115,7 @@ SINGLE = Layout()
 def _write_status(run_dir: Path, runner: Runner, chunks: int, elapsed: float, complete: bool) -> None:
     n = runner.experiment.num_runs
     # Every CPU kind the run was trained on (a resume may land on another machine).
-    cpus = list(dict.fromkeys([*_read_status(run_dir).get("cpus", []), cpu_kind()]))
+    cpus = list(dict.fromkeys([*read_status(run_dir).get("cpus", []), cpu_kind()]))
     status = {
         "complete": complete,
         "env_step": runner.env_step,
@@ -136,13 +136,6 @@ def config_text(config: Config) -> str:
     comment, so the file still loads as a config)."""
     return (f"# started on {cpu_kind()}: the same config and devices give the same bits on this CPU kind\n"
             + yaml.safe_dump(config.to_dict(), sort_keys=False))
-
-
-def _read_status(run_dir: Path) -> dict:
-    try:
-        return json.loads((run_dir / STATUS).read_text())
-    except (OSError, ValueError):
-        return {}
 
 
 def _with_backend(config: Config, trained: dict | None = None) -> Config:
@@ -365,7 +358,7 @@ def _prepare(args) -> _Start:
             runner, used, note = checkpoint.restore_latest(ckpt, config)
         if note:
             print(f"warning: {note}", file=sys.stderr)
-        seen = _read_status(run_dir).get("cpus", [])
+        seen = read_status(run_dir).get("cpus", [])
         if seen and cpu_kind() not in seen:
             print(f"note: this run was trained on {', '.join(seen)} and resumes on {cpu_kind()}; XLA:CPU may round the "
                   "last bits differently on another CPU kind, so it may not match an uninterrupted run bit for bit",
@@ -519,8 +512,8 @@ def run(args) -> int:
         print(f"\n{name}: finishing the current chunk, then saving a checkpoint ({again} to stop at once)",
               file=sys.stderr)
 
-    chunks = int(_read_status(run_dir).get("chunks", 0))
-    elapsed0 = float(_read_status(run_dir).get("elapsed_s", 0.0))
+    chunks = int(read_status(run_dir).get("chunks", 0))
+    elapsed0 = float(read_status(run_dir).get("elapsed_s", 0.0))
     start = time.perf_counter()
 
     warned: set[int] = set()
