@@ -187,3 +187,10 @@ def test_import_leaves_jax_backends_alone():
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip() == "3"
+
+
+def test_run_seeds_and_their_span():
+    assert list(Config(seeds=3).run_seeds) == [0, 1, 2] and Config(seeds=3).seed_span == "0–2"
+    shard = Config(first_seed=4, seeds=2)
+    assert list(shard.run_seeds) == [4, 5] and shard.seed_span == "4–5"
+    assert Config(first_seed=7, seeds=1).seed_span == "7"

@@ -168,6 +168,17 @@ class Config:
         """τ values of τ-using algorithms: `tau` first, then the sweep, without repeats."""
         return tuple(dict.fromkeys((float(self.tau), *map(float, self.tau_sweep))))
 
+    @property
+    def run_seeds(self) -> range:
+        """The run seeds, `first_seed..first_seed+seeds-1`."""
+        return range(self.first_seed, self.first_seed + self.seeds)
+
+    @property
+    def seed_span(self) -> str:
+        """The run seeds in words: "4", or "4–5" for several."""
+        seeds = self.run_seeds
+        return f"{seeds[0]}" if len(seeds) == 1 else f"{seeds[0]}–{seeds[-1]}"
+
     def replace(self, **changes: Any) -> "Config":
         return dataclasses.replace(self, **changes)
 

@@ -34,6 +34,7 @@ from typing import Sequence
 import numpy as np
 import pandas as pd
 
+from vbdsqn_jax import config
 from vbdsqn_jax.config import Config
 from vbdsqn_jax.rundir import (CONFIG, DIAGNOSTICS, EPISODES, EVALUATIONS, LOCK, POLICIES, STATUS,
                                RunDirError, RunTables, atomic_write, load_policies, load_tables, read_status, save_frames,
@@ -68,7 +69,7 @@ def merged_config(configs: Sequence[Config], name: str | None = None, labels: Se
                               f"shards may differ only in {', '.join(sorted(SHARD_KEYS))}.")
     owner: dict[int, int] = {}
     for i, c in enumerate(configs):
-        for s in range(c.first_seed, c.first_seed + c.seeds):
+        for s in c.run_seeds:
             if s in owner:
                 raise RunDirError(f"seed {s} is in {labels[owner[s]]} and in {labels[i]}; give each seed once.")
             owner[s] = i
@@ -190,7 +191,7 @@ def merge(out: str | Path, shards: Sequence[str | Path], *, name: str | None = N
     tmp = out.with_name(f".{out.name}.merging-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
     try:
-        shard_list = ", ".join(f"{d.name} (seeds {t.config.first_seed}–{t.config.first_seed + t.config.seeds - 1})"
+        shard_list = ", ".join(f"{d.name} (seed{'s' if t.config.seeds > 1 else ''} {t.config.seed_span})"
                                for d, t in zip(shards, tables))
         save_frames(tmp, merged, frames, header=f"# merged from seed shards: {shard_list}\n")
         save_policies(tmp, params)
@@ -236,9 +237,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except RunDirError as err:
         print(f"error: {err}", file=sys.stderr)
         return EXIT_USAGE
-    status = read_status(out)
-    seeds = [entry["first_seed"] + i for entry in status["shards"] for i in range(entry["seeds"])]
-    print(f"{out}: {status['runs']} runs, seeds {min(seeds)}–{max(seeds)}, from {len(args.shards)} shard{'s' if len(args.shards) > 1 else ''}; "
+    status, merged = read_status(out), config.load(out / CONFIG)
+    print(f"{out}: {status['runs']} runs, seeds {merged.seed_span}, from {len(args.shards)} shard{'s' if len(args.shards) > 1 else ''}; "
           f"re-score its final networks with `python -m vbdsqn_jax.evaluate {out} --gymnasium`")
     return 0
 

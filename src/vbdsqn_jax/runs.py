@@ -36,7 +36,7 @@ def run_specs(config: Config) -> tuple[RunSpec, ...]:
     for name in config.algorithms:
         taus = config.taus if ALGORITHMS[name].uses_tau else (None,)
         for tau in taus:
-            for seed in range(config.first_seed, config.first_seed + config.seeds):
+            for seed in config.run_seeds:
                 specs.append(RunSpec(len(specs), name, tau, seed))
     return tuple(specs)
 

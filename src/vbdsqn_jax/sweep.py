@@ -227,10 +227,9 @@ def _create_run_dir(run_dir: Path, force: bool) -> IO:
 
 def _seeds(config: Config) -> str:
     """"10 seeds", or for a shard "2 seeds (4–5)" / "seed 4"."""
-    first, last = config.first_seed, config.first_seed + config.seeds - 1
     if config.seeds == 1:
-        return f"seed {first}"
-    return f"{config.seeds} seeds" + (f" ({first}–{last})" if first else "")
+        return f"seed {config.first_seed}"
+    return f"{config.seeds} seeds" + (f" ({config.seed_span})" if config.first_seed else "")
 
 
 def _size(n: int) -> str:

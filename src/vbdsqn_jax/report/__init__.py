@@ -82,7 +82,7 @@ def header(ctx: Context) -> list[str]:
         f"# {c.name}: {c.env}",
         "",
         f"- **Runs**: {runs} = ({', '.join(groups)}) × {c.seeds} seeds"
-        + (f" ({c.first_seed}–{c.first_seed + c.seeds - 1})" if c.first_seed else ""),
+        + (f" ({c.seed_span})" if c.first_seed else ""),
         _budget_line(c, reached, episodes),
         f"- **Environment step**: {_backend_line(c)}",
         f"- **Machine**: {_machine_line(ctx)}",
