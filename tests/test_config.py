@@ -51,7 +51,7 @@ def test_shipped_configs_load(name):
     assert set(config.algorithms) >= {"dqn", "dsn", "vbdsqn"}
 
 
-@pytest.mark.parametrize("name", ["lunar-10k-episodes", "mountaincar-fig9"])
+@pytest.mark.parametrize("name", ["lunar-10k-episodes", "lunar-10k-fig10", "mountaincar-fig9"])
 def test_shipped_reproduction_arms_load(name):
     _needs_registered_env(name.split("-")[0])
     config = load(CONFIGS / f"{name}.yaml")
@@ -65,6 +65,17 @@ def test_the_episode_arm_follows_the_step_runs_epsilon():
     assert arm.total_episodes == 10_000 and arm.decay_steps == base.decay_steps == 1_000_000
     changed = {k for k, v in arm.to_dict().items() if base.to_dict()[k] != v}
     assert changed == {"name", "seeds", "total_steps", "total_episodes", "eps_decay_steps", "tau_sweep"}
+
+
+def test_the_lunar_tau_sweep_pools_with_the_episode_arm():
+    # report.tau pools two directories only if they differ in the run layout alone,
+    # and refuses a run found in both.
+    from vbdsqn_jax.report.tau import LAYOUT_KEYS
+
+    _needs_registered_env("lunar")
+    sweep, arm = load(CONFIGS / "lunar-10k-fig10.yaml"), load(CONFIGS / "lunar-10k-episodes.yaml")
+    assert {k for k, v in sweep.to_dict().items() if arm.to_dict()[k] != v} <= LAYOUT_KEYS
+    assert sweep.taus == (1.0, 20.0) and arm.taus == (5.0,)
 
 
 def test_paper_protocol_in_configs():
