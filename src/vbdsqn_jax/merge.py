@@ -34,8 +34,7 @@ from typing import Sequence
 import numpy as np
 import pandas as pd
 
-from vbdsqn_jax import config
-from vbdsqn_jax.config import Config
+from vbdsqn_jax.config import Config, load
 from vbdsqn_jax.rundir import (CONFIG, DIAGNOSTICS, EPISODES, EVALUATIONS, LOCK, POLICIES, STATUS,
                                RunDirError, RunTables, atomic_write, load_policies, load_tables, read_status, save_frames,
                                save_policies)
@@ -237,7 +236,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except RunDirError as err:
         print(f"error: {err}", file=sys.stderr)
         return EXIT_USAGE
-    status, merged = read_status(out), config.load(out / CONFIG)
+    status, merged = read_status(out), load(out / CONFIG)
     print(f"{out}: {status['runs']} runs, seeds {merged.seed_span}, from {len(args.shards)} shard{'s' if len(args.shards) > 1 else ''}; "
           f"re-score its final networks with `python -m vbdsqn_jax.evaluate {out} --gymnasium`")
     return 0

@@ -511,8 +511,8 @@ def run(args) -> int:
         print(f"\n{name}: finishing the current chunk, then saving a checkpoint ({again} to stop at once)",
               file=sys.stderr)
 
-    chunks = int(read_status(run_dir).get("chunks", 0))
-    elapsed0 = float(read_status(run_dir).get("elapsed_s", 0.0))
+    before = read_status(run_dir)  # a resumed run's chunks and wall time so far
+    chunks, elapsed0 = int(before.get("chunks", 0)), float(before.get("elapsed_s", 0.0))
     start = time.perf_counter()
 
     warned: set[int] = set()
