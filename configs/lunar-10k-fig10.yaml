@@ -5,7 +5,7 @@
 # tau test:
 #   python -m vbdsqn_jax.report.tau docs/results/readings/lunar-10k-episodes RUN_DIR
 # Cost: 20 runs x ~3M env steps (10,000 episodes took 2.5-3.5M steps in the
-# 10,000-episode arm), about 2 h on 2 CPU cores as two shards of five seeds (its
+# 10,000-episode arm), about 2 h on 2 CPU cores as two shards of five seeds (that arm's
 # shards of 9 and 12 runs took 3,399 s and 5,116 s):
 #   python -m vbdsqn_jax.sweep configs/lunar-10k-fig10.yaml --set first_seed=0 seeds=5 --out runs/lunar-10k-fig10-s0
 #   python -m vbdsqn_jax.sweep configs/lunar-10k-fig10.yaml --set first_seed=5 seeds=5 --out runs/lunar-10k-fig10-s5
