@@ -7,6 +7,7 @@ import optax
 import pytest
 
 from vbdsqn_jax.config import Config, ConfigError
+from vbdsqn_jax import update
 from vbdsqn_jax.agent import clip_transform
 from vbdsqn_jax.buffer import Transition
 from vbdsqn_jax.runs import make_hparams, run_specs
@@ -49,7 +50,7 @@ def test_the_config_s_clip_mode_reaches_the_trainer_s_update():
     """`clip` travels from the Config to the update the trainer runs: one update of
     the same network on the same minibatch, at a threshold both modes hit, gives
     finite and different parameters under the two modes. (The update, not a whole
-    trained chunk: the trainer calls `Agent.update` and nothing else depends on the
+    trained chunk: the trainer calls `update.step` and nothing else depends on the
     mode, and one update compiles in a fraction of the trainer's time.)"""
     config = tiny(max_grad_norm=0.01)
     hp = jax.tree.map(lambda x: x[0], make_hparams(config, run_specs(config)))
@@ -62,7 +63,7 @@ def test_the_config_s_clip_mode_reaches_the_trainer_s_update():
         agent = Program(Static.from_config(config.replace(clip=mode))).agent
         assert agent.clip == mode
         net = agent.init(keys[1], (4,))
-        new, _, _ = jax.jit(agent.update)(net, net, agent.optimizer(hp).init(net), batch, keys[2], hp, jnp.float32(0.1))
+        new, _, _ = jax.jit(update.step, static_argnums=0)(agent, net, net, agent.optimizer(hp).init(net), batch, keys[2], hp, jnp.float32(0.1))
         params[mode] = jax.tree.map(np.asarray, new)
     for leaf in jax.tree.leaves(params["value"]):
         assert np.all(np.isfinite(leaf))

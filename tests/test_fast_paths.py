@@ -8,29 +8,39 @@ import numpy as np
 import pytest
 
 from vbdsqn_jax import buffer as replay
-from vbdsqn_jax.agent import METRICS, Agent
+from vbdsqn_jax import update
+from vbdsqn_jax.agent import Agent
 from vbdsqn_jax.config import Config
 from vbdsqn_jax.devices import use_unrolled_threefry
 from vbdsqn_jax.experiment import Experiment
 from vbdsqn_jax.networks import QNetwork, online_pair, q_pair
 from vbdsqn_jax.runs import make_hparams, run_specs
+from vbdsqn_jax.update import METRICS
 
 
-@pytest.mark.parametrize("matmul_dtype, tol", [("float32", 1e-5), ("bfloat16", 3e-2)])
-def test_online_pair_matches_two_applies_and_their_gradient(matmul_dtype, tol):
-    net = QNetwork(num_actions=3, hidden=(16, 8), matmul_dtype=jnp.dtype(matmul_dtype))
-    params = net.init(jax.random.key(0), jnp.zeros(5))
+@pytest.mark.parametrize(
+    "matmul_dtype, tol, obs_dim, hidden, actions, batch",
+    [
+        ("float32", 1e-5, 5, (16, 8), 3, 7),  # a thin hidden layer (width <= networks.THIN)
+        ("bfloat16", 3e-2, 5, (16, 8), 3, 7),
+        ("float32", 1e-5, 8, (100, 100), 4, 32),  # configs/lunar.yaml's shape
+    ],
+)
+def test_online_pair_matches_two_applies_and_their_gradient(matmul_dtype, tol, obs_dim, hidden, actions, batch):
+    """The hand-written backward pass (every matmul a plain GEMM) is jax.grad's."""
+    net = QNetwork(num_actions=actions, hidden=hidden, matmul_dtype=jnp.dtype(matmul_dtype))
+    params = net.init(jax.random.key(0), jnp.zeros(obs_dim))
     k1, k2, k3 = jax.random.split(jax.random.key(1), 3)
-    s, s2 = jax.random.normal(k1, (7, 5)), jax.random.normal(k2, (7, 5))
-    a = jax.random.randint(k3, (7,), 0, 3)
+    s, s2 = jax.random.normal(k1, (batch, obs_dim)), jax.random.normal(k2, (batch, obs_dim))
+    a = jax.random.randint(k3, (batch,), 0, actions)
 
     def loss(p, fused):
         if fused:
             q, q2 = online_pair(p, s, s2, matmul_dtype)
         else:
             q, q2 = net.apply(p, s), jax.lax.stop_gradient(net.apply(p, s2))
-        chex.assert_shape([q, q2], (7, 3))
-        return jnp.mean((q[jnp.arange(7), a] - 0.9 * q2.max(-1)) ** 2)
+        chex.assert_shape([q, q2], (batch, actions))
+        return jnp.mean((q[jnp.arange(batch), a] - 0.9 * q2.max(-1)) ** 2)
 
     np.testing.assert_allclose(loss(params, True), loss(params, False), rtol=tol)
     g_fused = jax.jit(jax.grad(lambda p: loss(p, True)))(params)
@@ -113,7 +123,7 @@ def test_an_agent_around_another_network_updates_and_reports_its_metrics():
         reward=jax.random.normal(k[2], (8,)), next_obs=jax.random.normal(k[3], (8, 4)),
         terminated=jnp.zeros((8,), bool),
     )
-    new, _, metrics = jax.jit(agent.update)(params, params, agent.optimizer(hp).init(params), batch, k[0], hp, 0.1)
+    new, _, metrics = jax.jit(update.step, static_argnums=0)(agent, params, params, agent.optimizer(hp).init(params), batch, k[0], hp, 0.1)
     assert set(metrics) == set(METRICS)
     assert all(np.isfinite(float(v)) for v in metrics.values())
     assert 0.0 <= float(metrics["beta"]) <= 1.0

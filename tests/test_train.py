@@ -9,7 +9,8 @@ import pandas as pd
 import pytest
 
 from vbdsqn_jax import ALGORITHMS, Config, envs, losses, run_experiment
-from vbdsqn_jax.agent import METRICS, epsilon
+from vbdsqn_jax.agent import epsilon
+from vbdsqn_jax.update import METRICS
 from vbdsqn_jax.devices import DeviceError
 from vbdsqn_jax.experiment import Experiment
 from vbdsqn_jax.runs import make_hparams, run_specs

@@ -1,17 +1,14 @@
-"""The agent of one run: its Q-network, ε-greedy acting, the optimizer and the loss
-(Table 1 of the paper, steps 5 and 9–15).
+"""The agent of one run: its Q-network, ε-greedy acting and the optimizer (Table 1 of
+the paper, steps 5 and 11; the update of steps 9–15 is `update`).
 
     agent = Agent(QNetwork(num_actions=2))
     params = agent.init(key, obs_shape)
     action = agent.act(params, obs, key, eps)                     # int32 [...]
-    params, opt_state, metrics = agent.update(params, target_params, opt_state,
-                                              batch, key, hp, eps)
+    opt_state = agent.optimizer(hp).init(params)
 
 Every function works on one run (no [run] axis): the trainer vmaps them. An
 algorithm of the TD family is data (`HParams.target_coefficients`, a row of
-`config.ALGORITHMS` and a rule of `losses.BETA_RULES`), not code here. The metrics
-are a dict of named scalars; the names (`METRICS`) are the diagnostics table's
-columns.
+`config.ALGORITHMS` and a rule of `losses.BETA_RULES`), not code here.
 """
 
 from __future__ import annotations
@@ -24,15 +21,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from vbdsqn_jax import buffer as replay
-from vbdsqn_jax import losses
-from vbdsqn_jax.networks import q_pair
 from vbdsqn_jax.runs import HParams
-
-# What one update reports, by name: summed over a chunk's updates by the trainer and
-# divided by `updates` on the host (`results.Records`). A new metric is one more key
-# of `Agent.loss`'s dict and of this tuple.
-METRICS = ("loss", "beta", "q")  # q: mean Q(s_j, a_j) of the minibatch (over-estimation)
 
 
 def epsilon(hp: HParams, step: jax.Array) -> jax.Array:
@@ -85,8 +74,8 @@ class Agent:
 
     Attributes:
       network: a flax module mapping observations [..., obs_dim] to Q-values
-        [..., num_actions] (`networks.QNetwork` is the paper's MLP; for it the
-        update's two forward passes over s and s' are fused, `networks.q_pair`).
+        [..., num_actions] (`networks.QNetwork` is the paper's MLP; a network that
+        declares `q_pair` gives the update its own paired forward, `networks.q_pair`).
       clip: static gradient-clipping mode (`clip_transform`).
 
     Hashable, so it can sit inside a static argument of `jax.jit`.
@@ -109,35 +98,3 @@ class Agent:
 
     def optimizer(self, hp: HParams) -> optax.GradientTransformation:
         return make_optimizer(hp, self.clip)
-
-    def loss(self, params, target_params, batch: replay.Transition, key: jax.Array, hp: HParams, eps):
-        """MSE of the mixed TD error on a minibatch (Table 1, steps 9–15).
-
-        batch: Transition with leaves [B, ...]. Q(s; θ) and Q(s'; θ) come from
-        `networks.q_pair`; the Sarsa action a' is redrawn ε-greedily at update time
-        (step 11) with `eps`. The TD errors are `losses.adaptive_td_error` vmapped
-        over the batch: the public per-transition function is the one we train with.
-
-        Returns (loss [], {"beta": mean β [], "q": mean Q(s_j, a_j) []}).
-        """
-        q_tm1, q_t_selector = q_pair(self.network, params, batch.obs, batch.next_obs)
-        q_t_value = self.network.apply(target_params, batch.next_obs)
-        a_t = epsilon_greedy(key, q_t_selector, eps)
-        discount_t = hp.gamma * (1.0 - batch.terminated.astype(jnp.float32))
-        td, beta = jax.vmap(losses.adaptive_td_error, in_axes=(0, 0, 0, 0, 0, 0, 0, None))(
-            q_tm1, batch.action, batch.reward, discount_t, q_t_value, q_t_selector, a_t, hp.target_coefficients()
-        )
-        q_taken = jnp.take_along_axis(q_tm1, batch.action[:, None], axis=1)
-        return losses.mse_loss(td), {"beta": jnp.mean(beta), "q": jnp.mean(q_taken)}
-
-    def update(self, params, target_params, opt_state, batch: replay.Transition, key: jax.Array, hp: HParams, eps):
-        """One clipped Adam step on `loss`.
-
-        Returns (params, opt_state, metrics): metrics is a dict with every name of
-        `METRICS` (the loss and the loss's own metrics), each [].
-        """
-        (loss, metrics), grads = jax.value_and_grad(self.loss, has_aux=True)(
-            params, target_params, batch, key, hp, eps
-        )
-        updates, opt_state = self.optimizer(hp).update(grads, opt_state, params)
-        return optax.apply_updates(params, updates), opt_state, {"loss": loss, **metrics}

@@ -39,6 +39,11 @@ class QNetwork(nn.Module):
             x = nn.relu(self._dense(width, x.shape[-1])(x))
         return self._dense(self.num_actions, x.shape[-1])(x).astype(jnp.float32)
 
+    def q_pair(self, params, obs: jax.Array, next_obs: jax.Array):
+        """The update's `(Q(obs; θ), stop_gradient(Q(next_obs; θ)))` (`networks.q_pair`),
+        with the backward pass of `online_pair`."""
+        return online_pair(params, obs, next_obs, self.matmul_dtype)
+
     def _dense(self, features: int, fan_in: int) -> nn.Dense:
         kernel_init, bias_init = _initializers(self.initializer, fan_in)
         return nn.Dense(
@@ -92,13 +97,15 @@ def q_pair(network: nn.Module, params, obs: jax.Array, next_obs: jax.Array):
     """`(Q(obs; θ), stop_gradient(Q(next_obs; θ)))` of any flax Q-network.
 
     obs, next_obs: [B, obs_dim] -> two arrays [B, A]. The update needs both (the
-    second selects the double / Sarsa actions and carries no gradient). For a
-    `QNetwork` they come from one fused pass over both batches (`online_pair`, an
-    optimisation tested equal to `jax.grad` of two `network.apply` calls); any other
-    module takes this generic path: two applies.
+    second selects the double / Sarsa actions and carries no gradient). A network
+    that declares its own paired forward, a method `q_pair(params, obs, next_obs)`
+    with this contract (`QNetwork.q_pair`: a hand-written backward pass, tested equal
+    to `jax.grad` of two applies), gets it; any other module takes the generic path:
+    two applies.
     """
-    if isinstance(network, QNetwork):
-        return online_pair(params, obs, next_obs, network.matmul_dtype)
+    paired = getattr(type(network), "q_pair", None)
+    if paired is not None:
+        return paired(network, params, obs, next_obs)
     return network.apply(params, obs), jax.lax.stop_gradient(network.apply(params, next_obs))
 
 
@@ -115,43 +122,79 @@ def _matmul(x, w, dtype):
 
 
 def online_pair(params, obs: jax.Array, next_obs: jax.Array, matmul_dtype=jnp.float32):
-    """`(Q(obs; θ), Q(next_obs; θ))` of a QNetwork in ONE forward pass over both batches.
+    """`(Q(obs; θ), Q(next_obs; θ))` of a QNetwork, the gradient through the first only.
 
     obs, next_obs: [B, obs_dim] -> two arrays [B, A], equal (to float rounding) to two
-    `QNetwork.apply` calls. The gradient flows only through the first output: the
-    second is the action selector of the double / Sarsa targets, which the trainer
-    wraps in `stop_gradient` anyway, so its cotangent is dropped instead of costing a
-    backward pass over B more rows. Why: on CPU the per-op overhead of the small
-    matmuls, not their FLOPs, dominates; one [2B] pass replaces two [B] passes.
+    `QNetwork.apply` calls. The second output is the action selector of the double /
+    Sarsa targets, which the update wraps in `stop_gradient` anyway, so its cotangent
+    is dropped instead of costing a backward pass over B more rows. The backward pass
+    is written out (`_online_pair_bwd`) so that every one of its matmuls is a plain
+    GEMM: XLA:CPU runs a transposed-operand GEMM at about half the speed
+    (`_weight_gradient`, `_input_gradient`). The two forward passes are two [B]-row
+    passes, not one [2B]-row pass over their concatenation: at the trainer's shapes
+    the concatenation and the slices of its activations cost more than the larger
+    GEMM saves (benchmarks/README.md).
     """
     q_s, q_next = _online_pair(jnp.dtype(matmul_dtype), params, obs, next_obs)
     return q_s, jax.lax.stop_gradient(q_next)
 
 
-def _forward_pair(params, obs, next_obs, dtype):
+def _forward(params, x, dtype, keep: bool):
+    """The MLP on x [B, in] -> (Q [B, A], per-layer inputs and ReLU masks if `keep`)."""
     layers = dense_layers(params)
-    b = obs.shape[0]
-    x = jnp.concatenate([obs, next_obs], axis=0).astype(jnp.float32)
     inputs, masks = [], []
+    x = x.astype(jnp.float32)
     for i, (w, bias) in enumerate(layers):
-        inputs.append(x[:b])
+        if keep:
+            inputs.append(x)
         z = _matmul(x, w, dtype) + bias
         if i < len(layers) - 1:
-            masks.append(z[:b] > 0)
+            if keep:
+                masks.append(z > 0)
             x = jnp.maximum(z, 0.0)
         else:
             x = z
-    return x[:b], x[b:], (inputs, masks)
+    return x, (inputs, masks)
+
+
+# A layer whose output is at most this wide (the Q head) gets its weight gradient
+# transposed: (gᵀ h)ᵀ, a GEMM with M = out, not hᵀ g with N = out (benchmarks/README.md).
+THIN = 8
+
+
+def _weight_gradient(h, g, dtype):
+    """hᵀ g for h [B, in], g [B, out] -> [in, out], as a plain (untransposed) GEMM.
+
+    XLA would fold a transpose into the dot as a transposed-operand GEMM, which
+    XLA:CPU leaves to Eigen at about half the speed of the plain GEMM it hands to
+    YNNPACK; the barriers keep the transposes copies of the small operand (B rows)
+    and of a thin result, so the dot itself is plain.
+    """
+    barrier = jax.lax.optimization_barrier
+    if g.shape[-1] <= THIN:
+        return barrier(_matmul(barrier(g.T), h, dtype)).T
+    return _matmul(barrier(h.T), g, dtype)
+
+
+def _input_gradient(w, g, dtype):
+    """g wᵀ for w [in, out], g [B, out] -> [B, in], computed as (w gᵀ)ᵀ.
+
+    As g wᵀ the weights are the transposed operand, which XLA:CPU packs more slowly
+    than a plain one (about 0.6× in the update); as w gᵀ they are a plain left
+    operand and only the small g (B rows) and the small result are transposed.
+    """
+    barrier = jax.lax.optimization_barrier
+    return barrier(_matmul(w, barrier(g.T), dtype)).T
 
 
 @partial(jax.custom_vjp, nondiff_argnums=(0,))
 def _online_pair(dtype, params, obs, next_obs):
-    q_s, q_next, _ = _forward_pair(params, obs, next_obs, dtype)
-    return q_s, q_next
+    return _forward(params, obs, dtype, False)[0], _forward(params, next_obs, dtype, False)[0]
 
 
 def _online_pair_fwd(dtype, params, obs, next_obs):
-    q_s, q_next, res = _forward_pair(params, obs, next_obs, dtype)
+    q_s, res = _forward(params, obs, dtype, True)
+    q_next, _ = _forward(params, next_obs, dtype, False)
     return (q_s, q_next), (params, res, obs, next_obs)
 
 
@@ -162,10 +205,9 @@ def _online_pair_bwd(dtype, saved, cotangents):
     grads = [None] * len(layers)
     for i in range(len(layers) - 1, -1, -1):
         w, _ = layers[i]
-        h = inputs[i]
-        grads[i] = (_matmul(h.T, g, dtype), jnp.sum(g, axis=0))
+        grads[i] = (_weight_gradient(inputs[i], g, dtype), jnp.sum(g, axis=0))
         if i > 0:
-            g = jnp.where(masks[i - 1], _matmul(g, w.T, dtype), 0.0)
+            g = jnp.where(masks[i - 1], _input_gradient(w, g, dtype), 0.0)
     tree = {"params": {f"Dense_{i}": {"kernel": gw, "bias": gb} for i, (gw, gb) in enumerate(grads)}}
     tree = jax.tree.map(lambda gr, p: gr.astype(p.dtype), tree, params)
     return tree, jnp.zeros_like(obs), jnp.zeros_like(next_obs)

@@ -11,7 +11,7 @@ from typing import Sequence
 import numpy as np
 import pandas as pd
 
-from vbdsqn_jax.agent import METRICS
+from vbdsqn_jax.update import METRICS
 from vbdsqn_jax.config import ALGORITHMS, Config
 from vbdsqn_jax.runs import RunSpec
 from vbdsqn_jax.schedule import SCHEDULES
@@ -19,7 +19,7 @@ from vbdsqn_jax.state import ChunkMetrics
 
 # The columns each record table keeps (besides its "run" column), by the names the
 # compiled chunk gives them. "updates" holds the agent's metrics, averaged over the
-# chunk's updates: one column per name of `agent.METRICS`.
+# chunk's updates: one column per name of `update.METRICS`.
 RECORD_COLUMNS = {
     "evaluations": ("episode", "env_step", "flags", "returns"),
     "episodes": ("return", "length", "end_step"),
@@ -161,7 +161,7 @@ class Results:
 
     def diagnostics(self) -> pd.DataFrame:
         """Per run and chunk: env_step, updates, and the mean of every metric of
-        `agent.METRICS` (loss, β, Q(s, a)) over the chunk's updates."""
+        `update.METRICS` (loss, β, Q(s, a)) over the chunk's updates."""
         r = self.records["updates"]
         run_index = np.asarray(r["run"], dtype=int)
         frame = pd.DataFrame(self._run_columns(run_index))

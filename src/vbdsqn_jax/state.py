@@ -47,7 +47,7 @@ class TrainState:
     eval_slots: EvalSlots
     episode_log: EpisodeLog
     # Sums over the current chunk's updates: "updates" (their count) and every name
-    # of `agent.METRICS`, each f32 [] per run.
+    # of `update.METRICS`, each f32 [] per run.
     metric_sums: dict[str, jax.Array]
 
 

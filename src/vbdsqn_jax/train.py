@@ -11,11 +11,12 @@ Shape of the program:
       while_loop(step) until `chunk_steps` env steps, the budget, or a per-run log
       is full;  then evaluate(the parameter snapshots))
 
-  step = vmap(act) → store → cond(learning started: vmap(agent.update))
+  step = vmap(act) → store → cond(learning started: vmap(update.learn))
          → cond(any run's target is due: copy) → cond(any snapshot due: snapshot)
 
-Three pieces, each readable alone: the agent (`agent.Agent`: network, acting, loss
-and update), the schedule (`schedule`: when to snapshot, evaluate and copy) and the
+Four pieces, each readable alone: the agent (`agent.Agent`: network, acting and
+optimizer), the update (`update`: sample, paired forward, TD error, gradient,
+optimizer step: the hot path), the schedule (`schedule`: when to snapshot, evaluate and copy) and the
 rollout (`rollout.returns`: the evaluation episodes). `Program` puts them in one
 loop. The host (`experiment.Experiment`) only calls `run_chunk` again and again; it
 never steps an environment or an agent itself. Algorithms differ only by traced
@@ -31,13 +32,14 @@ import jax
 import jax.numpy as jnp
 
 from vbdsqn_jax import buffer as replay
-from vbdsqn_jax import envs, rollout, schedule
-from vbdsqn_jax.agent import METRICS, Agent, epsilon
+from vbdsqn_jax import envs, rollout, schedule, update
+from vbdsqn_jax.agent import Agent, epsilon
 from vbdsqn_jax.config import Config
 from vbdsqn_jax.networks import QNetwork
 from vbdsqn_jax.runs import Budget, HParams
 from vbdsqn_jax.schedule import EvalSlots
 from vbdsqn_jax.state import ChunkMetrics, EpisodeLog, TrainState
+from vbdsqn_jax.update import METRICS
 
 
 def _select(pred: jax.Array, on_true, on_false):
@@ -206,13 +208,11 @@ class Program:
         return state, row, k_learn, schedule.eval_flags(hp, budget, done, episodes, step, self.static.episode_budget)
 
     def learn(self, state: TrainState, buffer: replay.Transition, step: jax.Array, key: jax.Array, hp: HParams):
-        """Table 1 steps 9–15 for one run: sample a minibatch, one agent update, and
-        the update's metrics added to the chunk's sums. Returns (params, opt_state,
-        metric_sums)."""
-        k_sample, k_next = jax.random.split(key)
-        batch = replay.sample(buffer, k_sample, self.static.batch_size, step)
-        params, opt_state, metrics = self.agent.update(
-            state.params, state.target_params, state.opt_state, batch, k_next, hp, epsilon(hp, step - 1)
+        """Table 1 steps 9–15 for one run (`update.learn`), and the update's metrics
+        added to the chunk's sums. Returns (params, opt_state, metric_sums)."""
+        params, opt_state, metrics = update.learn(
+            self.agent, state.params, state.target_params, state.opt_state, buffer, step, key, hp,
+            epsilon(hp, step - 1), self.static.batch_size,
         )
         sums = state.metric_sums
         return params, opt_state, {"updates": sums["updates"] + 1.0, **{k: sums[k] + metrics[k] for k in METRICS}}
