@@ -43,12 +43,39 @@ def epsilon_greedy(key: jax.Array, q: jax.Array, eps: jax.Array) -> jax.Array:
     return jnp.where(u[..., 0] < eps, random_action, jnp.argmax(q, axis=-1).astype(jnp.int32))
 
 
+def squared_global_norm(tree) -> jax.Array:
+    """Σ x² over every leaf of `tree`, as one dot product of the leaves' concatenation.
+
+    `optax.tree.norm` sums each leaf on its own; XLA:CPU lowers such a vmapped sum by
+    its size (a YNNPACK reduction or its own loop, the squares fused in or not), so a
+    run's clipping, and then its training, would depend on how many runs share its
+    device. One dot over one flat vector rounds the same for every [run] axis around
+    it (tested at the shipped shapes, tests/test_bits.py).
+    """
+    flat = jnp.concatenate([jnp.ravel(x) for x in jax.tree.leaves(tree)])
+    return jnp.vdot(flat, flat)
+
+
+def clip_by_global_norm(max_norm) -> optax.GradientTransformation:
+    """`optax.clip_by_global_norm(max_norm)`, with the norm of `squared_global_norm`."""
+
+    def update_fn(updates, state, params=None):
+        del params
+        g_norm_squared = squared_global_norm(updates)
+        trigger = jnp.squeeze(jnp.sqrt(g_norm_squared) < max_norm)
+        # Mask before the sqrt and the division, as optax does (a finite unused branch).
+        g_norm = jnp.sqrt(jnp.where(trigger, 1.0, g_norm_squared))
+        return jax.tree.map(lambda t: jax.lax.select(trigger, t, (t / g_norm.astype(t.dtype)) * max_norm), updates), state
+
+    return optax.GradientTransformation(optax.init_empty_state, update_fn)
+
+
 def clip_transform(max_value, mode: str = "global_norm") -> optax.GradientTransformation:
     """The paper's "gradients were clipped at 10", in one of two readings: rescale
     the whole gradient to global norm <= max_value ("global_norm"), or clip every
     element to [-max_value, max_value] ("value"). mode is static."""
     if mode == "global_norm":
-        return optax.clip_by_global_norm(max_value)
+        return clip_by_global_norm(max_value)
     if mode == "value":
         return optax.clip(max_value)
     raise ValueError(f"unknown clip mode {mode!r}; valid: global_norm, value")

@@ -16,6 +16,15 @@ from vbdsqn_jax.state import ChunkMetrics, TrainState
 from vbdsqn_jax.train import Program, Static, compiled_init, compiled_run_chunk
 
 
+# XLA:CPU compiles a vmapped program whose [run] axis has length 1 differently (the
+# size-1 axis is simplified away), and gymnax's CartPole step then rounds its last
+# bits differently from the same step at any longer axis (a lone run's first
+# difference was at env step 740). From two runs on, a run's bits do not depend on
+# how many runs share its device (tests/test_bits.py), so a lone run on a device is
+# trained beside a copy of itself.
+MIN_RUNS_PER_DEVICE = 2
+
+
 @functools.lru_cache(maxsize=16)
 def _split_program(program: Program, devices: tuple) -> tuple:
     """`split_runs` of the program, one per (Static, devices): a second experiment
@@ -31,6 +40,7 @@ class Experiment:
     With several devices the runs axis is split over them; if the run count does not
     divide evenly it is padded with copies of the last run, whose results are
     dropped (`num_runs` counts real runs, the state's leading axis all of them).
+    Every device holds at least `MIN_RUNS_PER_DEVICE` runs, padded the same way.
 
     Attributes:
       config: the Config.
@@ -49,7 +59,7 @@ class Experiment:
         self.runs = run_specs(config)
         self.program = Program(Static.from_config(config))
         self.num_devices = min(resolve_devices(config.devices), len(self.runs))
-        padded = -(-len(self.runs) // self.num_devices) * self.num_devices
+        padded = max(-(-len(self.runs) // self.num_devices), MIN_RUNS_PER_DEVICE) * self.num_devices
         specs = self.runs + (self.runs[-1],) * (padded - len(self.runs))
         hparams = make_hparams(config, specs)
         if self.num_devices > 1:

@@ -1,0 +1,60 @@
+"""A run's bits do not depend on how many runs share its device, at the shipped shapes.
+
+The README promises it for CartPole, MountainCar and native LunarLander runs. It
+failed once at `configs/lunar.yaml`'s network and batch (100 × 100, batch 32) and
+held at the tiny shapes the other tests use: XLA:CPU lowers a vmapped reduction
+differently by its size, and the bias gradients and the clip's global norm were
+such reductions (`networks.sum_rows`, `agent.squared_global_norm`). So this test
+trains at the configs' own shapes.
+"""
+
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from vbdsqn_jax.config import load
+from vbdsqn_jax.envs.lunar_lander import native
+from vbdsqn_jax.experiment import Experiment
+from vbdsqn_jax.runs import run_specs
+
+CONFIGS = Path(__file__).resolve().parent.parent / "configs"
+
+
+def _train(config):
+    exp = Experiment(config)
+    state, chunks = exp.init(), []
+    while not exp.done(state):
+        state, metrics = exp.run_chunk(state)
+        chunks.append(jax.device_get(metrics))
+    return state, chunks
+
+
+@pytest.mark.optimized
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["lunar", "cartpole"])
+def test_a_run_has_the_same_bits_among_1_9_or_50_runs_at_the_config_shape(name):
+    if name == "lunar" and not native.available():
+        pytest.skip("the native LunarLander step does not build here")
+    shipped = load(CONFIGS / f"{name}.yaml")
+    base = shipped.replace(
+        total_steps=1500, learning_starts=500, chunk_steps=750, eval_every_episodes=10, eval_episodes=2,
+        eval_slots=16, episode_slots=400, tau_sweep=(), devices=1,
+    )
+    assert (base.hidden, base.batch_size, base.buffer_size) == (shipped.hidden, shipped.batch_size, shipped.buffer_size)
+    alone = base.replace(algorithms=("dqn",), seeds=1)
+    s_one, c_one = _train(alone)
+    for others in (base.replace(seeds=3), base.replace(algorithms=("dqn",), seeds=50)):
+        s_all, c_all = _train(others)
+        i = next(s.index for s in run_specs(others) if (s.algorithm, s.seed) == ("dqn", 0))
+        for a, b in zip(jax.tree.leaves(s_all.params), jax.tree.leaves(s_one.params), strict=True):
+            np.testing.assert_array_equal(np.asarray(a)[i], np.asarray(b)[0])
+        for a, b in zip(jax.tree.leaves(s_all.opt_state), jax.tree.leaves(s_one.opt_state), strict=True):
+            np.testing.assert_array_equal(np.asarray(a)[i], np.asarray(b)[0])
+        # Slots that never fill end every chunk at chunk_steps, so the chunks are the same.
+        for ca, co in zip(c_all, c_one, strict=True):
+            assert co["evaluations"]["count"][0] > 0 or co["episodes"]["count"][0] > 0
+            for table in ("evaluations", "episodes", "updates"):
+                for a, b in zip(jax.tree.leaves(ca[table]), jax.tree.leaves(co[table]), strict=True):
+                    np.testing.assert_array_equal(np.asarray(a)[i], np.asarray(b)[0])
