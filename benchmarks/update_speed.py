@@ -133,7 +133,7 @@ def run(ref: str, shape: str, runs: int, a) -> dict:
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--refs", default="main,.", help="git refs to compare ('.': the working tree)")
+    p.add_argument("--refs", default="main,.", help="git refs to compare ('.': the working tree); on a branch, name the commit you started from")
     p.add_argument("--shapes", default="cartpole:10,cartpole:30,cartpole:100,lunar:100", help="ENV:RUNS, ENV in cartpole, lunar")
     p.add_argument("--rounds", type=int, default=2)
     p.add_argument("--repeats", type=int, default=3)
