@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from vbdsqn_jax.networks import sum_rows
 from vbdsqn_jax.runs import HParams
 
 
@@ -44,16 +45,23 @@ def epsilon_greedy(key: jax.Array, q: jax.Array, eps: jax.Array) -> jax.Array:
 
 
 def squared_global_norm(tree) -> jax.Array:
-    """Σ x² over every leaf of `tree`, as one dot product of the leaves' concatenation.
+    """Σ x² over every leaf of `tree`, in an order fixed by the leaves' sizes alone.
 
-    `optax.tree.norm` sums each leaf on its own; XLA:CPU lowers such a vmapped sum by
-    its size (a YNNPACK reduction or its own loop, the squares fused in or not), so a
-    run's clipping, and then its training, would depend on how many runs share its
-    device. One dot over one flat vector rounds the same for every [run] axis around
-    it (tested at the shipped shapes, tests/test_bits.py).
+    `optax.tree.norm` sums each leaf with `jnp.sum`, and XLA:CPU lowers a vmapped sum
+    (or dot) by its size: a YNNPACK reduction or its own loop, the squares fused into
+    it or not. A run's clipping, and then its whole training, would depend on how many
+    runs share its device. Here the squares are materialised (so no add can fuse with
+    a multiply into an FMA) and summed by a fixed tree of element-wise adds
+    (`networks.sum_rows`) over rows of `_NORM_WIDTH`, which rounds the same whatever
+    the [run] axis around it (tests/test_bits.py and tests/envs/test_lunar_native.py).
     """
     flat = jnp.concatenate([jnp.ravel(x) for x in jax.tree.leaves(tree)])
-    return jnp.vdot(flat, flat)
+    squares = jax.lax.optimization_barrier(flat * flat)
+    rows = jnp.pad(squares, (0, -squares.size % _NORM_WIDTH)).reshape(-1, _NORM_WIDTH)
+    return sum_rows(sum_rows(rows))
+
+
+_NORM_WIDTH = 128
 
 
 def clip_by_global_norm(max_norm) -> optax.GradientTransformation:
