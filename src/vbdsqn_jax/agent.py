@@ -45,23 +45,22 @@ def epsilon_greedy(key: jax.Array, q: jax.Array, eps: jax.Array) -> jax.Array:
 
 
 def squared_global_norm(tree) -> jax.Array:
-    """Σ x² over every leaf of `tree`, in an order fixed by the leaves' sizes alone.
+    """Σ x² over every leaf of `tree`, in an order fixed by the leaves' shapes alone.
 
     `optax.tree.norm` sums each leaf with `jnp.sum`, and XLA:CPU lowers a vmapped sum
     (or dot) by its size: a YNNPACK reduction or its own loop, the squares fused into
     it or not. A run's clipping, and then its whole training, would depend on how many
-    runs share its device. Here the squares are materialised (so no add can fuse with
-    a multiply into an FMA) and summed by a fixed tree of element-wise adds
-    (`networks.sum_rows`) over rows of `_NORM_WIDTH`, which rounds the same whatever
-    the [run] axis around it (tests/test_bits.py and tests/envs/test_lunar_native.py).
+    runs share its device. Here each leaf's squares are materialised (so no add can
+    fuse with a multiply into an FMA) and summed by a fixed tree of element-wise adds
+    (`networks.sum_rows`, over the leaf's rows, then over the row of sums), which rounds
+    the same whatever the [run] axis around it (tests/test_bits.py and
+    tests/envs/test_lunar_native.py).
     """
-    flat = jnp.concatenate([jnp.ravel(x) for x in jax.tree.leaves(tree)])
-    squares = jax.lax.optimization_barrier(flat * flat)
-    rows = jnp.pad(squares, (0, -squares.size % _NORM_WIDTH)).reshape(-1, _NORM_WIDTH)
-    return sum_rows(sum_rows(rows))
-
-
-_NORM_WIDTH = 128
+    total = jnp.float32(0.0)
+    for x in jax.tree.leaves(tree):
+        squares = jax.lax.optimization_barrier(x * x)
+        total = total + sum_rows(sum_rows(squares.reshape(-1, squares.shape[-1] if squares.ndim else 1)))
+    return total
 
 
 def clip_by_global_norm(max_norm) -> optax.GradientTransformation:
