@@ -13,6 +13,7 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
+from test_train import run_all
 
 from vbdsqn_jax.config import load
 from vbdsqn_jax.envs.lunar_lander import native
@@ -20,15 +21,6 @@ from vbdsqn_jax.experiment import Experiment
 from vbdsqn_jax.runs import run_specs
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
-
-
-def _train(config):
-    exp = Experiment(config)
-    state, chunks = exp.init(), []
-    while not exp.done(state):
-        state, metrics = exp.run_chunk(state)
-        chunks.append(jax.device_get(metrics))
-    return state, chunks
 
 
 @pytest.mark.optimized
@@ -44,9 +36,9 @@ def test_a_run_has_the_same_bits_among_1_9_or_50_runs_at_the_config_shape(name):
     )
     assert (base.hidden, base.batch_size, base.buffer_size) == (shipped.hidden, shipped.batch_size, shipped.buffer_size)
     alone = base.replace(algorithms=("dqn",), seeds=1)
-    s_one, c_one = _train(alone)
+    s_one, c_one = run_all(Experiment(alone))
     for others in (base.replace(seeds=3), base.replace(algorithms=("dqn",), seeds=50)):
-        s_all, c_all = _train(others)
+        s_all, c_all = run_all(Experiment(others))
         i = next(s.index for s in run_specs(others) if (s.algorithm, s.seed) == ("dqn", 0))
         for a, b in zip(jax.tree.leaves(s_all.params), jax.tree.leaves(s_one.params), strict=True):
             np.testing.assert_array_equal(np.asarray(a)[i], np.asarray(b)[0])

@@ -182,8 +182,8 @@ def sum_rows(x: jax.Array) -> jax.Array:
     A bias gradient is such a sum. `jnp.sum(x, axis=0)` would round the same, but
     XLA:CPU lowers a vmapped column sum differently by its size (a YNNPACK reduction
     or its own loop), so one run's gradient, and then its whole training, would
-    depend on how many runs share its device. Pairwise adds of slices are one fused
-    loop whose every addition is fixed, whatever the [run] axis around it.
+    depend on how many runs share its device. Pairwise adds of slices are element-wise
+    ops whose every addition is fixed, whatever the [run] axis around them.
     """
     while x.shape[0] > 1:
         half = x.shape[0] // 2

@@ -15,7 +15,7 @@ errors, their gradient, a clipped Adam step. What it writes: the parameters, the
 optimiser state, and the metrics of `METRICS`.
 
 Where its time goes, and why the paired forward is written as it is, is measured in
-benchmarks/README.md ("The update at the machine's limit"): `benchmarks/update_speed.py`
+benchmarks/README.md ("The update against the cores' own limit"): `benchmarks/update_speed.py`
 times it against the cores' own matmul rate.
 """
 
