@@ -3,9 +3,10 @@
 The README promises it for CartPole, MountainCar and native LunarLander runs. It
 failed once at `configs/lunar.yaml`'s network and batch (100 × 100, batch 32) and
 held at the tiny shapes the other tests use: XLA:CPU lowers a vmapped reduction
-differently by its size, and the bias gradients and the clip's global norm were
-such reductions (`networks.sum_rows`, `agent.squared_global_norm`). So this test
-trains at the configs' own shapes.
+differently by its size (a YNNPACK reduction or XLA's own loop), and the bias
+gradients and the clip's global norm are such reductions; the trainer's programs now
+leave every reduction to XLA's loop (`devices.TRAINER_COMPILER_OPTIONS`). So this
+test trains at the configs' own shapes.
 """
 
 from pathlib import Path

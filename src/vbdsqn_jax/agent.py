@@ -21,7 +21,6 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from vbdsqn_jax.networks import sum_rows
 from vbdsqn_jax.runs import HParams
 
 
@@ -44,45 +43,12 @@ def epsilon_greedy(key: jax.Array, q: jax.Array, eps: jax.Array) -> jax.Array:
     return jnp.where(u[..., 0] < eps, random_action, jnp.argmax(q, axis=-1).astype(jnp.int32))
 
 
-def squared_global_norm(tree) -> jax.Array:
-    """Σ x² over every leaf of `tree`, in an order fixed by the leaves' shapes alone.
-
-    `optax.tree.norm` sums each leaf with `jnp.sum`, and XLA:CPU lowers a vmapped sum
-    (or dot) by its size: a YNNPACK reduction or its own loop, the squares fused into
-    it or not. A run's clipping, and then its whole training, would depend on how many
-    runs share its device. Here each leaf's squares are materialised (so no add can
-    fuse with a multiply into an FMA) and summed by a fixed tree of element-wise adds
-    (`networks.sum_rows`, over the leaf's rows, then over the row of sums), which rounds
-    the same whatever the [run] axis around it (tests/test_bits.py and
-    tests/envs/test_lunar_native.py).
-    """
-    total = jnp.float32(0.0)
-    for x in jax.tree.leaves(tree):
-        squares = jax.lax.optimization_barrier(x * x)
-        total = total + sum_rows(sum_rows(squares.reshape(-1, squares.shape[-1] if squares.ndim else 1)))
-    return total
-
-
-def clip_by_global_norm(max_norm) -> optax.GradientTransformation:
-    """`optax.clip_by_global_norm(max_norm)`, with the norm of `squared_global_norm`."""
-
-    def update_fn(updates, state, params=None):
-        del params
-        g_norm_squared = squared_global_norm(updates)
-        trigger = jnp.squeeze(jnp.sqrt(g_norm_squared) < max_norm)
-        # Mask before the sqrt and the division, as optax does (a finite unused branch).
-        g_norm = jnp.sqrt(jnp.where(trigger, 1.0, g_norm_squared))
-        return jax.tree.map(lambda t: jax.lax.select(trigger, t, (t / g_norm.astype(t.dtype)) * max_norm), updates), state
-
-    return optax.GradientTransformation(optax.init_empty_state, update_fn)
-
-
 def clip_transform(max_value, mode: str = "global_norm") -> optax.GradientTransformation:
     """The paper's "gradients were clipped at 10", in one of two readings: rescale
     the whole gradient to global norm <= max_value ("global_norm"), or clip every
     element to [-max_value, max_value] ("value"). mode is static."""
     if mode == "global_norm":
-        return clip_by_global_norm(max_value)
+        return optax.clip_by_global_norm(max_value)
     if mode == "value":
         return optax.clip(max_value)
     raise ValueError(f"unknown clip mode {mode!r}; valid: global_norm, value")

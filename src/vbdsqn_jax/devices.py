@@ -34,6 +34,16 @@ def cpu_kind() -> str:
     return f"{name} ({', '.join(isa)})" if isa else name
 
 
+# XLA:CPU gives a reduction (a bias gradient, the clip's global norm) to YNNPACK or to
+# its own loop by the reduction's size, and the two add in different orders, so one
+# run's training would depend on how many runs share its device. The trainer's programs
+# keep XLA:CPU's default library calls for dots and leave every reduction to XLA's own
+# loop, which adds in the same order at every size (tests/test_bits.py).
+TRAINER_COMPILER_OPTIONS = {
+    "xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT,LIBRARY_FUSION_TYPE_INDIVIDUAL_CONVOLUTION"
+}
+
+
 class DeviceError(ValueError):
     """The config asks for more devices than JAX has; the message says what to do."""
 
@@ -114,12 +124,16 @@ def split_runs(init: Callable, run_chunk: Callable, devices: tuple) -> tuple[Cal
     """
     mesh = Mesh(np.array(devices), ("runs",))
     runs = PartitionSpec("runs")
-    sharded_init = jax.jit(jax.shard_map(init, mesh=mesh, in_specs=(runs,), out_specs=runs, check_vma=False))
+    sharded_init = jax.jit(
+        jax.shard_map(init, mesh=mesh, in_specs=(runs,), out_specs=runs, check_vma=False),
+        compiler_options=TRAINER_COMPILER_OPTIONS,
+    )
     sharded_chunk = jax.jit(
         jax.shard_map(
             run_chunk, mesh=mesh, in_specs=(runs, runs, PartitionSpec(), PartitionSpec()), out_specs=(runs, runs), check_vma=False
         ),
         donate_argnums=0,
+        compiler_options=TRAINER_COMPILER_OPTIONS,
     )
     return sharded_init, sharded_chunk, NamedSharding(mesh, runs)
 

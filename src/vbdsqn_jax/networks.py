@@ -176,22 +176,6 @@ def _weight_gradient(h, g, dtype):
     return _matmul(barrier(h.T), g, dtype)
 
 
-def sum_rows(x: jax.Array) -> jax.Array:
-    """Σ over the leading axis, [B, ...] -> [...], as a fixed tree of element-wise adds.
-
-    A bias gradient is such a sum. `jnp.sum(x, axis=0)` would round the same, but
-    XLA:CPU lowers a vmapped column sum differently by its size (a YNNPACK reduction
-    or its own loop), so one run's gradient, and then its whole training, would
-    depend on how many runs share its device. Pairwise adds of slices are element-wise
-    ops whose every addition is fixed, whatever the [run] axis around them.
-    """
-    while x.shape[0] > 1:
-        half = x.shape[0] // 2
-        pairs = x[:half] + x[half : 2 * half]
-        x = pairs if x.shape[0] % 2 == 0 else jnp.concatenate([pairs, x[2 * half :]])
-    return x[0]
-
-
 def _input_gradient(w, g, dtype):
     """g wᵀ for w [in, out], g [B, out] -> [B, in], computed as (w gᵀ)ᵀ.
 
@@ -221,7 +205,7 @@ def _online_pair_bwd(dtype, saved, cotangents):
     grads = [None] * len(layers)
     for i in range(len(layers) - 1, -1, -1):
         w, _ = layers[i]
-        grads[i] = (_weight_gradient(inputs[i], g, dtype), sum_rows(g))
+        grads[i] = (_weight_gradient(inputs[i], g, dtype), jnp.sum(g, axis=0))
         if i > 0:
             g = jnp.where(masks[i - 1], _input_gradient(w, g, dtype), 0.0)
     tree = {"params": {f"Dense_{i}": {"kernel": gw, "bias": gb} for i, (gw, gb) in enumerate(grads)}}

@@ -35,6 +35,7 @@ from vbdsqn_jax import buffer as replay
 from vbdsqn_jax import envs, rollout, schedule, update
 from vbdsqn_jax.agent import Agent, epsilon
 from vbdsqn_jax.config import Config
+from vbdsqn_jax.devices import TRAINER_COMPILER_OPTIONS
 from vbdsqn_jax.networks import QNetwork
 from vbdsqn_jax.runs import Budget, HParams
 from vbdsqn_jax.schedule import EvalSlots
@@ -373,5 +374,7 @@ class Program:
         return state, metrics
 
 
-compiled_init = jax.jit(Program.init, static_argnums=0)
-compiled_run_chunk = jax.jit(Program.run_chunk, static_argnums=0, donate_argnums=1)
+compiled_init = jax.jit(Program.init, static_argnums=0, compiler_options=TRAINER_COMPILER_OPTIONS)
+compiled_run_chunk = jax.jit(
+    Program.run_chunk, static_argnums=0, donate_argnums=1, compiler_options=TRAINER_COMPILER_OPTIONS
+)
