@@ -12,6 +12,7 @@ test trains at the configs' own shapes.
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from test_train import run_all
@@ -51,3 +52,32 @@ def test_a_run_has_the_same_bits_among_1_9_or_50_runs_at_the_config_shape(name):
             for table in ("evaluations", "episodes", "updates"):
                 for a, b in zip(jax.tree.leaves(ca[table]), jax.tree.leaves(co[table]), strict=True):
                     np.testing.assert_array_equal(np.asarray(a)[i], np.asarray(b)[0])
+
+
+def test_the_trainer_s_compiler_options_make_a_vmapped_sum_independent_of_the_run_count():
+    """The mechanism behind the promise, at the bias gradient's shape (batch 32 × 100)
+    and the global norm's (a 100 × 100 leaf): with XLA:CPU's defaults a run's column
+    sum changes from 2 runs on (a YNNPACK reduction); under the trainer's options
+    (`devices.TRAINER_COMPILER_OPTIONS`) it does not, and no reduction is left to
+    YNNPACK while the dots still are."""
+    from vbdsqn_jax.agent import squared_global_norm
+    from vbdsqn_jax.devices import TRAINER_COMPILER_OPTIONS
+
+    rng = np.random.default_rng(0)
+    g = rng.standard_normal((50, 32, 100)).astype(np.float32)
+    w = rng.standard_normal((50, 100, 100)).astype(np.float32)
+
+    def run0(fn, options, runs):
+        return np.asarray(jax.jit(jax.vmap(fn), compiler_options=options)(*(a[:runs] for a in (g, w))))[0]
+
+    def bias_and_norm(g, w):
+        return jnp.concatenate([g.sum(axis=0), squared_global_norm({"w": w, "g": g})[None]])
+
+    default = [run0(lambda g, w: g.sum(axis=0), {}, n) for n in (1, 2)]
+    assert not np.array_equal(*default)  # if this fails, XLA:CPU no longer lowers by size
+    ours = [run0(bias_and_norm, TRAINER_COMPILER_OPTIONS, n) for n in (1, 2, 9, 50)]
+    assert all(np.array_equal(ours[0], o) for o in ours[1:])
+    hlo = jax.jit(jax.vmap(lambda g, w: (g.sum(axis=0), g @ w[:32, :].T)),
+                  compiler_options=TRAINER_COMPILER_OPTIONS).lower(g, w).compile().as_text()
+    ynn = [ln for ln in hlo.splitlines() if "__ynn_fusion" in ln]
+    assert ynn and all("dot_general" in ln for ln in ynn)

@@ -8,7 +8,7 @@ import pytest
 
 from vbdsqn_jax.config import Config, ConfigError
 from vbdsqn_jax import update
-from vbdsqn_jax.agent import clip_transform
+from vbdsqn_jax.agent import clip_by_global_norm, clip_transform, squared_global_norm
 from vbdsqn_jax.buffer import Transition
 from vbdsqn_jax.runs import make_hparams, run_specs
 from vbdsqn_jax.train import Program, Static
@@ -38,6 +38,25 @@ def test_global_norm_rescales_the_whole_gradient():
     np.testing.assert_allclose(out["a"], np.array([100.0, -0.5, -30.0]) * scale, rtol=1e-6)
     np.testing.assert_allclose(out["b"], [[2.0 * scale]], rtol=1e-6)
     assert optax.tree.norm(GRADS) > 10
+
+
+@pytest.mark.parametrize("hidden, obs_dim, actions", [((100, 100), 8, 4), ((100, 100), 4, 2), ((16, 16), 8, 4), ((101, 33), 3, 5)])
+def test_the_global_norm_equals_optax_s_at_the_shipped_shapes(hidden, obs_dim, actions):
+    """Summed in another order than optax (squares fused into short sums), so equal to
+    float rounding, with leaves wider and narrower than one sum (32 rows) and not a
+    multiple of it; and the clip it drives rescales as optax's does."""
+    from vbdsqn_jax.networks import QNetwork
+
+    params = QNetwork(actions, hidden).init(jax.random.key(0), jnp.zeros(obs_dim))
+    grads = jax.tree.map(lambda p: 3.0 * jax.random.normal(jax.random.key(p.size), p.shape), params)
+    np.testing.assert_allclose(squared_global_norm(grads), optax.tree.norm(grads) ** 2, rtol=1e-5)
+    ours, _ = clip_by_global_norm(10.0).update(grads, ())
+    theirs, _ = optax.clip_by_global_norm(10.0).update(grads, optax.EmptyState())
+    for a, b in zip(jax.tree.leaves(ours), jax.tree.leaves(theirs)):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
+    small = jax.tree.map(lambda g: g * 1e-4, grads)  # under the threshold: untouched, bit for bit
+    kept, _ = clip_by_global_norm(10.0).update(small, ())
+    assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(kept), jax.tree.leaves(small)))
 
 
 def test_config_default_and_unknown_mode():

@@ -43,12 +43,62 @@ def epsilon_greedy(key: jax.Array, q: jax.Array, eps: jax.Array) -> jax.Array:
     return jnp.where(u[..., 0] < eps, random_action, jnp.argmax(q, axis=-1).astype(jnp.int32))
 
 
+# XLA:CPU rewrites a sum over more than this many elements into a tree of
+# reduce-windows, which nothing fuses into: the squares of the norm would be written
+# out and read back (about 8x slower at the paper's network, benchmarks/README.md).
+_REDUCE_WIDTH = 32
+
+
+def _sum_of_squares(x: jax.Array) -> jax.Array:
+    """Σ x² of one leaf, its squares fused into the first sum.
+
+    The leaf's rows are summed in groups of `_REDUCE_WIDTH` (zero rows pad the last
+    group; adding zero is exact), a sum short enough for XLA:CPU to fuse the squaring
+    into; a barrier keeps XLA from merging that sum with the sum of the few partial
+    sums left, which would bring the rewrite back.
+    """
+    x = x.reshape(x.shape[0] if x.ndim else 1, -1)
+    if x.shape[0] > _REDUCE_WIDTH:
+        x = jnp.pad(x, ((0, -x.shape[0] % _REDUCE_WIDTH), (0, 0))).reshape(-1, _REDUCE_WIDTH, x.shape[1])
+        return jnp.sum(jax.lax.optimization_barrier(jnp.sum(jnp.square(x), axis=1)))
+    return jnp.sum(jnp.square(x))
+
+
+def squared_global_norm(tree) -> jax.Array:
+    """Σ x² over every leaf of `tree` (`optax.tree.norm(tree) ** 2`, summed in another order).
+
+    Leaf by leaf (`_sum_of_squares`), added in leaf order. The trainer's programs
+    leave every reduction to XLA's own loop (`devices.TRAINER_COMPILER_OPTIONS`),
+    which adds in the same order whatever the [run] axis around it; written as optax
+    writes it (one sum per leaf), XLA:CPU would write the squares out and read them
+    back.
+    """
+    total = jnp.float32(0.0)
+    for x in jax.tree.leaves(tree):
+        total = total + _sum_of_squares(x)
+    return total
+
+
+def clip_by_global_norm(max_norm) -> optax.GradientTransformation:
+    """`optax.clip_by_global_norm(max_norm)` with the norm of `squared_global_norm`."""
+
+    def update_fn(updates, state, params=None):
+        del params
+        g_norm_squared = squared_global_norm(updates)
+        trigger = jnp.sqrt(g_norm_squared) < max_norm
+        # Mask before the sqrt and the division, as optax does (a finite unused branch).
+        g_norm = jnp.sqrt(jnp.where(trigger, 1.0, g_norm_squared))
+        return jax.tree.map(lambda t: jax.lax.select(trigger, t, (t / g_norm.astype(t.dtype)) * max_norm), updates), state
+
+    return optax.GradientTransformation(optax.init_empty_state, update_fn)
+
+
 def clip_transform(max_value, mode: str = "global_norm") -> optax.GradientTransformation:
     """The paper's "gradients were clipped at 10", in one of two readings: rescale
     the whole gradient to global norm <= max_value ("global_norm"), or clip every
     element to [-max_value, max_value] ("value"). mode is static."""
     if mode == "global_norm":
-        return optax.clip_by_global_norm(max_value)
+        return clip_by_global_norm(max_value)
     if mode == "value":
         return optax.clip(max_value)
     raise ValueError(f"unknown clip mode {mode!r}; valid: global_norm, value")
