@@ -127,7 +127,7 @@ def restore(path: str | Path, config: Config) -> Runner:
     arrays = _read(path)
 
     experiment = Experiment(config)
-    template = jax.eval_shape(experiment.init)
+    template = experiment.state_shapes()
     template_leaves, treedef = jax.tree.flatten(template)
     stored = sorted(k for k in arrays if k.startswith("state/"))
     if len(stored) != len(template_leaves):

@@ -81,6 +81,12 @@ class Experiment:
         """The initial TrainState of every run (leaves [run, ...])."""
         return self.init_fn(self.hparams)
 
+    def state_shapes(self) -> TrainState:
+        """The shapes and dtypes of `init()`'s state, without computing it. Traces the
+        program's own function: the compiled one sets compiler options, which only a
+        top-level jit may."""
+        return jax.eval_shape(self.program.init, self.hparams)
+
     def place(self, state: TrainState) -> TrainState:
         """Puts a state (e.g. read from a checkpoint) where `run_chunk` expects it."""
         return state if self.sharding is None else jax.device_put(state, self.sharding)

@@ -46,7 +46,7 @@ def estimate_memory(experiment: Experiment) -> int:
     small next to the buffers.
     """
     c = experiment.config
-    state = _nbytes(jax.eval_shape(experiment.init))
+    state = _nbytes(experiment.state_shapes())
     lane = _nbytes(jax.eval_shape(lambda k: experiment.program.env.reset(k, experiment.program.env_params), jax.random.key(0)))
     lanes = experiment.num_runs * c.eval_slots * c.eval_episodes
     return state + 3 * lanes * lane
