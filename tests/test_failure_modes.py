@@ -115,7 +115,7 @@ def test_resume_says_what_was_edited(stopped, tmp_path, capsys):
     cfg.write_text(cfg.read_text().replace("total_steps: 1200", "total_steps: 1240"))
     code, err = run_cli(["--resume", run_dir, "--stop-after-chunks", "4"], capsys)
     assert code == 130
-    assert "was edited since the checkpoint (total_steps 1200 -> 1240)" in err
+    assert "was edited since the checkpoint (`total_steps` is 1240 in config.yaml but the checkpoint was trained with 1200)" in err
 
 
 # -- 4. run directories that cannot be created ---------------------------------------

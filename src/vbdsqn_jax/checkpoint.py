@@ -118,6 +118,29 @@ def saved_config(path: str | Path) -> dict | None:
     return None if text is None else yaml.safe_load(str(text))
 
 
+def config_differences(saved: dict | None, config: Config) -> list[str]:
+    """The keys whose value in `config` differs from the config a checkpoint was
+    trained with (`saved_config`), one clause each: "`hidden` is [64, 64] in
+    config.yaml but the checkpoint was trained with [100, 100]"."""
+    if not saved:
+        return []
+    now = yaml.safe_load(yaml.safe_dump(config.to_dict(), sort_keys=False))  # tuples as YAML lists
+    return [f"`{k}` is {_shown(now[k])} in config.yaml but the checkpoint was trained with {_shown(saved[k])}"
+            for k in now if k in saved and saved[k] != now[k]]
+
+
+def _shown(value) -> str:
+    return yaml.safe_dump(value, default_flow_style=True).strip().removesuffix("...").strip()
+
+
+def _mismatch(path: Path, arrays: dict[str, np.ndarray], config: Config) -> CheckpointError:
+    text = arrays.get("meta/config")
+    differences = config_differences(None if text is None else yaml.safe_load(str(text)), config)
+    what = f": {'; '.join(differences)}" if differences else ""
+    return CheckpointError(f"{path}: the checkpoint does not match this config's training state{what}; "
+                           "undo the edit of config.yaml, or start a new run")
+
+
 def restore(path: str | Path, config: Config) -> Runner:
     """A Runner for `config` continuing from the checkpoint at `path` (with
     `jax.distributed`, this process's file)."""
@@ -131,7 +154,7 @@ def restore(path: str | Path, config: Config) -> Runner:
     template_leaves, treedef = jax.tree.flatten(template)
     stored = sorted(k for k in arrays if k.startswith("state/"))
     if len(stored) != len(template_leaves):
-        raise CheckpointError(f"{path}: the checkpoint does not match this config's training state.")
+        raise _mismatch(path, arrays, config)
     processes = jax.process_count()
     leaves = []
     for name, spec in zip(stored, template_leaves):
@@ -142,7 +165,7 @@ def restore(path: str | Path, config: Config) -> Runner:
         else:
             ok = value.shape == want and value.dtype == spec.dtype
         if not ok:
-            raise CheckpointError(f"{path}: the checkpoint does not match this config's training state.")
+            raise _mismatch(path, arrays, config)
         if processes > 1:  # this process's runs become its part of the global array
             leaf = jax.make_array_from_process_local_data(experiment.sharding, value, (spec.shape[0], *value.shape[1:]))
         else:

@@ -5,7 +5,8 @@ its checkpoint) plays `--episodes` episodes with the run's evaluation policy (gr
 or ε-greedy with `eval_epsilon`) in our JAX environment and, with `--gymnasium`, in
 the gymnasium environment that environment reproduces (CartPole-v1 and MountainCar-v0
 with our episode caps, LunarLander on gymnasium's Box2D `LunarLander-v3`). Both
-scores of each run go to `RUN_DIR/rescored.csv`; the printed table compares them per
+scores of each run go to `RUN_DIR/rescored.csv` (or `--out FILE`, which a read-only
+run directory needs); the printed table compares them per
 algorithm and τ with a paired t-test over runs: the same networks, two simulators.
 The JAX side is the trainer's own evaluation: by default each run's own keys, so it
 replays the run's final in-training evaluation exactly.
@@ -31,7 +32,8 @@ from tabulate import tabulate
 from vbdsqn_jax import envs
 from vbdsqn_jax.config import ALGORITHMS, Config, ConfigError, load
 from vbdsqn_jax.devices import with_devices
-from vbdsqn_jax.rundir import CHECKPOINT, CONFIG, RESCORED, RunDirError, load_policies
+from vbdsqn_jax.rundir import (CHECKPOINT, CONFIG, EXIT_WRITE_FAILED, RESCORED, RunDirError, WriteError, atomic_write,
+                               load_policies, writable)
 from vbdsqn_jax.runs import make_hparams, run_specs
 from vbdsqn_jax.schedule import EVAL_FINAL, EvalSlots
 from vbdsqn_jax.train import Program, Static, run_keys
@@ -190,6 +192,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="seed of fresh evaluation episodes (default: each run's own evaluation keys, so the JAX side "
                         "replays the run's final in-training evaluation when --episodes is its eval_episodes; "
                         "gymnasium's episodes are seeded from 0)")
+    p.add_argument("--out", default=None, help=f"where to write the per-run scores (default: RUN_DIR/{RESCORED})")
     return p
 
 
@@ -199,14 +202,25 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.episodes is not None and args.episodes < 1:
             raise UsageError(f"--episodes is {args.episodes}, but it must be at least 1")
         run_dir = Path(args.run_dir)
+        out = Path(args.out) if args.out else run_dir / RESCORED
+        if not writable(out.parent):  # before minutes of re-scoring, not after
+            raise UsageError(f"{out.parent} is not writable, so {out.name} cannot be written there; "
+                             "give --out FILE in a writable place")
         table = rescore(run_dir, args.episodes, args.gymnasium, args.seed)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write(out, lambda p: table.to_csv(p, index=False))
     except (UsageError, ConfigError, RunDirError) as err:
         print(f"error: {err}", file=sys.stderr)
         return EXIT_USAGE
-    table.to_csv(run_dir / RESCORED, index=False)
+    except WriteError as err:
+        print(f"error: {err}; nothing else was written", file=sys.stderr)
+        return EXIT_WRITE_FAILED
+    except OSError as err:  # the --out directory could not be created
+        print(f"error: cannot write {out} ({err.strerror or err})", file=sys.stderr)
+        return EXIT_WRITE_FAILED
     print(f"{run_dir}: final networks, {int(table.episodes.iloc[0])} episodes per run and environment")
     print(summary(table))
-    print(f"per run: {run_dir / RESCORED}")
+    print(f"per run: {out}")
     return 0
 
 

@@ -35,8 +35,8 @@ import numpy as np
 import pandas as pd
 
 from vbdsqn_jax.config import Config, load
-from vbdsqn_jax.rundir import (CONFIG, DIAGNOSTICS, EPISODES, EVALUATIONS, LOCK, POLICIES, STATUS,
-                               RunDirError, RunTables, atomic_write, load_policies, load_tables, read_status, save_frames,
+from vbdsqn_jax.rundir import (EXIT_WRITE_FAILED, CONFIG, DIAGNOSTICS, EPISODES, EVALUATIONS, LOCK, POLICIES, STATUS,
+                               RunDirError, RunTables, WriteError, atomic_write, load_policies, load_tables, read_status, save_frames,
                                save_policies)
 from vbdsqn_jax.runs import run_specs
 
@@ -199,12 +199,20 @@ def merge(out: str | Path, shards: Sequence[str | Path], *, name: str | None = N
         if out.exists():
             shutil.rmtree(out) if out.is_dir() else out.unlink()
         os.replace(tmp, out)
+    except WriteError:
+        raise
+    except OSError as err:  # the temporary directory itself could not be made or moved
+        raise WriteError(out, err.strerror or str(err)) from None
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     if write_report:
         from vbdsqn_jax import report  # matplotlib only when a report is wanted
 
-        report.write_report(out)
+        try:
+            report.write_report(out)
+        except WriteError as err:
+            raise WriteError(err.path, f"{err.reason}; the merged run directory {out} is complete, "
+                             f"write its report with `python -m vbdsqn_jax.report {out}`") from None
     return out
 
 
@@ -236,6 +244,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except RunDirError as err:
         print(f"error: {err}", file=sys.stderr)
         return EXIT_USAGE
+    except WriteError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return EXIT_WRITE_FAILED
     status, merged = read_status(out), load(out / CONFIG)
     print(f"{out}: {status['runs']} runs, seeds {merged.seed_span}, from {len(args.shards)} shard{'s' if len(args.shards) > 1 else ''}; "
           f"re-score its final networks with `python -m vbdsqn_jax.evaluate {out} --gymnasium`")

@@ -60,6 +60,41 @@ class RunDirError(ValueError):
     """A run directory cannot be read; the message is one sentence naming the path."""
 
 
+# sysexits.h's EX_IOERR: what the command-line tools exit with when a write fails.
+EXIT_WRITE_FAILED = 74
+
+
+class WriteError(OSError):
+    """A file could not be written (full disk, quota, file-size limit, no permission).
+
+    Raised by `atomic_write` after removing its temporary file, so the previous file
+    at `path` is untouched. The message is one sentence naming the file and the reason.
+    """
+
+    def __init__(self, path: Path, reason: str):
+        self.path, self.reason = Path(path), reason
+        super().__init__(f"cannot write {path} ({reason})")
+
+
+def _reason(err: BaseException) -> str:
+    """"File too large", "No space left on device": the OS's words for the error
+    number where there is one (pyarrow wraps them in its own), else the first line."""
+    code = getattr(err, "errno", None)
+    if isinstance(code, int) and code > 0:
+        return os.strerror(code)
+    text = str(err).strip()
+    return getattr(err, "strerror", None) or (text.splitlines()[0] if text else type(err).__name__)
+
+
+def writable(directory: str | Path) -> bool:
+    """Whether files can be created in `directory` (or in the nearest existing parent
+    it would be created in)."""
+    directory = Path(directory)
+    while not directory.exists() and directory != directory.parent:
+        directory = directory.parent
+    return os.access(directory, os.W_OK | os.X_OK)
+
+
 @dataclasses.dataclass(frozen=True)
 class RunTables:
     """What a run directory holds: the config and the three tidy tables."""
@@ -79,6 +114,9 @@ def atomic_write(path: Path, write: Callable[[Path], object], *, durable: bool =
 
     durable: fsync the file and its directory (checkpoints). previous: where the old
     file is moved first, so a file damaged later still has its predecessor.
+
+    Raises WriteError when the file system refuses the write; the temporary file is
+    removed and `path` keeps its previous content.
     """
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}")
@@ -90,8 +128,13 @@ def atomic_write(path: Path, write: Callable[[Path], object], *, durable: bool =
         if previous is not None and path.exists():
             os.replace(path, previous)
         os.replace(tmp, path)
+    except OSError as err:  # pyarrow's and matplotlib's write errors are OSErrors too
+        raise WriteError(path, _reason(err)) from None
     finally:
-        tmp.unlink(missing_ok=True)
+        try:
+            tmp.unlink(missing_ok=True)
+        except OSError:
+            pass
     if durable:
         _fsync_dir(path.parent)
 

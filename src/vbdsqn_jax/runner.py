@@ -11,8 +11,11 @@ metrics, updates the progress bar and (in `vbdsqn_jax.sweep`) writes checkpoints
 
 from __future__ import annotations
 
+import dataclasses
 import os
+import shutil
 import time
+from pathlib import Path
 from typing import Callable
 
 import jax
@@ -50,6 +53,55 @@ def estimate_memory(experiment: Experiment) -> int:
     lane = _nbytes(jax.eval_shape(lambda k: experiment.program.env.reset(k, experiment.program.env_params), jax.random.key(0)))
     lanes = experiment.num_runs * c.eval_slots * c.eval_episodes
     return state + 3 * lanes * lane
+
+
+# Host records are numpy arrays of 8-byte numbers: an episode's row (run, return,
+# length, end_step), an evaluation point's row (run, episode, env step, flags) beside
+# its returns.
+_EPISODE_ROW = 4 * 8
+_EVALUATION_ROW = 4 * 8
+
+
+@dataclasses.dataclass(frozen=True)
+class DiskEstimate:
+    """What a run directory will take on disk, in bytes.
+
+    fixed: what it needs whatever the runs do: the checkpoint and its previous copy
+      (the training state and the records of step-scheduled evaluations), and the
+      final networks.
+    per_episode: what each training episode of every run adds (its log row and its
+      share of episode-scheduled evaluations), in both checkpoints and the tables.
+    """
+
+    fixed: int
+    per_episode: int
+
+    def at(self, episodes: int) -> int:
+        """The size with `episodes` training episodes per run."""
+        return self.fixed + self.per_episode * episodes
+
+
+def estimate_disk(experiment: Experiment) -> DiskEstimate:
+    """A run directory's size from the experiment's shapes, without allocating."""
+    c, runs = experiment.config, experiment.num_runs
+    shapes = experiment.state_shapes()
+    point = _EVALUATION_ROW + 4 * c.eval_episodes
+    step_points = (c.total_steps // c.eval_every_steps if c.eval_every_steps else 0) + 1 + int(c.eval_final)
+    copies = 3  # the checkpoint, its previous copy, and the tables
+    fixed = 2 * _nbytes(shapes) + copies * runs * step_points * point + _nbytes(shapes.params)
+    episode = _EPISODE_ROW + (point / c.eval_every_episodes if c.eval_every_episodes else 0)
+    return DiskEstimate(fixed=int(fixed), per_episode=int(copies * runs * episode))
+
+
+def free_disk(path: str | Path) -> int | None:
+    """Free bytes on the file system `path` is (or would be created) on; None if unknown."""
+    path = Path(path).absolute()
+    while not path.exists() and path != path.parent:
+        path = path.parent
+    try:
+        return shutil.disk_usage(path).free
+    except OSError:
+        return None
 
 
 def machine_memory() -> int | None:

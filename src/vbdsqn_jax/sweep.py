@@ -17,6 +17,10 @@ second Ctrl-C stops at once (the previous checkpoint is intact). SIGTERM and SIG
 (what SLURM, Kubernetes and `timeout` send before a kill; SLURM's `--signal` can send
 either ahead of the time limit) do the same and exit with code 75 (EX_TEMPFAIL: try
 again). `--resume` continues bit-identically to an uninterrupted run.
+
+A write the file system refuses (full disk, quota, file-size limit) ends the sweep
+with one sentence and exit code 74 (EX_IOERR): the file being written is left as it
+was (the last checkpoint intact), and `--resume` continues once there is room.
 """
 
 from __future__ import annotations
@@ -41,8 +45,9 @@ from vbdsqn_jax import checkpoint, divergence, envs
 from vbdsqn_jax.config import Config, ConfigError, evaluates, load, warnings_for
 from vbdsqn_jax.devices import DeviceError, cpu_kind, use_unrolled_threefry, with_devices
 from vbdsqn_jax.experiment import Experiment
-from vbdsqn_jax.runner import Runner, estimate_memory, machine_memory, run_experiment
-from vbdsqn_jax.rundir import CHECKPOINT, CONFIG, LOCK, STATUS, atomic_write, read_status, save_policies, save_tables
+from vbdsqn_jax.runner import Runner, estimate_disk, estimate_memory, free_disk, machine_memory, run_experiment
+from vbdsqn_jax.rundir import (CHECKPOINT, CONFIG, EXIT_WRITE_FAILED, LOCK, STATUS, WriteError, atomic_write, read_status,
+                               save_policies, save_tables, writable)
 
 MEMORY_FRACTION = 0.75  # of the machine's memory, the most an experiment's state may take
 EXIT_USAGE = 2
@@ -233,7 +238,31 @@ def _seeds(config: Config) -> str:
 
 
 def _size(n: int) -> str:
-    return f"{n / 2**30:.1f} GiB" if n >= 2**30 else f"{n / 2**20:.1f} MiB"
+    if n >= 2**30:
+        return f"{n / 2**30:.1f} GiB"
+    return f"{n / 2**20:.1f} MiB" if n >= 2**20 else f"{n / 2**10:.1f} KiB"
+
+
+def disk_line(experiment: Experiment, run_dir: Path) -> str:
+    """The run directory's expected size beside the free space where it goes."""
+    c, need = experiment.config, estimate_disk(experiment)
+    free = free_disk(run_dir)
+    if c.episode_budget:
+        size = f"about {_size(need.at(c.total_episodes))} at {c.total_episodes:,} episodes per run"
+    else:
+        size = f"about {_size(need.fixed)} + {_size(1000 * need.per_episode)} per 1,000 training episodes per run"
+    return f"disk: {size}" + (f" ({_size(free)} free)" if free is not None else "")
+
+
+def _check_disk(experiment: Experiment, run_dir: Path, force: bool) -> None:
+    """Refuses a sweep whose run directory clearly cannot fit: its fixed part (two
+    checkpoints of the state, the final networks) alone exceeds the free space."""
+    need, free = estimate_disk(experiment), free_disk(run_dir)
+    sure = need.at(experiment.config.total_episodes) if experiment.config.episode_budget else need.fixed
+    if free is not None and sure > free and not force:
+        raise UsageError(f"the run directory needs about {_size(sure)} (two checkpoints of the training state and the "
+                         f"final networks) but only {_size(free)} is free where it goes ({run_dir}); free space, "
+                         "give --out on another disk, or --force to try anyway")
 
 
 def _check_memory(experiment: Experiment, force: bool) -> int:
@@ -247,15 +276,6 @@ def _check_memory(experiment: Experiment, force: bool) -> int:
             "a smaller buffer_size or eval_episodes, or --force to try anyway"
         )
     return need
-
-
-def _describe_changes(saved: dict | None, config: Config) -> str | None:
-    """The keys edited in config.yaml since the checkpoint was written, as a clause."""
-    if not saved:
-        return None
-    now = config.to_dict()
-    changed = [f"{k} {saved.get(k)!r} -> {now[k]!r}" for k in now if k in saved and saved[k] != now[k]]
-    return ", ".join(changed) or None
 
 
 def _start_distributed(config: Config) -> tuple[Config, Layout]:
@@ -344,7 +364,11 @@ def _prepare(args) -> _Start:
             config, layout = _start_distributed(config)
         else:
             config = with_devices(config)
-        lock = lock_run_dir(run_dir, layout.lock)
+        try:
+            lock = lock_run_dir(run_dir, layout.lock)
+        except OSError as err:
+            raise UsageError(f"{run_dir} is not writable ({err.strerror or err}), so it cannot be resumed here; "
+                             "copy it to a writable place and resume the copy") from None
         _check_layout(run_dir, layout)
         ckpt = run_dir / layout.checkpoint
         if not ckpt.is_file() and not checkpoint.previous(ckpt).is_file():
@@ -362,9 +386,9 @@ def _prepare(args) -> _Start:
             print(f"note: this run was trained on {', '.join(seen)} and resumes on {cpu_kind()}; XLA:CPU may round the "
                   "last bits differently on another CPU kind, so it may not match an uninterrupted run bit for bit",
                   file=sys.stderr)
-        changes = _describe_changes(checkpoint.saved_config(used), config)
+        changes = checkpoint.config_differences(checkpoint.saved_config(used), config)
         if changes:
-            print(f"note: {run_dir / CONFIG} was edited since the checkpoint ({changes}); "
+            print(f"note: {run_dir / CONFIG} was edited since the checkpoint ({'; '.join(changes)}); "
                   "the run continues with the edited values", file=sys.stderr)
         return _Start(config, run_dir, lock, layout, runner=runner)
     split_config_argument(args)
@@ -384,9 +408,10 @@ def _prepare(args) -> _Start:
     experiment = Experiment(config)
     state_bytes = _check_memory(experiment, args.force)
     run_dir = Path(args.out) if args.out else Path("runs") / f"{config.name}-{time.strftime('%Y%m%d-%H%M%S')}"
+    _check_disk(experiment, run_dir, args.force)
     if layout.index == 0:
         lock = _create_run_dir(run_dir, args.force)
-        (run_dir / CONFIG).write_text(config_text(config))
+        atomic_write(run_dir / CONFIG, lambda p: p.write_text(config_text(config)))
     _barrier(layout, "run directory ready")
     if layout.index != 0:
         lock = lock_run_dir(run_dir, layout.lock)
@@ -471,6 +496,7 @@ def dry_run(args) -> int:
         print(f"env steps: {experiment.num_runs * config.total_steps:,} ({config.total_steps:,} per run), "
               f"in chunks of {config.chunk_steps:,}")
     print(f"memory: state ≈ {_size(bytes_)}" + (f" of {_size(have)}" if have else ""))
+    print(disk_line(experiment, Path(args.out) if args.out else Path("runs")))
     print(_time_estimate(config, experiment.num_runs))
     for warning in warnings_for(config):
         print(f"warning: {warning}")
@@ -497,7 +523,8 @@ def run(args) -> int:
     memory = f"state ≈ {_size(state_bytes)}" + (f" of {_size(have)}" if have else "")
     where = f"process {layout.index} of {layout.count}, " if layout.count > 1 else ""
     print(f"run directory: {run_dir}  ({exp.num_runs} runs: {', '.join(config.algorithms)} × "
-          f"τ {list(config.taus)} × {_seeds(config)}, {where}on {exp.num_devices} device(s); {memory})", file=sys.stderr)
+          f"τ {list(config.taus)} × {_seeds(config)}, {where}on {exp.num_devices} device(s); {memory}; "
+          f"{disk_line(exp, run_dir)})", file=sys.stderr)
 
     stop = {"requested": False, "code": EXIT_INTERRUPTED}
 
@@ -516,11 +543,15 @@ def run(args) -> int:
     start = time.perf_counter()
 
     warned: set[int] = set()
+    # The env step of the newest checkpoint on disk (None: none yet), for the sentence
+    # a failed write ends with.
+    saved = {"at": runner.env_step if start_from.runner is not None else None}
 
     def on_chunk(runner: Runner) -> None:
         nonlocal chunks
         chunks += 1
         checkpoint.save(run_dir / layout.checkpoint, runner)
+        saved["at"] = runner.env_step
         if layout.index == 0:
             for row in divergence.diverged(runner.results().diagnostics(), config).itertuples():
                 if row.run not in warned:
@@ -534,10 +565,16 @@ def run(args) -> int:
             raise _Stopped
 
     previous = {sig: signal.signal(sig, on_stop_signal) for sig in STOP_SIGNALS}
+    again = " --distributed" if layout.count > 1 else ""
+    resume = f"python -m vbdsqn_jax.sweep --resume {run_dir}{again}"
     try:
         run_experiment(config, progress=not args.no_progress, on_chunk=on_chunk, runner=runner)
+    except WriteError as err:
+        kept = ("no chunk had been checkpointed yet, so --resume starts the run over" if saved["at"] is None
+                else f"the last checkpoint (env step {saved['at']:,}) is intact")
+        print(f"\nerror: {err}; {kept}: free space, then run {resume}", file=sys.stderr)
+        return EXIT_WRITE_FAILED
     except _Stopped:
-        again = " --distributed" if layout.count > 1 else ""
         print(f"stopped at env step {runner.env_step} of {config.total_steps}"
               + (f" ({int(runner.episodes.min())} of {config.total_episodes} episodes)" if config.episode_budget else "")
               + "; "
@@ -554,8 +591,13 @@ def run(args) -> int:
     checkpoint.previous(run_dir / layout.checkpoint).unlink(missing_ok=True)  # only a fallback while training
     policies = runner.final_params()  # every process takes part in gathering them
     if layout.index == 0:  # the results are the same in every process; one writes them
-        _write_status(run_dir, runner, chunks, elapsed0 + time.perf_counter() - start, True)
-        _finish(run_dir, runner, policies, write_report=not args.no_report)
+        try:
+            _finish(run_dir, runner, policies, write_report=not args.no_report)
+            _write_status(run_dir, runner, chunks, elapsed0 + time.perf_counter() - start, True)
+        except WriteError as err:
+            print(f"error: {err}; the run finished and its last checkpoint is kept: free space, then run {resume} "
+                  "to write its results", file=sys.stderr)
+            return EXIT_WRITE_FAILED
         print(f"done: {run_dir / 'report.md' if not args.no_report else run_dir}", file=sys.stderr)
     _barrier(layout, "results written")
     return 0
@@ -568,6 +610,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (UsageError, ConfigError, DeviceError, checkpoint.CheckpointError) as err:
         print(f"error: {err}", file=sys.stderr)
         return EXIT_USAGE
+    except WriteError as err:  # before training (config.yaml): nothing was trained
+        print(f"error: {err}; nothing was trained: free space and run the sweep again", file=sys.stderr)
+        return EXIT_WRITE_FAILED
     except KeyboardInterrupt:
         print("\nstopped", file=sys.stderr)
         return EXIT_INTERRUPTED

@@ -3,12 +3,14 @@ figures and tables read."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pandas as pd
 
 from vbdsqn_jax import paper, stats
 from vbdsqn_jax.config import ALGORITHMS, Config
-from vbdsqn_jax.rundir import FIGURES, TABLES, RunTables
+from vbdsqn_jax.rundir import FIGURES, TABLES, RunTables, WriteError
 
 RANDOM_EPISODES = 100
 
@@ -74,7 +76,8 @@ class Context:
     config, the evaluation schedule the statistics use, the algorithms and τ values
     present, the after-convergence scores, and the notes collected on the way."""
 
-    def __init__(self, tables: RunTables, ci: str, window: float, random_episodes: int, reps: int):
+    def __init__(self, tables: RunTables, ci: str, window: float, random_episodes: int, reps: int,
+                 out: Path | None = None):
         self.t = tables
         self.c = tables.config
         self.ci = ci
@@ -82,9 +85,13 @@ class Context:
         self.random_episodes = random_episodes
         self.reps = reps
         self.notes: list[str] = []
-        self.dir = tables.run_dir
-        (self.dir / FIGURES).mkdir(exist_ok=True)
-        (self.dir / TABLES).mkdir(exist_ok=True)
+        self.dir = tables.run_dir  # what is read
+        self.out = Path(out) if out is not None else self.dir  # where the report is written
+        for sub in (FIGURES, TABLES):
+            try:
+                (self.out / sub).mkdir(parents=True, exist_ok=True)
+            except OSError as err:
+                raise WriteError(self.out / sub, err.strerror or str(err)) from None
         self.paper_env = paper.paper_env(self.c.env)
         self.paper_figs = paper.FIGURES.get(self.paper_env or "", {})
         ev = tables.evaluations

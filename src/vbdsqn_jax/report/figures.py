@@ -15,7 +15,7 @@ from vbdsqn_jax import stats
 from vbdsqn_jax.report.context import (
     COLORS, CURVE_GRID, CURVE_REPS, Context, algorithm_label, band_text, legend, main_runs, uses_tau,
 )
-from vbdsqn_jax.rundir import FIGURES
+from vbdsqn_jax.rundir import FIGURES, atomic_write
 
 
 class Curve:
@@ -68,7 +68,7 @@ def _return_axes(ax, ctx: Context, xlabel: str, title: str) -> None:
 
 
 def _finish(fig: Figure, path: Path) -> str:
-    fig.savefig(path, dpi=120)
+    atomic_write(path, lambda p: fig.savefig(p, dpi=120, format="png"))  # p has no .png suffix
     return path.name
 
 
@@ -98,7 +98,7 @@ def learning_curves(ctx: Context) -> list[tuple[str, str]]:
             ends.append(f"{algorithm_label(algo)} at episode {curve.x[-1]:.0f}{later}")
         _return_axes(ax, ctx, "training episodes",
                      f"{ctx.c.env}: greedy policy every {ctx.c.eval_every_episodes} training episodes{ctx.fig_ref('curve')}")
-        name = _finish(fig, ctx.dir / FIGURES / "learning_curve_episodes.png")
+        name = _finish(fig, ctx.out / FIGURES / "learning_curve_episodes.png")
         caption = (
             f"Evaluation return against training episodes, {band_text(ctx.ci)}. "
             f"Each curve stops at the last evaluation every seed reached: {'; '.join(ends)}."
@@ -134,7 +134,7 @@ def learning_curves(ctx: Context) -> list[tuple[str, str]]:
         ctx.notes.append("Too few evaluation points per run for a curve against env steps.")
         return out
     _return_axes(ax, ctx, "env steps", f"{ctx.c.env}: evaluation return vs env steps")
-    name = _finish(fig, ctx.dir / FIGURES / "learning_curve_steps.png")
+    name = _finish(fig, ctx.out / FIGURES / "learning_curve_steps.png")
     out.append((name, f"Evaluation return against env steps: {how}, {band_text(ctx.ci)}."))
     return out
 
@@ -182,7 +182,7 @@ def tau_sensitivity(ctx: Context) -> list[tuple[str, str]]:
     ax2.set_ylabel("after-convergence score (evaluation return)")
     ax2.set_title(f"score over the last {ctx.window:.0%} of evaluations\nper seed (dots), mean ± 1 std (black)", fontsize=10)
     ax2.grid(alpha=0.3)
-    name = _finish(fig, ctx.dir / FIGURES / "tau_sensitivity.png")
+    name = _finish(fig, ctx.out / FIGURES / "tau_sensitivity.png")
     return [(name, f"{algorithm_label(ctx.tested)} for each τ: learning curves ({band_text(ctx.ci)}) and the after-convergence score per τ.")]
 
 
@@ -225,7 +225,7 @@ def diagnostics(ctx: Context) -> list[tuple[str, str]]:
     ax2.set_title("Value estimates during training")
     ax2.legend(fontsize=9)
     ax2.grid(alpha=0.3)
-    name = _finish(fig, ctx.dir / FIGURES / "diagnostics.png")
+    name = _finish(fig, ctx.out / FIGURES / "diagnostics.png")
     return [(name, "One point per compiled chunk (at most "
                    f"{ctx.c.chunk_steps:,} env steps; a chunk ends early when evaluations are due), "
                    "averaged over the chunk's updates and placed at the chunk's mean env step over the "
@@ -260,6 +260,6 @@ def training_returns(ctx: Context) -> list[tuple[str, str]]:
         a.legend(fontsize=9)
     ax.set_title(f"{ctx.c.env}: training-episode returns")
     ax2.set_title("the same against env steps")
-    name = _finish(fig, ctx.dir / FIGURES / "training_returns.png")
+    name = _finish(fig, ctx.out / FIGURES / "training_returns.png")
     return [(name, f"Returns of the ε-greedy training episodes, a running mean over {k} episodes per run, "
                    f"{band_text(ctx.ci)}; curves end where the first seed ends.")]

@@ -15,17 +15,20 @@ from vbdsqn_jax.rundir import RANDOM_CACHE, TABLES, atomic_write
 
 
 def random_policy(ctx: Context) -> dict | None:
-    cache = ctx.dir / RANDOM_CACHE
+    """The random-policy baseline, from the cache beside the report or in the run
+    directory when it was measured with the same settings, else measured and cached
+    beside the report."""
     want = dict(env=ctx.c.env, episodes=ctx.random_episodes, seed=ctx.c.seed)
     if ctx.c.episode_cap is not None:  # caches written before the key existed stay valid
         want["episode_cap"] = ctx.c.episode_cap
-    if cache.is_file():
-        try:
-            cached = json.loads(cache.read_text())
-            if all(cached.get(k) == v for k, v in want.items()):
-                return cached
-        except (ValueError, OSError):
-            pass  # a damaged cache is measured again
+    for cache in dict.fromkeys([ctx.out / RANDOM_CACHE, ctx.dir / RANDOM_CACHE]):
+        if cache.is_file():
+            try:
+                cached = json.loads(cache.read_text())
+                if all(cached.get(k) == v for k, v in want.items()):
+                    return cached
+            except (ValueError, OSError):
+                pass  # a damaged cache is measured again
     from vbdsqn_jax import envs
 
     if ctx.c.env not in envs.names():
@@ -35,7 +38,7 @@ def random_policy(ctx: Context) -> dict | None:
 
     returns = random_policy_returns(ctx.c.env, ctx.random_episodes, ctx.c.seed, ctx.c.episode_cap)
     out = {**want, "mean": float(returns.mean()), "std": float(returns.std(ddof=1)), "returns": returns.tolist()}
-    atomic_write(cache, lambda p: p.write_text(json.dumps(out, indent=1)))
+    atomic_write(ctx.out / RANDOM_CACHE, lambda p: p.write_text(json.dumps(out, indent=1)))
     return out
 
 
@@ -126,9 +129,9 @@ def tau_table(ctx: Context) -> pd.DataFrame | None:
 
 
 def write_table(ctx: Context, name: str, frame: pd.DataFrame, shown: pd.DataFrame) -> str:
-    frame.to_csv(ctx.dir / TABLES / f"{name}.csv", index=False)
+    atomic_write(ctx.out / TABLES / f"{name}.csv", lambda p: frame.to_csv(p, index=False))
     md = shown.to_markdown(index=False, disable_numparse=True)
-    (ctx.dir / TABLES / f"{name}.md").write_text(md + "\n")
+    atomic_write(ctx.out / TABLES / f"{name}.md", lambda p: p.write_text(md + "\n"))
     return md
 
 
@@ -215,6 +218,6 @@ def tables_md(ctx: Context, scores: dict[str, np.ndarray], random: dict | None) 
         })
         out += [f"## {algorithm_label(ctx.tested)} after-convergence score per τ", "", write_table(ctx, "tau", tt, shown), ""]
 
-    ctx.scores.to_csv(ctx.dir / TABLES / "scores.csv", index=False)
+    atomic_write(ctx.out / TABLES / "scores.csv", lambda p: ctx.scores.to_csv(p, index=False))
     out += [f"Per-run scores, with each run's n and window: [`{TABLES}/scores.csv`]({TABLES}/scores.csv).", ""]
     return out

@@ -20,6 +20,7 @@ JAX port). The first build takes ~10 s; later processes load the cached library.
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import fcntl
 import functools
@@ -136,22 +137,28 @@ def build(quiet: bool = True) -> pathlib.Path:
     lib = out_dir / "liblunar_lander.so"
     if lib.exists():
         return lib
-    out_dir.mkdir(parents=True, exist_ok=True)
-    # One process compiles; the others wait for it and then load its result.
-    with open(out_dir / ".lock", "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        if lib.exists():
-            return lib
-        tmp = out_dir / f"liblunar_lander.{os.getpid()}.tmp"
-        cmd = [compiler, *CXXFLAGS, "-isystem", jax.ffi.include_dir(), "-o", str(tmp), str(SOURCE_DIR / "ffi.cc")]
-        if not quiet:
-            print(f"building the native LunarLander step: {' '.join(cmd)}", file=sys.stderr)
-        res = subprocess.run(cmd, capture_output=True, text=True)
-        if res.returncode != 0:
+    tmp = out_dir / f"liblunar_lander.{os.getpid()}.tmp"
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        # One process compiles; the others wait for it and then load its result.
+        with open(out_dir / ".lock", "w") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            if lib.exists():
+                return lib
+            cmd = [compiler, *CXXFLAGS, "-isystem", jax.ffi.include_dir(), "-o", str(tmp), str(SOURCE_DIR / "ffi.cc")]
+            if not quiet:
+                print(f"building the native LunarLander step: {' '.join(cmd)}", file=sys.stderr)
+            res = subprocess.run(cmd, capture_output=True, text=True)
+            if res.returncode != 0:
+                tail = (res.stderr.strip().splitlines() or ["(no output)"])[-1]
+                raise NativeUnavailable(f"the C++ compile failed ({compiler}): {tail}")
+            os.replace(tmp, lib)
+    except OSError as err:  # a full disk, a quota, a read-only cache
+        raise NativeUnavailable(f"cannot write the build cache {out_dir} ({err.strerror or err}); free space there "
+                                "or set VBDSQN_JAX_CACHE to a writable directory") from None
+    finally:
+        with contextlib.suppress(OSError):
             tmp.unlink(missing_ok=True)
-            tail = (res.stderr.strip().splitlines() or ["(no output)"])[-1]
-            raise NativeUnavailable(f"the C++ compile failed ({compiler}): {tail}")
-        os.replace(tmp, lib)
     return lib
 
 
