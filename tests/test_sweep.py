@@ -17,7 +17,7 @@ from vbdsqn_jax.config import load
 from vbdsqn_jax.devices import cpu_kind
 from vbdsqn_jax.rundir import load_tables
 from vbdsqn_jax.rundir import CHECKPOINT, STATUS
-from vbdsqn_jax.sweep import main
+from vbdsqn_jax.sweep import code_version, main
 
 from smoke_runs import MANY_CHUNKS, QUIET, ROOT, SMOKE, train_stopped
 
@@ -67,6 +67,8 @@ def test_smoke_end_to_end_through_the_cli(tmp_path):
     assert config == load(SMOKE).replace(name=config.name, backend="jax")
     assert (run_dir / "config.yaml").read_text().startswith("# started on ")
     assert status(run_dir)["cpus"] == [cpu_kind()]
+    assert status(run_dir)["code"] == [code_version()] and code_version().startswith("vbdsqn-jax ")
+    assert f"# code: {code_version()}" in (run_dir / "config.yaml").read_text()
     assert "- **Machine**: " in (run_dir / "report.md").read_text()
     tables = load_tables(run_dir)
     evaluations, episodes = tables.evaluations, tables.episodes

@@ -149,6 +149,7 @@ def _merged_status(shards: Sequence[Path], configs: Sequence[Config], statuses: 
         "elapsed_s": total("elapsed_s"),
         "compile_s": total("compile_s"),
         "cpus": list(dict.fromkeys(c for s in statuses for c in s.get("cpus", []))),
+        "code": list(dict.fromkeys(c for s in statuses for c in s.get("code", []))),
         "shards": [{"dir": d.name, "first_seed": c.first_seed, "seeds": c.seeds, "elapsed_s": s.get("elapsed_s"),
                     "cpus": s.get("cpus", [])} for d, c, s in zip(shards, configs, statuses)],
     }

@@ -28,10 +28,12 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import fcntl
+import functools
 import json
 import os
 import shutil
 import signal
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -117,6 +119,29 @@ class Layout:
 SINGLE = Layout()
 
 
+@functools.lru_cache(maxsize=1)
+def code_version() -> str:
+    """The code that trains: "vbdsqn-jax 0.1.0, git 04729a3" (with ", local changes"
+    when the checkout differs from that commit), or the version alone outside a git
+    checkout."""
+    from vbdsqn_jax import __version__
+
+    here = Path(__file__).resolve().parent
+
+    def git(*args: str) -> str | None:
+        try:
+            p = subprocess.run(["git", "-C", str(here), *args], capture_output=True, text=True, timeout=10)
+        except (OSError, subprocess.SubprocessError):
+            return None
+        return p.stdout.strip() if p.returncode == 0 else None
+
+    commit = git("rev-parse", "--short", "HEAD")
+    if not commit:
+        return f"vbdsqn-jax {__version__}"
+    dirty = git("status", "--porcelain", "--untracked-files=no", "--", str(here.parent.parent / "src"))
+    return f"vbdsqn-jax {__version__}, git {commit}" + (", local changes" if dirty else "")
+
+
 def _write_status(run_dir: Path, runner: Runner, chunks: int, elapsed: float, complete: bool) -> None:
     n = runner.experiment.num_runs
     # Every CPU kind the run was trained on (a resume may land on another machine).
@@ -132,6 +157,8 @@ def _write_status(run_dir: Path, runner: Runner, chunks: int, elapsed: float, co
         "elapsed_s": round(elapsed, 3),
         "compile_s": None if runner.compile_seconds is None else round(runner.compile_seconds, 3),
         "cpus": cpus,
+        # Every version of the code the run was trained with (a resume may run newer code).
+        "code": list(dict.fromkeys([*read_status(run_dir).get("code", []), code_version()])),
     }
     atomic_write(run_dir / STATUS, lambda p: p.write_text(json.dumps(status, indent=2) + "\n"))
 
@@ -140,6 +167,7 @@ def config_text(config: Config) -> str:
     """config.yaml: the resolved config, headed by the CPU kind it was started on (a
     comment, so the file still loads as a config)."""
     return (f"# started on {cpu_kind()}: the same config and devices give the same bits on this CPU kind\n"
+            f"# code: {code_version()}\n"
             + yaml.safe_dump(config.to_dict(), sort_keys=False))
 
 
