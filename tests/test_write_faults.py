@@ -263,3 +263,13 @@ def test_a_build_cache_that_cannot_be_written_is_one_sentence(tmp_path, monkeypa
     with pytest.raises(native.NativeUnavailable, match=r"cannot write the build cache .*VBDSQN_JAX_CACHE"):
         native.build()
     assert list(tmp_path.iterdir()) == [blocker]
+
+
+def test_compare_s_out_refused_is_one_sentence_after_the_tables(reference, tmp_path, capsys):
+    from vbdsqn_jax.report import compare
+
+    out = tmp_path / "no_such_dir" / "compare.md"
+    assert compare.main([str(reference), str(reference), "--out", str(out)]) == EXIT_WRITE_FAILED
+    captured = capsys.readouterr()
+    assert "| " in captured.out  # the tables were printed first
+    assert _last_line(captured.err) == f"error: cannot write {out} (No such file or directory); the tables above are complete"

@@ -27,7 +27,7 @@ import pandas as pd
 
 from vbdsqn_jax import paper, stats
 from vbdsqn_jax.report.context import algorithm_label, main_runs, schedules
-from vbdsqn_jax.rundir import RunDirError, RunTables, load_tables
+from vbdsqn_jax.rundir import EXIT_WRITE_FAILED, RunDirError, RunTables, WriteError, atomic_write, load_tables
 
 
 def run_scores(run_dir: str | Path | RunTables, window: float = stats.DEFAULT_WINDOW,
@@ -192,6 +192,17 @@ def scoring_parser(prog: str, doc: str, run_dirs_help: str, out_help: str) -> ar
     return parser
 
 
+def write_out(path: str, text: str) -> int:
+    """Writes the markdown of `--out` atomically: 0, or, when the file system refuses,
+    one sentence and EXIT_WRITE_FAILED (the tables were printed already)."""
+    try:
+        atomic_write(Path(path), lambda p: p.write_text(text))
+    except WriteError as err:
+        print(f"error: {err}; the tables above are complete", file=sys.stderr)
+        return EXIT_WRITE_FAILED
+    return 0
+
+
 def window_error(window: float) -> bool:
     """Says in one sentence, and returns True, if `window` is not a fraction in (0, 1]."""
     if 0 < window <= 1:
@@ -216,8 +227,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     md = to_markdown(scores, tests, Path(args.baseline or args.run_dirs[0]).name)
     print(md)
-    if args.out:
-        Path(args.out).write_text(md)
+    if args.out and write_out(args.out, md):
+        return EXIT_WRITE_FAILED
     if drawn:
         print(f"figure: {drawn}")
     return 0

@@ -25,7 +25,7 @@ import pandas as pd
 import scipy.stats
 
 from vbdsqn_jax import stats
-from vbdsqn_jax.report.compare import run_scores, scoring_parser, window_error
+from vbdsqn_jax.report.compare import run_scores, scoring_parser, window_error, write_out
 from vbdsqn_jax.report.context import algorithm_label, uses_tau
 from vbdsqn_jax.rundir import RunDirError, load_tables
 
@@ -139,9 +139,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     print(md)
-    if args.out:
-        Path(args.out).write_text(md)
-    return 0
+    return write_out(args.out, md) if args.out else 0
 
 
 if __name__ == "__main__":
