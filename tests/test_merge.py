@@ -171,3 +171,19 @@ def test_merged_shards_equal_one_sweep_of_every_seed(tmp_path):
     pd.testing.assert_frame_equal(merged.evaluations.drop(columns="eval_returns"), full.evaluations.drop(columns="eval_returns"))
     for a, b in zip(jax.tree.leaves(load_policies(out)), jax.tree.leaves(load_policies(tmp_path / "full")), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+
+
+def test_a_merge_the_file_system_refuses_is_one_sentence_and_leaves_out_as_it_was(tmp_path, capsys):
+    from test_write_faults import _last_line, _leftovers, file_size_limit
+
+    shards = [str(_shard(tmp_path, 0, 1)), str(_shard(tmp_path, 1, 1))]
+    out = tmp_path / "m"
+    assert merge_main([str(out), *shards, "--no-report"]) == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    capsys.readouterr()
+    with file_size_limit(256):  # config.yaml and the tables are larger
+        assert merge_main([str(out), *shards, "--no-report", "--force"]) == 74
+    line = _last_line(capsys.readouterr().err)
+    assert line.startswith("error: cannot write ") and "(File too large)" in line, line
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    assert not _leftovers(tmp_path) and not list(tmp_path.glob(".m.merging-*"))
