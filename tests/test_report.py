@@ -374,4 +374,5 @@ def test_compare_figure_has_a_panel_per_algorithm_and_a_curve_per_directory(tmp_
     assert compare.main([str(base), str(other), "--figure", str(out)]) == 0
     assert out.stat().st_size > 0 and f"figure: {out}" in capsys.readouterr().out
     assert compare.main([str(base), "--figure", str(tmp_path / "curves.nosuchformat")]) == 2
-    assert "cannot write the figure" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "matplotlib cannot write .nosuchformat files" in err and not (tmp_path / "curves.nosuchformat").exists()

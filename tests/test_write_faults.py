@@ -14,6 +14,7 @@ those commands see the directory through a read-only bind mount.
 """
 
 import contextlib
+import json
 import os
 import resource
 import shutil
@@ -104,8 +105,10 @@ def test_final_tables_the_file_system_refuses_are_one_sentence_and_resume_writes
     assert line.startswith("error: cannot write ") and ".parquet (File too large)" in line, line
     assert "the run finished and its last checkpoint is kept" in line and f"--resume {run_dir}" in line
     assert (run_dir / CHECKPOINT).read_bytes() == ckpt and not _leftovers(run_dir)
+    assert not (run_dir / STATUS).is_file() or not json.loads((run_dir / STATUS).read_text())["complete"]
     code, err = run_cli(["--resume", run_dir], capsys)
     assert code == 0, err
+    assert json.loads((run_dir / STATUS).read_text())["complete"]
     assert_same_tables(reference, run_dir)
     a, b = np.load(reference / POLICIES), np.load(run_dir / POLICIES)
     assert sorted(a.files) == sorted(b.files) and all(np.array_equal(a[k], b[k]) for k in a.files)
@@ -210,6 +213,18 @@ def test_a_read_only_run_directory_is_rescored_with_out_and_says_so_without(read
     p = _as_reader(["vbdsqn_jax.evaluate", run_dir, "--episodes", "2", "--out", out / "rescored.csv"], run_dir, out)
     assert p.returncode == 0, p.stderr
     assert len(pd.read_csv(out / "rescored.csv")) == 8  # the smoke config's runs
+
+
+def test_a_rescoring_the_file_system_refuses_is_one_sentence(reported, tmp_path, capsys):
+    from vbdsqn_jax import evaluate
+
+    run_dir = _copy(reported, tmp_path / "run")
+    with file_size_limit(64):  # rescored.csv is larger
+        code = evaluate.main([str(run_dir), "--episodes", "2"])
+    line = _last_line(capsys.readouterr().err)
+    assert code == EXIT_WRITE_FAILED
+    assert line.startswith(f"error: cannot write {run_dir / 'rescored.csv'} (File too large)"), line
+    assert not (run_dir / "rescored.csv").exists() and not _leftovers(run_dir)
 
 
 def test_compare_reads_a_read_only_run_directory(read_only):

@@ -45,7 +45,9 @@ def epsilon_greedy(key: jax.Array, q: jax.Array, eps: jax.Array) -> jax.Array:
 
 # XLA:CPU rewrites a sum over more than this many elements into a tree of
 # reduce-windows, which nothing fuses into: the squares of the norm would be written
-# out and read back (about 8x slower at the paper's network, benchmarks/README.md).
+# out and read back (about 8x slower for the paper's 100 x 100 layer,
+# benchmarks/README.md). The leaves are grouped by rows, which is what the 100-row
+# layers need; a leaf of at most 32 rows (the 8 x 100 input layer) stays one sum, small.
 _REDUCE_WIDTH = 32
 
 
@@ -57,6 +59,8 @@ def _sum_of_squares(x: jax.Array) -> jax.Array:
     into; a barrier keeps XLA from merging that sum with the sum of the few partial
     sums left, which would bring the rewrite back.
     """
+    if x.size == 0:
+        return jnp.float32(0.0)
     x = x.reshape(x.shape[0] if x.ndim else 1, -1)
     if x.shape[0] > _REDUCE_WIDTH:
         x = jnp.pad(x, ((0, -x.shape[0] % _REDUCE_WIDTH), (0, 0))).reshape(-1, _REDUCE_WIDTH, x.shape[1])

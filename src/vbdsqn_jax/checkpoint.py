@@ -126,7 +126,8 @@ def config_differences(saved: dict | None, config: Config) -> list[str]:
         return []
     now = yaml.safe_load(yaml.safe_dump(config.to_dict(), sort_keys=False))  # tuples as YAML lists
     return [f"`{k}` is {_shown(now[k])} in config.yaml but the checkpoint was trained with {_shown(saved[k])}"
-            for k in now if k in saved and saved[k] != now[k]]
+            if k in saved else f"`{k}` is {_shown(now[k])} in config.yaml and the checkpoint's config has no `{k}`"
+            for k in now if k not in saved or saved[k] != now[k]]
 
 
 def _shown(value) -> str:
@@ -136,9 +137,11 @@ def _shown(value) -> str:
 def _mismatch(path: Path, arrays: dict[str, np.ndarray], config: Config) -> CheckpointError:
     text = arrays.get("meta/config")
     differences = config_differences(None if text is None else yaml.safe_load(str(text)), config)
-    what = f": {'; '.join(differences)}" if differences else ""
-    return CheckpointError(f"{path}: the checkpoint does not match this config's training state{what}; "
-                           "undo the edit of config.yaml, or start a new run")
+    if not differences:
+        return CheckpointError(f"{path}: the checkpoint does not match this config's training state; "
+                               "it was written by another version of the code or config, so start a new run")
+    return CheckpointError(f"{path}: the checkpoint does not match this config's training state: "
+                           f"{'; '.join(differences)}; undo the edit of config.yaml, or start a new run")
 
 
 def restore(path: str | Path, config: Config) -> Runner:
@@ -183,10 +186,13 @@ def restore_latest(path: str | Path, config: Config) -> tuple[Runner, Path, str 
     CheckpointError when neither file gives a checkpoint of this config.
     """
     path = Path(path)
+    prev = previous(path)
+    if not path.is_file() and prev.is_file():  # a save that failed between its two renames
+        note = f"{path.name} is missing; continuing from the previous checkpoint, {prev.name}, one chunk earlier."
+        return restore(prev, config), prev, note
     try:
         return restore(path, config), path, None
     except CorruptCheckpoint as err:
-        prev = previous(path)
         if not prev.is_file():
             raise CheckpointError(f"{path}: the checkpoint cannot be read ({err.reason}) and there is no "
                                   "previous one to fall back to; rerun with --force to start the run over.") from None

@@ -30,8 +30,9 @@ from scipy import stats as scipy_stats
 from tabulate import tabulate
 
 from vbdsqn_jax import envs
+from vbdsqn_jax.checkpoint import CheckpointError
 from vbdsqn_jax.config import ALGORITHMS, Config, ConfigError, load
-from vbdsqn_jax.devices import with_devices
+from vbdsqn_jax.devices import TRAINER_COMPILER_OPTIONS, with_devices
 from vbdsqn_jax.rundir import (CHECKPOINT, CONFIG, EXIT_WRITE_FAILED, RESCORED, RunDirError, WriteError, atomic_write,
                                load_policies, writable)
 from vbdsqn_jax.runs import make_hparams, run_specs
@@ -77,7 +78,9 @@ def jax_returns(config: Config, params, episodes: int, seed: int | None = None) 
         flags=jnp.full((n, 1), EVAL_FINAL, jnp.int32),
         count=jnp.ones((n,), jnp.int32),
     )
-    return np.asarray(jax.jit(program.evaluate)(slots, eval_key, hparams))[:, 0]
+    # Compiled as the trainer's programs are, so it replays their evaluation bit for bit.
+    evaluate = jax.jit(program.evaluate, compiler_options=TRAINER_COMPILER_OPTIONS)
+    return np.asarray(evaluate(slots, eval_key, hparams))[:, 0]
 
 
 def gymnasium_returns(config: Config, params, episodes: int, seed: int = 0) -> np.ndarray:
@@ -207,16 +210,16 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise UsageError(f"{out.parent} is not writable, so {out.name} cannot be written there; "
                              "give --out FILE in a writable place")
         table = rescore(run_dir, args.episodes, args.gymnasium, args.seed)
-        out.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            out.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise WriteError(out, err.strerror or str(err), err.errno) from None
         atomic_write(out, lambda p: table.to_csv(p, index=False))
-    except (UsageError, ConfigError, RunDirError) as err:
+    except (UsageError, ConfigError, RunDirError, CheckpointError) as err:
         print(f"error: {err}", file=sys.stderr)
         return EXIT_USAGE
     except WriteError as err:
-        print(f"error: {err}; nothing else was written", file=sys.stderr)
-        return EXIT_WRITE_FAILED
-    except OSError as err:  # the --out directory could not be created
-        print(f"error: cannot write {out} ({err.strerror or err})", file=sys.stderr)
+        print(f"error: {err}; nothing else was written: {err.remedy} and re-score again", file=sys.stderr)
         return EXIT_WRITE_FAILED
     print(f"{run_dir}: final networks, {int(table.episodes.iloc[0])} episodes per run and environment")
     print(summary(table))

@@ -197,9 +197,17 @@ def merge(out: str | Path, shards: Sequence[str | Path], *, name: str | None = N
         save_policies(tmp, params)
         status = _merged_status(shards, [t.config for t in tables], statuses, merged)
         atomic_write(tmp / STATUS, lambda p: p.write_text(json.dumps(status, indent=2) + "\n"))
+        # The old OUT is renamed aside, not deleted, until the new one is in place.
+        aside = out.with_name(f".{out.name}.replaced-{os.getpid()}")
         if out.exists():
-            shutil.rmtree(out) if out.is_dir() else out.unlink()
-        os.replace(tmp, out)
+            os.replace(out, aside)
+        try:
+            os.replace(tmp, out)
+        except OSError:
+            if aside.exists():
+                os.replace(aside, out)
+            raise
+        shutil.rmtree(aside, ignore_errors=True)
     except WriteError:
         raise
     except OSError as err:  # the temporary directory itself could not be made or moved

@@ -16,7 +16,9 @@ mid-write leaves the previous file intact (the sweep calls it after every chunk)
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import errno
 import json
 import os
 import secrets
@@ -71,9 +73,16 @@ class WriteError(OSError):
     at `path` is untouched. The message is one sentence naming the file and the reason.
     """
 
-    def __init__(self, path: Path, reason: str):
-        self.path, self.reason = Path(path), reason
+    def __init__(self, path: Path, reason: str, code: int | None = None):
+        self.path, self.reason, self.code = Path(path), reason, code
         super().__init__(f"cannot write {path} ({reason})")
+
+    @property
+    def remedy(self) -> str:
+        """What lets the write succeed next time: room, or permission."""
+        if self.code in (errno.EACCES, errno.EPERM, errno.EROFS):
+            return f"make {self.path.parent} writable (or copy the run directory somewhere writable)"
+        return "free space"
 
 
 def _reason(err: BaseException) -> str:
@@ -89,9 +98,12 @@ def _reason(err: BaseException) -> str:
 def writable(directory: str | Path) -> bool:
     """Whether files can be created in `directory` (or in the nearest existing parent
     it would be created in)."""
-    directory = Path(directory)
-    while not directory.exists() and directory != directory.parent:
-        directory = directory.parent
+    directory = Path(directory).absolute()
+    try:
+        while not directory.exists() and directory != directory.parent:
+            directory = directory.parent
+    except OSError:  # a parent that cannot be searched
+        return False
     return os.access(directory, os.W_OK | os.X_OK)
 
 
@@ -120,6 +132,7 @@ def atomic_write(path: Path, write: Callable[[Path], object], *, durable: bool =
     """
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}")
+    moved = False
     try:
         write(tmp)
         if durable:
@@ -127,9 +140,14 @@ def atomic_write(path: Path, write: Callable[[Path], object], *, durable: bool =
                 os.fsync(f.fileno())
         if previous is not None and path.exists():
             os.replace(path, previous)
+            moved = True
         os.replace(tmp, path)
     except OSError as err:  # pyarrow's and matplotlib's write errors are OSErrors too
-        raise WriteError(path, _reason(err)) from None
+        if moved and not path.exists():  # put the old file back where it was
+            with contextlib.suppress(OSError):
+                os.replace(previous, path)
+        code = getattr(err, "errno", None)
+        raise WriteError(path, _reason(err), code if isinstance(code, int) else None) from None
     finally:
         try:
             tmp.unlink(missing_ok=True)

@@ -66,9 +66,10 @@ _EVALUATION_ROW = 4 * 8
 class DiskEstimate:
     """What a run directory will take on disk, in bytes.
 
-    fixed: what it needs whatever the runs do: the checkpoint and its previous copy
-      (the training state and the records of step-scheduled evaluations), and the
-      final networks.
+    fixed: what it needs whatever the runs do: three copies of the checkpoint (the
+      training state and the records of step-scheduled evaluations: the checkpoint,
+      its previous copy, and the next one while it is written), and the final
+      networks.
     per_episode: what each training episode of every run adds (its log row and its
       share of episode-scheduled evaluations), in both checkpoints and the tables.
     """
@@ -87,8 +88,9 @@ def estimate_disk(experiment: Experiment) -> DiskEstimate:
     shapes = experiment.state_shapes()
     point = _EVALUATION_ROW + 4 * c.eval_episodes
     step_points = (c.total_steps // c.eval_every_steps if c.eval_every_steps else 0) + 1 + int(c.eval_final)
-    copies = 3  # the checkpoint, its previous copy, and the tables
-    fixed = 2 * _nbytes(shapes) + copies * runs * step_points * point + _nbytes(shapes.params)
+    checkpoints = 3  # the checkpoint, its previous copy, and the next one being written
+    copies = checkpoints + 1  # and the tables
+    fixed = checkpoints * _nbytes(shapes) + copies * runs * step_points * point + _nbytes(shapes.params)
     episode = _EPISODE_ROW + (point / c.eval_every_episodes if c.eval_every_episodes else 0)
     return DiskEstimate(fixed=int(fixed), per_episode=int(copies * runs * episode))
 
@@ -96,9 +98,9 @@ def estimate_disk(experiment: Experiment) -> DiskEstimate:
 def free_disk(path: str | Path) -> int | None:
     """Free bytes on the file system `path` is (or would be created) on; None if unknown."""
     path = Path(path).absolute()
-    while not path.exists() and path != path.parent:
-        path = path.parent
     try:
+        while not path.exists() and path != path.parent:
+            path = path.parent
         return shutil.disk_usage(path).free
     except OSError:
         return None

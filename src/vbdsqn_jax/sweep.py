@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import errno
 import fcntl
 import functools
 import json
@@ -135,8 +136,9 @@ def code_version() -> str:
             return None
         return p.stdout.strip() if p.returncode == 0 else None
 
-    commit = git("rev-parse", "--short", "HEAD")
-    if not commit:
+    top = git("rev-parse", "--show-toplevel")
+    commit = git("rev-parse", "--short", "HEAD") if top and Path(top).resolve() == here.parent.parent else None
+    if not commit:  # not this project's own checkout (an installed copy inside another repository, say)
         return f"vbdsqn-jax {__version__}"
     dirty = git("status", "--porcelain", "--untracked-files=no", "--", str(here.parent.parent / "src"))
     return f"vbdsqn-jax {__version__}, git {commit}" + (", local changes" if dirty else "")
@@ -283,13 +285,14 @@ def disk_line(experiment: Experiment, run_dir: Path) -> str:
 
 
 def _check_disk(experiment: Experiment, run_dir: Path, force: bool) -> None:
-    """Refuses a sweep whose run directory clearly cannot fit: its fixed part (two
-    checkpoints of the state, the final networks) alone exceeds the free space."""
+    """Refuses a sweep whose run directory clearly cannot fit: its fixed part (three
+    copies of the checkpoint while one is written, the final networks) alone exceeds
+    the free space."""
     need, free = estimate_disk(experiment), free_disk(run_dir)
     sure = need.at(experiment.config.total_episodes) if experiment.config.episode_budget else need.fixed
     if free is not None and sure > free and not force:
-        raise UsageError(f"the run directory needs about {_size(sure)} (two checkpoints of the training state and the "
-                         f"final networks) but only {_size(free)} is free where it goes ({run_dir}); free space, "
+        raise UsageError(f"the run directory needs about {_size(sure)} (three copies of the checkpoint while one is "
+                         f"written, and the final networks) but only {_size(free)} is free where it goes ({run_dir}); free space, "
                          "give --out on another disk, or --force to try anyway")
 
 
@@ -394,6 +397,8 @@ def _prepare(args) -> _Start:
             config = with_devices(config)
         try:
             lock = lock_run_dir(run_dir, layout.lock)
+            if not writable(run_dir):  # a lock file left writable in a directory that is not
+                raise PermissionError(errno.EACCES, os.strerror(errno.EACCES))
         except OSError as err:
             raise UsageError(f"{run_dir} is not writable ({err.strerror or err}), so it cannot be resumed here; "
                              "copy it to a writable place and resume the copy") from None
@@ -586,7 +591,9 @@ def run(args) -> int:
                     warned.add(row.run)
                     print(f"\nwarning: {divergence.describe(row, config)}", file=sys.stderr)
         if layout.index == 0:
-            _write_status(run_dir, runner, chunks, elapsed0 + time.perf_counter() - start, runner.done)
+            # complete only once the results are written (below), so a failed final write
+            # never leaves a directory that says it is finished
+            _write_status(run_dir, runner, chunks, elapsed0 + time.perf_counter() - start, False)
         if args.stop_after_chunks is not None and chunks >= args.stop_after_chunks:
             stop["requested"] = True
         if stop["requested"] and not runner.done:
@@ -600,7 +607,7 @@ def run(args) -> int:
     except WriteError as err:
         kept = ("no chunk had been checkpointed yet, so --resume starts the run over" if saved["at"] is None
                 else f"the last checkpoint (env step {saved['at']:,}) is intact")
-        print(f"\nerror: {err}; {kept}: free space, then run {resume}", file=sys.stderr)
+        print(f"\nerror: {err}; {kept}: {err.remedy}, then run {resume}", file=sys.stderr)
         return EXIT_WRITE_FAILED
     except _Stopped:
         print(f"stopped at env step {runner.env_step} of {config.total_steps}"
@@ -609,26 +616,28 @@ def run(args) -> int:
               f"continue with: python -m vbdsqn_jax.sweep --resume {run_dir}{again}", file=sys.stderr)
         return stop["code"]
     except KeyboardInterrupt:  # the second signal
-        saved = (run_dir / layout.checkpoint).is_file()
+        has_checkpoint = (run_dir / layout.checkpoint).is_file()
         print("\nstopped; " + (f"the last checkpoint is intact: python -m vbdsqn_jax.sweep --resume {run_dir}"
-                                if saved else "no chunk had finished, so there is no checkpoint"), file=sys.stderr)
+                                if has_checkpoint else "no chunk had finished, so there is no checkpoint"), file=sys.stderr)
         return stop["code"]
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
     checkpoint.previous(run_dir / layout.checkpoint).unlink(missing_ok=True)  # only a fallback while training
     policies = runner.final_params()  # every process takes part in gathering them
+    failed = False
     if layout.index == 0:  # the results are the same in every process; one writes them
         try:
             _finish(run_dir, runner, policies, write_report=not args.no_report)
             _write_status(run_dir, runner, chunks, elapsed0 + time.perf_counter() - start, True)
         except WriteError as err:
-            print(f"error: {err}; the run finished and its last checkpoint is kept: free space, then run {resume} "
+            print(f"error: {err}; the run finished and its last checkpoint is kept: {err.remedy}, then run {resume} "
                   "to write its results", file=sys.stderr)
-            return EXIT_WRITE_FAILED
-        print(f"done: {run_dir / 'report.md' if not args.no_report else run_dir}", file=sys.stderr)
-    _barrier(layout, "results written")
-    return 0
+            failed = True
+        else:
+            print(f"done: {run_dir / 'report.md' if not args.no_report else run_dir}", file=sys.stderr)
+    _barrier(layout, "results written")  # the other processes wait for process 0 either way
+    return EXIT_WRITE_FAILED if failed else 0
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -639,7 +648,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return EXIT_USAGE
     except WriteError as err:  # before training (config.yaml): nothing was trained
-        print(f"error: {err}; nothing was trained: free space and run the sweep again", file=sys.stderr)
+        print(f"error: {err}; nothing was trained: {err.remedy} and run the sweep again", file=sys.stderr)
         return EXIT_WRITE_FAILED
     except KeyboardInterrupt:
         print("\nstopped", file=sys.stderr)

@@ -147,11 +147,15 @@ def figure(run_dirs: Sequence[str | Path], path: str | Path, *, max_episode: int
         ax.legend(fontsize=7)
     axes[0].set_ylabel("evaluation return (mean and 95% bootstrap CI across seeds)", fontsize=8)
     path = Path(path)
+    kind = path.suffix.lstrip(".").lower() or "png"
+    if kind not in fig.canvas.get_supported_filetypes():
+        raise RunDirError(f"--figure {path}: matplotlib cannot write .{kind} files; "
+                          f"give one of {', '.join(sorted(fig.canvas.get_supported_filetypes()))}.")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        fig.savefig(path, dpi=120)
-    except (OSError, ValueError) as err:  # ValueError: an image format matplotlib does not know
-        raise RunDirError(f"cannot write the figure to {path}: {err}.") from None
+    except OSError as err:
+        raise WriteError(path, err.strerror or str(err), err.errno) from None
+    atomic_write(path, lambda p: fig.savefig(p, dpi=120, format=kind))
     return path
 
 
@@ -221,7 +225,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     try:
         scores, tests = compare(args.run_dirs, args.baseline, window=args.window, max_episode=args.episodes)
-        drawn = figure(args.run_dirs, args.figure, max_episode=args.episodes) if args.figure else None
     except RunDirError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
@@ -229,8 +232,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(md)
     if args.out and write_out(args.out, md):
         return EXIT_WRITE_FAILED
-    if drawn:
-        print(f"figure: {drawn}")
+    if args.figure:  # after the tables, so a figure that cannot be written costs nothing else
+        try:
+            print(f"figure: {figure(args.run_dirs, args.figure, max_episode=args.episodes)}")
+        except RunDirError as err:
+            print(f"error: {err}", file=sys.stderr)
+            return 2
+        except WriteError as err:
+            print(f"error: {err}; the tables above are complete", file=sys.stderr)
+            return EXIT_WRITE_FAILED
     return 0
 
 

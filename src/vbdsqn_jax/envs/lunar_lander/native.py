@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import errno
 import fcntl
 import functools
 import hashlib
@@ -138,28 +139,41 @@ def build(quiet: bool = True) -> pathlib.Path:
     if lib.exists():
         return lib
     tmp = out_dir / f"liblunar_lander.{os.getpid()}.tmp"
+
+    def unwritable(err: OSError) -> NativeUnavailable:  # a full disk, a quota, a read-only cache
+        return NativeUnavailable(f"cannot write the build cache {out_dir} ({err.strerror or err}); free space there "
+                                 "or set VBDSQN_JAX_CACHE to a writable directory")
+
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
-        # One process compiles; the others wait for it and then load its result.
-        with open(out_dir / ".lock", "w") as lock:
-            fcntl.flock(lock, fcntl.LOCK_EX)
-            if lib.exists():
-                return lib
-            cmd = [compiler, *CXXFLAGS, "-isystem", jax.ffi.include_dir(), "-o", str(tmp), str(SOURCE_DIR / "ffi.cc")]
-            if not quiet:
-                print(f"building the native LunarLander step: {' '.join(cmd)}", file=sys.stderr)
+        lock = open(out_dir / ".lock", "w")
+    except OSError as err:
+        raise unwritable(err) from None
+    # One process compiles; the others wait for it and then load its result.
+    with lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if lib.exists():
+            return lib
+        cmd = [compiler, *CXXFLAGS, "-isystem", jax.ffi.include_dir(), "-o", str(tmp), str(SOURCE_DIR / "ffi.cc")]
+        if not quiet:
+            print(f"building the native LunarLander step: {' '.join(cmd)}", file=sys.stderr)
+        try:
             res = subprocess.run(cmd, capture_output=True, text=True)
             if res.returncode != 0:
                 tail = (res.stderr.strip().splitlines() or ["(no output)"])[-1]
                 raise NativeUnavailable(f"the C++ compile failed ({compiler}): {tail}")
             os.replace(tmp, lib)
-    except OSError as err:  # a full disk, a quota, a read-only cache
-        raise NativeUnavailable(f"cannot write the build cache {out_dir} ({err.strerror or err}); free space there "
-                                "or set VBDSQN_JAX_CACHE to a writable directory") from None
-    finally:
-        with contextlib.suppress(OSError):
-            tmp.unlink(missing_ok=True)
+        except OSError as err:
+            raise unwritable(err) if err.errno in _WRITE_ERRORS else NativeUnavailable(
+                f"the C++ compiler could not be run ({compiler}: {err.strerror or err})") from None
+        finally:
+            with contextlib.suppress(OSError):
+                tmp.unlink(missing_ok=True)
     return lib
+
+
+# The errors of a file system that refuses a write.
+_WRITE_ERRORS = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EACCES, errno.EPERM, errno.EROFS)
 
 
 @functools.lru_cache(maxsize=None)
