@@ -34,7 +34,7 @@ from vbdsqn_jax.checkpoint import CheckpointError
 from vbdsqn_jax.config import ALGORITHMS, Config, ConfigError, load
 from vbdsqn_jax.devices import TRAINER_COMPILER_OPTIONS, with_devices
 from vbdsqn_jax.rundir import (CHECKPOINT, CONFIG, EXIT_WRITE_FAILED, RESCORED, RunDirError, WriteError, atomic_write,
-                               load_policies, writable)
+                               load_policies, make_dirs, writable)
 from vbdsqn_jax.runs import make_hparams, run_specs
 from vbdsqn_jax.schedule import EVAL_FINAL, EvalSlots
 from vbdsqn_jax.train import Program, Static, run_keys
@@ -210,10 +210,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise UsageError(f"{out.parent} is not writable, so {out.name} cannot be written there; "
                              "give --out FILE in a writable place")
         table = rescore(run_dir, args.episodes, args.gymnasium, args.seed)
-        try:
-            out.parent.mkdir(parents=True, exist_ok=True)
-        except OSError as err:
-            raise WriteError(out, err.strerror or str(err), err.errno) from None
+        make_dirs(out.parent)
         atomic_write(out, lambda p: table.to_csv(p, index=False))
     except (UsageError, ConfigError, RunDirError, CheckpointError) as err:
         print(f"error: {err}", file=sys.stderr)

@@ -81,11 +81,16 @@ class Experiment:
         """The initial TrainState of every run (leaves [run, ...])."""
         return self.init_fn(self.hparams)
 
+    @functools.cached_property
+    def _state_shapes(self) -> TrainState:
+        return jax.eval_shape(self.program.init, self.hparams)
+
     def state_shapes(self) -> TrainState:
-        """The shapes and dtypes of `init()`'s state, without computing it. Traces the
+        """The shapes and dtypes of `init()`'s state, without computing it (traced once
+        per experiment: the memory and disk estimates and a restore all ask). Traces the
         program's own function: the compiled one sets compiler options, which only a
         top-level jit may."""
-        return jax.eval_shape(self.program.init, self.hparams)
+        return self._state_shapes
 
     def place(self, state: TrainState) -> TrainState:
         """Puts a state (e.g. read from a checkpoint) where `run_chunk` expects it."""

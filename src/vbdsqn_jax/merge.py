@@ -211,7 +211,7 @@ def merge(out: str | Path, shards: Sequence[str | Path], *, name: str | None = N
     except WriteError:
         raise
     except OSError as err:  # the temporary directory itself could not be made or moved
-        raise WriteError(out, err.strerror or str(err)) from None
+        raise WriteError.of(out, err) from None
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     if write_report:

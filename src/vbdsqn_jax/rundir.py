@@ -22,6 +22,7 @@ import errno
 import json
 import os
 import secrets
+import shutil
 from pathlib import Path
 from typing import Any, Callable
 
@@ -77,6 +78,12 @@ class WriteError(OSError):
         self.path, self.reason, self.code = Path(path), reason, code
         super().__init__(f"cannot write {path} ({reason})")
 
+    @classmethod
+    def of(cls, path: Path, err: OSError) -> "WriteError":
+        """The WriteError of writing `path` that failed with `err`, its reason and number."""
+        code = getattr(err, "errno", None)
+        return cls(path, _reason(err), code if isinstance(code, int) else None)
+
     @property
     def remedy(self) -> str:
         """What lets the write succeed next time: room, or permission."""
@@ -95,16 +102,41 @@ def _reason(err: BaseException) -> str:
     return getattr(err, "strerror", None) or (text.splitlines()[0] if text else type(err).__name__)
 
 
+def _existing(path: str | Path) -> Path | None:
+    """`path`, or the nearest parent of it that exists (where it would be created);
+    None when a parent cannot be searched."""
+    path = Path(path).absolute()
+    try:
+        while not path.exists() and path != path.parent:
+            path = path.parent
+    except OSError:
+        return None
+    return path
+
+
 def writable(directory: str | Path) -> bool:
     """Whether files can be created in `directory` (or in the nearest existing parent
     it would be created in)."""
-    directory = Path(directory).absolute()
+    existing = _existing(directory)
+    return existing is not None and os.access(existing, os.W_OK | os.X_OK)
+
+
+def free_disk(path: str | Path) -> int | None:
+    """Free bytes on the file system `path` is (or would be created) on; None if unknown."""
+    existing = _existing(path)
     try:
-        while not directory.exists() and directory != directory.parent:
-            directory = directory.parent
-    except OSError:  # a parent that cannot be searched
-        return False
-    return os.access(directory, os.W_OK | os.X_OK)
+        return None if existing is None else shutil.disk_usage(existing).free
+    except OSError:
+        return None
+
+
+def make_dirs(directory: Path) -> Path:
+    """Creates `directory` and its parents; a refusal is a WriteError naming it."""
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise WriteError.of(directory, err) from None
+    return directory
 
 
 @dataclasses.dataclass(frozen=True)
@@ -146,13 +178,10 @@ def atomic_write(path: Path, write: Callable[[Path], object], *, durable: bool =
         if moved and not path.exists():  # put the old file back where it was
             with contextlib.suppress(OSError):
                 os.replace(previous, path)
-        code = getattr(err, "errno", None)
-        raise WriteError(path, _reason(err), code if isinstance(code, int) else None) from None
+        raise WriteError.of(path, err) from None
     finally:
-        try:
+        with contextlib.suppress(OSError):
             tmp.unlink(missing_ok=True)
-        except OSError:
-            pass
     if durable:
         _fsync_dir(path.parent)
 

@@ -13,9 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import shutil
 import time
-from pathlib import Path
 from typing import Callable
 
 import jax
@@ -93,17 +91,6 @@ def estimate_disk(experiment: Experiment) -> DiskEstimate:
     fixed = checkpoints * _nbytes(shapes) + copies * runs * step_points * point + _nbytes(shapes.params)
     episode = _EPISODE_ROW + (point / c.eval_every_episodes if c.eval_every_episodes else 0)
     return DiskEstimate(fixed=int(fixed), per_episode=int(copies * runs * episode))
-
-
-def free_disk(path: str | Path) -> int | None:
-    """Free bytes on the file system `path` is (or would be created) on; None if unknown."""
-    path = Path(path).absolute()
-    try:
-        while not path.exists() and path != path.parent:
-            path = path.parent
-        return shutil.disk_usage(path).free
-    except OSError:
-        return None
 
 
 def machine_memory() -> int | None:

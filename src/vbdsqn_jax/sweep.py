@@ -48,9 +48,9 @@ from vbdsqn_jax import checkpoint, divergence, envs
 from vbdsqn_jax.config import Config, ConfigError, evaluates, load, warnings_for
 from vbdsqn_jax.devices import DeviceError, cpu_kind, use_unrolled_threefry, with_devices
 from vbdsqn_jax.experiment import Experiment
-from vbdsqn_jax.runner import Runner, estimate_disk, estimate_memory, free_disk, machine_memory, run_experiment
-from vbdsqn_jax.rundir import (CHECKPOINT, CONFIG, EXIT_WRITE_FAILED, LOCK, STATUS, WriteError, atomic_write, read_status,
-                               save_policies, save_tables, writable)
+from vbdsqn_jax.runner import Runner, estimate_disk, estimate_memory, machine_memory, run_experiment
+from vbdsqn_jax.rundir import (CHECKPOINT, CONFIG, EXIT_WRITE_FAILED, LOCK, STATUS, WriteError, atomic_write, free_disk,
+                               read_status, save_policies, save_tables, writable)
 
 MEMORY_FRACTION = 0.75  # of the machine's memory, the most an experiment's state may take
 EXIT_USAGE = 2
@@ -146,8 +146,9 @@ def code_version() -> str:
 
 def _write_status(run_dir: Path, runner: Runner, chunks: int, elapsed: float, complete: bool) -> None:
     n = runner.experiment.num_runs
+    before = read_status(run_dir)
     # Every CPU kind the run was trained on (a resume may land on another machine).
-    cpus = list(dict.fromkeys([*read_status(run_dir).get("cpus", []), cpu_kind()]))
+    cpus = list(dict.fromkeys([*before.get("cpus", []), cpu_kind()]))
     status = {
         "complete": complete,
         "env_step": runner.env_step,
@@ -160,7 +161,7 @@ def _write_status(run_dir: Path, runner: Runner, chunks: int, elapsed: float, co
         "compile_s": None if runner.compile_seconds is None else round(runner.compile_seconds, 3),
         "cpus": cpus,
         # Every version of the code the run was trained with (a resume may run newer code).
-        "code": list(dict.fromkeys([*read_status(run_dir).get("code", []), code_version()])),
+        "code": list(dict.fromkeys([*before.get("code", []), code_version()])),
     }
     atomic_write(run_dir / STATUS, lambda p: p.write_text(json.dumps(status, indent=2) + "\n"))
 

@@ -27,7 +27,7 @@ import pandas as pd
 
 from vbdsqn_jax import paper, stats
 from vbdsqn_jax.report.context import algorithm_label, main_runs, schedules
-from vbdsqn_jax.rundir import EXIT_WRITE_FAILED, RunDirError, RunTables, WriteError, atomic_write, load_tables
+from vbdsqn_jax.rundir import EXIT_WRITE_FAILED, RunDirError, RunTables, WriteError, atomic_write, load_tables, make_dirs
 
 
 def run_scores(run_dir: str | Path | RunTables, window: float = stats.DEFAULT_WINDOW,
@@ -151,10 +151,7 @@ def figure(run_dirs: Sequence[str | Path], path: str | Path, *, max_episode: int
     if kind not in fig.canvas.get_supported_filetypes():
         raise RunDirError(f"--figure {path}: matplotlib cannot write .{kind} files; "
                           f"give one of {', '.join(sorted(fig.canvas.get_supported_filetypes()))}.")
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise WriteError(path, err.strerror or str(err), err.errno) from None
+    make_dirs(path.parent)
     atomic_write(path, lambda p: fig.savefig(p, dpi=120, format=kind))
     return path
 

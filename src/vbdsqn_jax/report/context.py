@@ -10,7 +10,7 @@ import pandas as pd
 
 from vbdsqn_jax import paper, stats
 from vbdsqn_jax.config import ALGORITHMS, Config
-from vbdsqn_jax.rundir import FIGURES, TABLES, RunTables, WriteError
+from vbdsqn_jax.rundir import FIGURES, TABLES, RunTables, make_dirs
 
 RANDOM_EPISODES = 100
 
@@ -88,10 +88,7 @@ class Context:
         self.dir = tables.run_dir  # what is read
         self.out = Path(out) if out is not None else self.dir  # where the report is written
         for sub in (FIGURES, TABLES):
-            try:
-                (self.out / sub).mkdir(parents=True, exist_ok=True)
-            except OSError as err:
-                raise WriteError(self.out / sub, err.strerror or str(err)) from None
+            make_dirs(self.out / sub)
         self.paper_env = paper.paper_env(self.c.env)
         self.paper_figs = paper.FIGURES.get(self.paper_env or "", {})
         ev = tables.evaluations
