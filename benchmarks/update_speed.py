@@ -1,24 +1,27 @@
-"""The training step against the machine's own limit, A/B against a git ref.
+"""The training step against the machine's own limit, A/B against a git ref, chunk by chunk.
 
     python benchmarks/update_speed.py [--refs main,.] [--shapes cartpole:10,cartpole:30,cartpole:100,lunar:100]
-        [--rounds 2] [--repeats 3] [--steps 2000] [--out benchmarks/results/update_speed.json]
+        [--rounds 8] [--steps 2000] [--out benchmarks/results/update_speed.json]
 
-For every (ref, shape) a fresh process (the code at `ref`, exported with `git archive`;
+For every shape, one process per ref (the code at `ref`, exported with `git archive`;
 "." is the working tree) builds the paper's training step (MLP 2 × 100, batch 32,
 buffer 10,000, one update per env step, evaluation off) for `runs` VBDSQN runs split
-over one XLA device per core, as the sweep runs them, and times it:
+over one XLA device per core, as the sweep runs them, compiles it and runs one warm-up
+chunk that fills the replay buffer past learning starts. Then the processes take turns:
+in each of `--rounds` rounds every ref times one chunk of `--steps` env steps of every
+run while the others wait (they use no CPU), in an order that alternates round by
+round. Each turn also times the f32 GEMM rate: one 2048² float32 matmul per device,
+all devices at once (the cores' dense-matmul limit).
 
-- the f32 GEMM rate: one 2048² float32 matmul per device, all devices at once (the
-  cores' dense-matmul limit), measured before and after the step in the same process;
-- the training step: `--repeats` chunks of `--steps` env steps of every run after one
-  warm-up chunk that fills the replay buffer past learning starts. Env-steps/s are
-  summed over runs; every timed env step does one update, so GFLOP/s = env-steps/s ×
-  the update's FLOPs (`roofline.update_flops`: three forward passes and one backward
-  pass of the MLP), and the fraction is that over the GEMM rate.
+A shared machine drifts by more than the effects measured here (up to 1.4x between
+minutes, benchmarks/README.md), so the ratio is taken within a round, between turns
+seconds apart, and its median over rounds is reported with its range. Env-steps/s are
+summed over runs; every timed env step does one update, so GFLOP/s = env-steps/s ×
+the update's FLOPs (`roofline.update_flops`: three forward passes and one backward
+pass of the MLP), and the fraction is that over the GEMM rate of the same turn.
 
-Refs and shapes alternate in `--rounds` rounds, so that a drift of the machine hits
-every system alike. Prints one line per measurement and a table of medians; writes
-every record, the CPU model and the load to `--out`.
+Prints one line per round and a table of medians; writes every turn, the CPU model and
+the load to `--out`.
 """
 
 from __future__ import annotations
@@ -42,8 +45,9 @@ SHAPES = {"cartpole": ("CartPole-v1", 4, 2), "lunar": ("LunarLander-v2", 8, 4)}
 # ----------------------------------------------------------------------------- the worker
 
 
-def worker(args: dict) -> dict:
-    """Runs in its own process: the GEMM rate and the training step of one shape."""
+def worker(args: dict) -> None:
+    """Runs in its own process: compiles one shape's training step, then times one chunk
+    and the GEMM rate per line read from stdin, printing one `@@TURN` record each."""
     from vbdsqn_jax.devices import use_cpu_cores, use_unrolled_threefry
 
     devices = use_cpu_cores(args["devices"] or None)
@@ -74,10 +78,12 @@ def worker(args: dict) -> dict:
             times.append(time.perf_counter() - t0)
         return devices * 2 * n**3 / float(np.median(times)) / 1e9
 
+    learning_starts = 1000
+    warmup = -(-learning_starts // steps)
     config = Config(
-        env=env, algorithms=("vbdsqn",), seeds=runs, total_steps=steps * (args["repeats"] + 3), chunk_steps=steps,
+        env=env, algorithms=("vbdsqn",), seeds=runs, total_steps=steps * (args["rounds"] + warmup + 1), chunk_steps=steps,
         eval_every_episodes=0, eval_final=False, episode_slots=steps // 8 + 2, devices=devices,
-        learning_starts=1000, backend=args.get("backend", "auto"),
+        learning_starts=learning_starts, backend=args.get("backend", "auto"),
     )
     exp = Experiment(config)
     state = exp.init()
@@ -85,27 +91,26 @@ def worker(args: dict) -> dict:
     compiled = exp.lower(state).compile()
     compile_s = time.perf_counter() - t0
     extra = (exp.hparams, exp.budget, jnp.int32(steps))
-    gemm_before = gemm_rate()
-    state, m = compiled(state, *extra)
-    jax.block_until_ready(m)
-    times = []
-    for _ in range(args["repeats"]):
+    for _ in range(warmup):  # fills the buffer past learning starts: every timed step updates
+        state, m = compiled(state, *extra)
+        jax.block_until_ready(m)
+    flops = roofline.update_flops(obs_dim, n_actions, (100, 100), 32).vbdsqn_per_update
+    print("@@READY " + json.dumps({"compile_s": compile_s}), flush=True)
+    for line in sys.stdin:  # one line per turn; EOF ends the worker
+        del line
         before = int(np.asarray(state.step).sum())
         t0 = time.perf_counter()
         state, m = compiled(state, *extra)
         jax.block_until_ready(m)
-        times.append(time.perf_counter() - t0)
+        seconds = time.perf_counter() - t0
         assert int(np.asarray(state.step).sum()) - before == np.asarray(state.step).size * steps  # no chunk ended early
-    gemm_after = gemm_rate()
-    rate = runs * steps / float(np.median(times))
-    flops = roofline.update_flops(obs_dim, n_actions, (100, 100), 32).vbdsqn_per_update
-    gemm_gflops = float(np.median([gemm_before, gemm_after]))
-    return {
-        "ref": args["ref"], "shape": args["shape"], "runs": runs, "devices": devices, "steps": steps,
-        "compile_s": compile_s, "repeat_s": times, "env_steps_per_s": rate,
-        "gflops": rate * flops / 1e9, "gemm_gflops": [gemm_before, gemm_after],
-        "fraction": rate * flops / 1e9 / gemm_gflops, "loadavg": os.getloadavg(), "jax": jax.__version__,
-    }
+        gemm_gflops = gemm_rate()
+        rate = runs * steps / seconds
+        print("@@TURN " + json.dumps({
+            "ref": args["ref"], "shape": args["shape"], "runs": runs, "devices": devices, "steps": steps,
+            "seconds": seconds, "env_steps_per_s": rate, "gflops": rate * flops / 1e9, "gemm_gflops": gemm_gflops,
+            "fraction": rate * flops / 1e9 / gemm_gflops, "loadavg": os.getloadavg(), "jax": jax.__version__,
+        }), flush=True)
 
 
 # ----------------------------------------------------------------------------- the driver
@@ -120,23 +125,40 @@ def source(ref: str) -> Path:
     return source_at(ref)
 
 
-def run(ref: str, shape: str, runs: int, a) -> dict:
-    args = {"ref": ref, "shape": shape, "runs": runs, "steps": a.steps, "repeats": a.repeats, "devices": a.devices,
-            "backend": a.backend}
-    env = {**os.environ, "PYTHONPATH": f"{source(ref)}{os.pathsep}{HERE}", "PYTHONWARNINGS": "ignore"}
-    p = subprocess.run([sys.executable, __file__, "--worker", json.dumps(args)], capture_output=True, text=True, env=env)
-    lines = [ln for ln in p.stdout.splitlines() if ln.startswith("@@RESULT ")]
-    if p.returncode or not lines:
-        raise SystemExit(f"update_speed: {ref} {shape}:{runs} failed:\n{p.stdout[-2000:]}{p.stderr[-3000:]}")
-    return json.loads(lines[-1][len("@@RESULT "):])
+class Worker:
+    """One ref's training step of one shape, compiled and warm, timing a chunk per `turn()`."""
+
+    def __init__(self, ref: str, shape: str, runs: int, a):
+        args = {"ref": ref, "shape": shape, "runs": runs, "steps": a.steps, "rounds": a.rounds, "devices": a.devices,
+                "backend": a.backend}
+        env = {**os.environ, "PYTHONPATH": f"{source(ref)}{os.pathsep}{HERE}", "PYTHONWARNINGS": "ignore"}
+        self.name = f"{ref} {shape}:{runs}"
+        self.proc = subprocess.Popen([sys.executable, __file__, "--worker", json.dumps(args)], stdin=subprocess.PIPE,
+                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+        self.ready = self._read("@@READY ")
+
+    def _read(self, tag: str) -> dict:
+        for line in self.proc.stdout:
+            if line.startswith(tag):
+                return json.loads(line[len(tag):])
+        self.proc.wait()
+        raise SystemExit(f"update_speed: {self.name} failed:\n{self.proc.stderr.read()[-3000:]}")
+
+    def turn(self) -> dict:
+        self.proc.stdin.write("turn\n")
+        self.proc.stdin.flush()
+        return self._read("@@TURN ")
+
+    def close(self) -> None:
+        self.proc.stdin.close()
+        self.proc.wait()
 
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--refs", default="main,.", help="git refs to compare ('.': the working tree); on a branch, name the commit you started from")
     p.add_argument("--shapes", default="cartpole:10,cartpole:30,cartpole:100,lunar:100", help="ENV:RUNS, ENV in cartpole, lunar")
-    p.add_argument("--rounds", type=int, default=2)
-    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--rounds", type=int, default=8, help="turns of every ref, alternating, per shape")
     p.add_argument("--steps", type=int, default=2000, help="env steps of every run per timed chunk")
     p.add_argument("--devices", type=int, default=0, help="XLA devices (0: one per core, as the sweep)")
     p.add_argument("--backend", default="auto", help="LunarLander's step: auto, native or jax")
@@ -144,38 +166,43 @@ def main(argv=None) -> None:
     p.add_argument("--worker", help=argparse.SUPPRESS)
     a = p.parse_args(argv)
     if a.worker:
-        print("@@RESULT " + json.dumps(worker(json.loads(a.worker))), flush=True)
+        worker(json.loads(a.worker))
         return
 
     from vbdsqn_jax.devices import cpu_kind
 
     refs = a.refs.split(",")
     shapes = [(s.split(":")[0], int(s.split(":")[1])) for s in a.shapes.split(",")]
-    records = []
-    for r in range(a.rounds):
-        for shape, runs in shapes:
-            for ref in refs if r % 2 == 0 else refs[::-1]:
-                rec = run(ref, shape, runs, a)
-                rec["round"] = r
-                records.append(rec)
-                print(f"[update_speed] round {r} {ref:>8} {shape}:{runs:<4} {rec['env_steps_per_s']:9,.0f} env-steps/s "
-                      f"{rec['gflops']:6.1f} GFLOP/s, GEMM {np.median(rec['gemm_gflops']):6.1f}: fraction {rec['fraction']:.2f} "
-                      f"(load {rec['loadavg'][0]:.2f})", flush=True)
-    print("\n| shape | " + " | ".join(f"{ref} env-steps/s | fraction" for ref in refs) + " | ratio |")
-    print("|---|" + "---|---|" * len(refs) + "---|")
-    summary = []
+    records, summary = [], []
+    table = ["| shape | " + " | ".join(f"{ref} env-steps/s | fraction" for ref in refs)
+             + f" | {refs[-1]} / {refs[0]}: median (range) |", "|---|" + "---|---|" * len(refs) + "---|"]
     for shape, runs in shapes:
-        row, rates = [], []
+        workers = {ref: Worker(ref, shape, runs, a) for ref in refs}
+        turns = {ref: [] for ref in refs}
+        for r in range(a.rounds):
+            for ref in refs if r % 2 == 0 else refs[::-1]:
+                rec = {**workers[ref].turn(), "round": r, "compile_s": workers[ref].ready["compile_s"]}
+                turns[ref].append(rec)
+                records.append(rec)
+            print(f"[update_speed] {shape}:{runs:<4} round {r}: " + ", ".join(
+                f"{ref} {turns[ref][-1]['env_steps_per_s']:,.0f} ({turns[ref][-1]['fraction']:.2f})" for ref in refs)
+                + f"; load {os.getloadavg()[0]:.2f}", flush=True)
+        for w in workers.values():
+            w.close()
+        ratios = [b["env_steps_per_s"] / t["env_steps_per_s"] for t, b in zip(turns[refs[0]], turns[refs[-1]])]
+        row = []
         for ref in refs:
-            recs = [x for x in records if x["ref"] == ref and x["shape"] == shape and x["runs"] == runs]
-            rate = float(np.median([x["env_steps_per_s"] for x in recs]))
-            frac = float(np.median([x["fraction"] for x in recs]))
-            rates.append(rate)
+            rate = float(np.median([x["env_steps_per_s"] for x in turns[ref]]))
+            frac = float(np.median([x["fraction"] for x in turns[ref]]))
             row.append(f"{rate:,.0f} | {frac:.2f}")
             summary.append({"ref": ref, "shape": shape, "runs": runs, "env_steps_per_s": rate, "fraction": frac})
-        print(f"| {shape}:{runs} | " + " | ".join(row) + f" | {rates[-1] / rates[0]:.2f} |")
+        summary.append({"shape": shape, "runs": runs, "ratio": f"{refs[-1]}/{refs[0]}", "median": float(np.median(ratios)),
+                        "min": min(ratios), "max": max(ratios), "rounds": len(ratios)})
+        table.append(f"| {shape}:{runs} | " + " | ".join(row)
+                     + f" | {np.median(ratios):.2f} ({min(ratios):.2f}–{max(ratios):.2f}) |")
+    print("\n" + "\n".join(table))
     out = {"cpu": cpu_kind(), "cores": os.cpu_count(), "args": vars(a), "started_load": records[0]["loadavg"],
-           "records": records, "summary": summary, "finished": time.strftime("%Y-%m-%d %H:%M:%S")}
+           "records": records, "summary": summary, "table": table, "finished": time.strftime("%Y-%m-%d %H:%M:%S")}
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     Path(a.out).write_text(json.dumps(out, indent=1))
     print(f"wrote {a.out}")
