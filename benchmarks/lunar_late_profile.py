@@ -1,7 +1,7 @@
 """Where a late LunarLander chunk spends its time: acting, learning, evaluating.
 
     python benchmarks/lunar_late_profile.py RUN_DIR [--steps 2000] [--repeats 3] [--runs N]
-        [--devices D] [--parts PART ...]
+        [--devices D] [--parts PART ...] [--refs REF,REF --rounds R]
 
 RUN_DIR is a LunarLander run directory with a checkpoint (e.g. `configs/lunar.yaml`
 stopped part-way): its landers have learned to fly, so episodes are long and contacts
@@ -25,6 +25,11 @@ learning = training − acting. The evaluation share of the config follows from 
 run's own episode lengths: one evaluation per run every `eval_every_episodes` training
 episodes. Reports medians of `--repeats` calls (after one compiling call) and writes
 benchmarks/results/lunar_late_profile.json.
+
+With `--refs A,B` the same measurement runs on the code of each git ref ("." is the
+working tree), one fresh process per ref, refs alternating over `--rounds` rounds
+(the first round times every part, later rounds the parts of `--ab-parts`); `--out`
+then holds every process's report and the per-round ratios B / A of each part's time.
 """
 
 from __future__ import annotations
@@ -80,19 +85,61 @@ def timed(name: str, fn, repeats: int) -> tuple[float, list[float]]:
     return first, times
 
 
+def compare_refs(args) -> int:
+    """Runs this script once per ref and round (a fresh process on that ref's code) and
+    writes their reports with the ratio of each part's median time, B over A."""
+    import json
+    import subprocess
+    import tempfile
+
+    from update_speed import source
+
+    refs = args.refs.split(",")
+    passed = [str(args.run_dir), "--steps", str(args.steps), "--repeats", str(args.repeats), "--runs",
+              str(args.runs), "--devices", str(args.devices)]
+    reports = []
+    for r in range(args.rounds):
+        parts = args.parts if r == 0 else args.ab_parts
+        for ref in refs if r % 2 == 0 else refs[::-1]:
+            with tempfile.TemporaryDirectory() as d:
+                out = Path(d) / "report.json"
+                env = {**os.environ, "PYTHONPATH": f"{source(ref)}{os.pathsep}{Path(__file__).parent}"}
+                print(f"[lunar_late_profile] round {r}, {ref}: {', '.join(parts)}", flush=True)
+                subprocess.run([sys.executable, __file__, *passed, "--parts", *parts, "--out", str(out)],
+                               check=True, env=env)
+                reports.append({"ref": ref, "round": r, **json.loads(out.read_text())})
+    ratios = {}
+    for part in PARTS:
+        pairs = [(a["median_s"][part], b["median_s"][part]) for r in range(args.rounds)
+                 for a in reports if a["ref"] == refs[0] and a["round"] == r and part in a["median_s"]
+                 for b in reports if b["ref"] == refs[-1] and b["round"] == r and part in b["median_s"]]
+        if pairs:
+            ratios[part] = [tb / ta for ta, tb in pairs]
+            print(f"{part}: time {refs[-1]} / {refs[0]} = {', '.join(f'{x:.3f}' for x in ratios[part])}")
+    write_json(dict(refs=refs, rounds=args.rounds, reports=reports, time_ratios=ratios), args.out)
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("run_dir", type=Path)
     ap.add_argument("--steps", type=int, default=2000, help="env steps per run in each timed call")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--runs", type=int, default=0,
-                    help="time only the first RUNS runs of the checkpoint (default: all); the sweep "
-                         "puts runs/devices on each core, so e.g. 50 of 100 is what one core of two does")
+                    help="time RUNS runs (default: the checkpoint's): fewer takes the first RUNS, more repeats "
+                         "the checkpoint's runs in turn (e.g. 100 from a 20-run checkpoint: configs/lunar.yaml's "
+                         "shape, each late run five times); the sweep puts runs/devices on each core")
     ap.add_argument("--devices", type=int, default=1,
                     help="XLA devices (one per core) to split the runs over, as the sweep does (default 1)")
     ap.add_argument("--parts", nargs="+", default=list(PARTS), choices=PARTS, help="what to time (default: all)")
     ap.add_argument("--out", default="benchmarks/results/lunar_late_profile.json")
+    ap.add_argument("--refs", help="A,B: time the code of each git ref ('.': the working tree), alternating")
+    ap.add_argument("--rounds", type=int, default=2, help="with --refs: rounds of every ref")
+    ap.add_argument("--ab-parts", nargs="+", default=["training", "acting"], choices=PARTS,
+                    help="with --refs: the parts timed again after the first round")
     args = ap.parse_args(argv)
+    if args.refs:
+        return compare_refs(args)
 
     # Restored on the devices it was saved from, then moved (without any padding
     # runs) to the --devices devices, split over them as the sweep splits its runs.
@@ -101,12 +148,14 @@ def main(argv=None) -> int:
     experiment = Experiment(config)
     program, hparams = experiment.program, experiment.hparams
     n_runs = args.runs or experiment.num_runs
-    if not 1 <= n_runs <= experiment.num_runs or n_runs % args.devices:
-        sys.exit(f"--runs must be between 1 and the run directory's {experiment.num_runs} runs and a multiple "
-                 f"of --devices {args.devices}")
+    if n_runs < 1 or n_runs % args.devices:
+        sys.exit(f"--runs must be positive and a multiple of --devices {args.devices}")
     mesh = Mesh(np.array(jax.devices()[: args.devices]), ("runs",))
     per_run = NamedSharding(mesh, PartitionSpec("runs"))
-    first = lambda tree: jax.tree.map(lambda x: jax.device_put(x[:n_runs], per_run), tree)  # noqa: E731
+    # Run i of the timed batch is checkpoint run i mod its runs: a run's cost depends on
+    # its own state only (no run reads another's), so repeats time like distinct runs.
+    pick = np.arange(n_runs) % experiment.num_runs
+    first = lambda tree: jax.tree.map(lambda x: jax.device_put(x[pick], per_run), tree)  # noqa: E731
     start, hparams = first(runner.state), first(hparams)
 
     def on_devices(fn, n_args):

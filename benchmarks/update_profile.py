@@ -1,6 +1,6 @@
 """Where one training step's microseconds go: the compiled program's kernels, counted and timed.
 
-    taskset -c 0 python benchmarks/update_profile.py [--env CartPole-v1] [--runs 50] [--steps 1000]
+    taskset -c 0 python benchmarks/update_profile.py [--env CartPole-v1] [--runs 50] [--steps 1000] [--kernels 40]
 
 One XLA device (one core's share of a sweep's runs: 50 of 100 on 2 cores), VBDSQN
 runs at the paper's shape (2 × 100, batch 32, buffer 10,000), evaluation off. After a
@@ -12,6 +12,9 @@ warm-up chunk that fills the buffer past learning starts:
 2. a `jax.profiler` trace of one chunk of `--steps` steps, its kernel events summed by
    the JAX operation they came from (the HLO's `op_name`), in µs per step. The
    profiler's per-kernel events cost a little each, so read shares, not absolutes;
+   with `--kernels N`, also the N slowest kernels themselves, each with its HLO
+   instruction, kind and output shape (what a 100 x 100 Adam pass or a transpose
+   costs is read off here);
 3. the step without updates (learning never starts): what acting, the env and the
    buffer write cost.
 
@@ -92,6 +95,7 @@ def main(argv=None):
     p.add_argument("--env", default="CartPole-v1")
     p.add_argument("--runs", type=int, default=50)
     p.add_argument("--steps", type=int, default=1000)
+    p.add_argument("--kernels", type=int, default=0, help="also list the N slowest kernels with their shapes")
     a = p.parse_args(argv)
 
     compiled, state, extra = compiled_chunk(a.env, a.runs, a.steps, 1000)
@@ -114,15 +118,23 @@ def main(argv=None):
             jax.block_until_ready(m)
         events = json.load(gzip.open(glob.glob(d + "/**/*.trace.json.gz", recursive=True)[0]))
     events = events["traceEvents"] if isinstance(events, dict) else events
-    by_op = collections.Counter()
+    by_op, by_kernel = collections.Counter(), collections.Counter()
     for e in events:
         if e.get("ph") == "X" and e["name"] in names and not e["name"].startswith(("cond", "while")):
             op = re.sub(r"^jit\(run_chunk\)/while/body/", "", names[e["name"]])
             by_op[re.sub(r"^cond/branch_1_fun/", "update: ", op)] += e["dur"]
+            by_kernel[e["name"]] += e["dur"]
     total = sum(by_op.values())
     print(f"\nkernel time by JAX operation (µs per step; {total / a.steps:,.0f} µs of kernels in all):")
     for op, us in by_op.most_common(25):
         print(f"  {us / a.steps:8.1f}  {100 * us / total:5.1f} %  {op[:110]}")
+
+    if a.kernels:
+        shapes = {m.group(1): (m.group(3), m.group(2)) for m in re.finditer(
+            r"^\s+(?:ROOT )?%([\w.\-]+) = (\S+?) ([a-z][\w\-]*)\(", hlo, re.M)}
+        print(f"\nthe {a.kernels} slowest kernels (µs per step, instruction, kind, output shape):")
+        for name, us in by_kernel.most_common(a.kernels):
+            print(f"  {us / a.steps:8.1f}  {name[:36]:36s} {shapes[name][0]:8s} {shapes[name][1]}")
 
     acting, state2, extra2 = compiled_chunk(a.env, a.runs, a.steps, 10**9)
     _, t_act = timed(acting, state2, extra2)
