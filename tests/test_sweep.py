@@ -233,4 +233,17 @@ def test_dry_run_trains_nothing(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "seeds: 3" in out and "runs: 12 (dqn 3, dsn 3, vbdsqn 6;" in out
     assert "memory: state ≈ " in out and "time: about " in out and out.strip().endswith("nothing was trained (--dry-run)")
+    assert "of training on this machine" in out and "env-steps/s with updates, timed over 200 steps" in out
     assert not run_dir.exists()
+
+
+def test_time_estimate_times_the_programs_own_steps_and_scales_them_to_the_budget():
+    from vbdsqn_jax.experiment import Experiment
+    from vbdsqn_jax.runner import estimate_time
+
+    config = load(SMOKE, ["total_steps=1000000", "chunk_steps=150"])
+    t = estimate_time(Experiment(config), steps=500)
+    assert t.steps_timed == 150  # never past a chunk: the episode log is sized for one
+    assert all(np.isfinite(x) and x > 0 for x in (t.compile_s, t.acting_step_s, t.update_step_s))
+    ls = config.learning_starts
+    assert t.training_s == pytest.approx(t.compile_s + ls * t.acting_step_s + (1_000_000 - ls) * t.update_step_s)

@@ -17,6 +17,7 @@ import time
 from typing import Callable
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
@@ -91,6 +92,75 @@ def estimate_disk(experiment: Experiment) -> DiskEstimate:
     fixed = checkpoints * _nbytes(shapes) + copies * runs * step_points * point + _nbytes(shapes.params)
     episode = _EPISODE_ROW + (point / c.eval_every_episodes if c.eval_every_episodes else 0)
     return DiskEstimate(fixed=int(fixed), per_episode=int(copies * runs * episode))
+
+
+@dataclasses.dataclass(frozen=True)
+class TimeEstimate:
+    """How long an experiment's training takes on this machine, from a short timing of
+    its own compiled program (`estimate_time`), in seconds.
+
+    compile_s: compiling the chunk (from JAX's persistent cache, if it is on and holds
+      the program, as a second run finds it).
+    acting_step_s, update_step_s: one env step of every run, without and with its
+      gradient update (acting alone before `learning_starts`, acting and learning
+      after), evaluation off.
+    training_s: the budget's env steps at those rates, compile included (with an
+      episode budget, its step cap: an upper bound). The evaluation is not timed: its
+      cost follows the episode lengths the runs reach.
+    """
+
+    compile_s: float
+    acting_step_s: float
+    update_step_s: float
+    training_s: float
+    steps_timed: int
+
+
+def estimate_time(experiment: Experiment, steps: int = 200) -> TimeEstimate:
+    """Times `steps` env steps of every run of the experiment's own program, without
+    and with updates, and scales them to the budget. Takes the compile plus a few
+    seconds; the state it trains is thrown away.
+
+    The timed chunks run under a budget of their own (no end, learning from the first
+    row or never) and with evaluation off; budget and schedules are traced, so this is
+    the program the sweep runs, and with the persistent cache on, the sweep reuses its
+    compile.
+    """
+    c = experiment.config
+    steps = max(1, min(steps, c.chunk_steps))
+    no_eval = experiment.hparams.replace(
+        eval_every_episodes=jnp.zeros_like(experiment.hparams.eval_every_episodes),
+        eval_every_steps=jnp.zeros_like(experiment.hparams.eval_every_steps),
+        eval_final=jnp.zeros_like(experiment.hparams.eval_final),
+    )
+    endless = 2**31 - 1
+    t0 = time.perf_counter()
+    state = experiment.init()
+    compiled = experiment.lower(state).compile()
+    compile_s = time.perf_counter() - t0
+
+    def seconds_per_step(state, learning_starts: int):
+        """(state, s per env step of every run), the best of two timed chunks."""
+        budget = experiment.budget.replace(total_steps=jnp.int32(endless),
+                                           learning_starts=jnp.int32(learning_starts),
+                                           total_episodes=jnp.int32(0))
+        best = float("inf")
+        for _ in range(2):
+            before = experiment.env_steps(state)
+            t = time.perf_counter()
+            state, metrics = compiled(state, no_eval, budget, jnp.int32(steps))
+            jax.block_until_ready(metrics)
+            done = float(np.mean(experiment.env_steps(state) - before))
+            best = min(best, (time.perf_counter() - t) / max(done, 1.0))
+        return state, best
+
+    state, acting = seconds_per_step(state, endless)  # fills the buffer's first rows, too
+    state, update = seconds_per_step(state, 1)
+    del state
+    learning = min(c.learning_starts, c.total_steps)
+    total = compile_s + learning * acting + (c.total_steps - learning) * update
+    return TimeEstimate(compile_s=compile_s, acting_step_s=acting, update_step_s=update, training_s=total,
+                        steps_timed=steps)
 
 
 def machine_memory() -> int | None:

@@ -48,7 +48,8 @@ from vbdsqn_jax import checkpoint, divergence, envs
 from vbdsqn_jax.config import Config, ConfigError, evaluates, load, warnings_for
 from vbdsqn_jax.devices import DeviceError, cpu_kind, use_unrolled_threefry, with_devices
 from vbdsqn_jax.experiment import Experiment
-from vbdsqn_jax.runner import Runner, estimate_disk, estimate_memory, machine_memory, run_experiment
+from vbdsqn_jax.runner import (Runner, estimate_disk, estimate_memory, estimate_time, machine_memory,
+                               run_experiment)
 from vbdsqn_jax.rundir import (CHECKPOINT, CONFIG, EXIT_WRITE_FAILED, LOCK, STATUS, WriteError, atomic_write, free_disk,
                                read_status, save_policies, save_tables, writable)
 
@@ -491,21 +492,24 @@ def print_keys() -> None:
 
 # Measured sweep throughputs (env steps summed over runs per second, evaluation
 # included) behind --dry-run's time estimate: (rate, where it was measured).
-MEASURED_RATES = {
-    "CartPole-v1": (6_430, "20 runs, 2 cores, AMD EPYC (AVX2): benchmarks/results/lunar_sweep_speed.json"),
-    "LunarLander": (5_218, "20 runs, native step, 2 cores, AMD EPYC (AVX2): benchmarks/results/lunar_sweep_speed.json"),
-    "MountainCar-v0": (19_100, "30 runs, 2 cores, a faster machine: docs/results/readings/mountaincar-cap600 (1,570 s)"),
-}
-
-
-def _time_estimate(config: Config, runs: int) -> str:
-    key = "LunarLander" if config.env.startswith("LunarLander") else config.env
-    if key not in MEASURED_RATES or (key == "LunarLander" and config.backend != "native"):
-        return "time: no measured rate for this env and backend"
-    rate, where = MEASURED_RATES[key]
+def _time_line(config: Config, experiment: Experiment) -> str:
+    """The dry run's time estimate: the experiment's own program timed here and now."""
+    print(f"timing {experiment.num_runs} runs' training step on this machine (compiling first) ...",
+          file=sys.stderr, flush=True)
+    t = estimate_time(experiment)
+    rate = experiment.num_runs / t.update_step_s
     at_most = "at most " if config.episode_budget else ""  # the step cap; episodes end it sooner
-    return (f"time: {at_most}about {runs * config.total_steps / rate / 3600:.1f} h at {rate:,} env-steps/s summed, as measured "
-            f"for this env's sweep ({where}); machines differ by up to 3x")
+    return (f"time: {at_most}about {_duration(t.training_s)} of training on this machine ({rate:,.0f} env-steps/s "
+            f"with updates, timed over {t.steps_timed} steps; compile {t.compile_s:.0f} s); the evaluation comes on "
+            f"top (not timed: it follows the episode lengths the runs reach)")
+
+
+def _duration(seconds: float) -> str:
+    if seconds < 120:
+        return f"{seconds:.0f} s"
+    if seconds < 2 * 3600:
+        return f"{seconds / 60:.0f} min"
+    return f"{seconds / 3600:.1f} h"
 
 
 def dry_run(args) -> int:
@@ -514,6 +518,8 @@ def dry_run(args) -> int:
     if args.resume or not args.config:
         raise UsageError("--dry-run takes a config file (and --set overrides), not --resume")
     config = _with_backend(with_devices(load(args.config, args.overrides)))
+    _enable_compilation_cache()  # the sweep that follows reuses the compile of the time estimate
+    use_unrolled_threefry()  # the program as the sweep compiles it
     experiment = Experiment(config)
     bytes_ = estimate_memory(experiment)
     have = machine_memory()
@@ -531,7 +537,7 @@ def dry_run(args) -> int:
               f"in chunks of {config.chunk_steps:,}")
     print(f"memory: state ≈ {_size(bytes_)}" + (f" of {_size(have)}" if have else ""))
     print(disk_line(experiment, Path(args.out) if args.out else Path("runs")))
-    print(_time_estimate(config, experiment.num_runs))
+    print(_time_line(config, experiment))
     for warning in warnings_for(config):
         print(f"warning: {warning}")
     print("nothing was trained (--dry-run)")
