@@ -6,14 +6,12 @@
 # are the defaults.
 # Budget: 1,000,000 env steps per run: 1,613-2,914 training episodes measured (the
 # paper's curves reach ~10,000 episodes; raise total_steps to get there).
-# Cost (2 cores, AMD EPYC, AVX2, native step; docs/results/lunar-paper/README.md):
-# 100 runs x 1M = 100M env steps plus the greedy evaluation, 907-1,057 s per chunk of
-# 5M env steps when nothing else ran: ~5.5 h for the 20 chunks, compile included
-# (measured 15 s alone). The update sets that time (90 % of a training step; the
-# native env step is 10 %): ~4.5 h update, ~0.5 h acting, ~0.35 h evaluation
-# (benchmarks/README.md). Where the same-shaped CartPole update runs 3x faster
-# (17-21k env-steps/s against 6.3k here) the split gives about 2 h.
-# `python -m vbdsqn_jax.sweep configs/lunar.yaml --dry-run` prints an estimate.
+# Cost: 100 runs x 1M = 100M env steps plus the greedy evaluation. On a 2-core AMD EPYC
+# Zen 4 (AVX-512), timed from a late state (benchmarks/README.md): 11.7-12.4k env-steps/s
+# training, of which learning ~80 % and acting ~20 %; the evaluation adds ~11 %; compile
+# ~20 s: about 2.6 h in all. A 2-core AVX2 EPYC took ~5.5 h for its chunks
+# (docs/results/lunar-paper/README.md).
+# `python -m vbdsqn_jax.sweep configs/lunar.yaml --dry-run` times the training step on your machine.
 # --resume continues after an interruption. For a first look (12 runs x 200k):
 #   python -m vbdsqn_jax.sweep configs/lunar.yaml --set seeds=4 total_steps=200000 "tau_sweep=[]"
 # and `eval_episodes=10` cuts the evaluation's work 5x (at the cost of noisier points).
