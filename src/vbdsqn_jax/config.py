@@ -191,7 +191,7 @@ class Config:
 # One line per key, for `python -m vbdsqn_jax.sweep --keys` (a test checks every key has one).
 KEY_HELP: dict[str, str] = {
     "name": "the experiment's name (run directories are named after it; default: the config file's stem)",
-    "env": "the environment: CartPole-v1, MountainCar-v0, LunarLander-v2 or LunarLander-v3",
+    "env": f"the environment, one registered in `vbdsqn_jax.envs`: {', '.join(envs.names())}",
     "algorithms": "the algorithms to train, each with every seed (and every τ for τ-using ones)",
     "seeds": "runs per algorithm and τ value",
     "first_seed": "the first run seed: run seeds are first_seed..first_seed+seeds-1 (a shard; see vbdsqn_jax.merge)",
@@ -227,7 +227,8 @@ KEY_HELP: dict[str, str] = {
     "eval_slots": "evaluation snapshots a run can hold within one chunk",
     "episode_slots": "training episodes a run can log within one chunk",
     "matmul_dtype": "matmul precision: float32 or bfloat16",
-    "backend": "LunarLander's step: auto, native (C++ through XLA FFI, CPU) or jax",
+    "backend": f"the step of an env with a native one ({', '.join(s.name for s in envs.specs() if s.native)}): auto, "
+               "native (C++ through XLA FFI, CPU) or jax",
     "devices": "XLA devices the runs are split over (0: every local device)",
     "tested": "the algorithm the report tests against the baselines (Table 3, probability of improvement)",
     "baselines": "the algorithms the tested one is compared with",

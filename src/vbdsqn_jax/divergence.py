@@ -4,7 +4,7 @@ device cost.
 
 A run diverged at the first chunk whose mean loss or mean Q is not finite, or whose
 |Q| exceeds `q_bound`: ten times the largest return the env's rewards allow,
-`REWARD_SCALE[env] * horizon`, with horizon min(1 / (1 − γ), episode cap). A learning
+`reward_scale * horizon` (the env's `EnvSpec.reward_scale`), with horizon min(1 / (1 − γ), episode cap). A learning
 run stays far inside it (CartPole's Q is at most 100 for γ = 0.99, its bound 1,000);
 `lr=1000` on CartPole reaches Q ~ 1e14.
 """
@@ -15,17 +15,24 @@ import math
 
 import pandas as pd
 
+from vbdsqn_jax import envs
 from vbdsqn_jax.config import Config
 
-# The largest |reward| of one step, per registered env (LunarLander: the ±100 of a
-# crash or a landing).
-REWARD_SCALE = {"CartPole-v1": 1.0, "MountainCar-v0": 1.0, "LunarLander-v2": 100.0, "LunarLander-v3": 100.0}
 MARGIN = 10.0
+
+
+def reward_scale(env: str) -> float | None:
+    """The largest |reward| of one step of `env` (`EnvSpec.reward_scale`), None where
+    the env declares none or is not registered."""
+    try:
+        return envs.spec(env).reward_scale
+    except KeyError:
+        return None
 
 
 def q_bound(config: Config) -> float:
     """The |Q| above which a run counts as diverged (inf for an env without a scale)."""
-    scale = REWARD_SCALE.get(config.env)
+    scale = reward_scale(config.env)
     if scale is None:
         return math.inf
     horizon = 1.0 / (1.0 - config.gamma) if config.gamma < 1 else math.inf
@@ -55,4 +62,4 @@ def describe(row, config: Config) -> str:
     tau = f" τ={row.tau:g}" if algo.uses_tau else ""
     return (f"run {algo.label}{tau} seed {int(row.seed)} diverged by env step {int(row.env_step):,}: "
             f"mean Q {row.q:.3g}, mean loss {row.loss:.3g} (bound |Q| <= {q_bound(config):.3g}, from rewards up to "
-            f"{REWARD_SCALE.get(config.env, math.nan):g} and γ {config.gamma:g})")
+            f"{reward_scale(config.env) or math.nan:g} and γ {config.gamma:g})")

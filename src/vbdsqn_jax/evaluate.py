@@ -31,6 +31,7 @@ from tabulate import tabulate
 
 from vbdsqn_jax import envs
 from vbdsqn_jax.checkpoint import CheckpointError
+from vbdsqn_jax.cli import EXIT_USAGE, UsageError
 from vbdsqn_jax.config import ALGORITHMS, Config, ConfigError, load
 from vbdsqn_jax.devices import TRAINER_COMPILER_OPTIONS, with_devices
 from vbdsqn_jax.rundir import (CHECKPOINT, CONFIG, EXIT_WRITE_FAILED, RESCORED, RunDirError, WriteError, atomic_write,
@@ -38,15 +39,6 @@ from vbdsqn_jax.rundir import (CHECKPOINT, CONFIG, EXIT_WRITE_FAILED, RESCORED, 
 from vbdsqn_jax.runs import make_hparams, run_specs
 from vbdsqn_jax.schedule import EVAL_FINAL, EvalSlots
 from vbdsqn_jax.train import Program, Static, run_keys
-
-GYMNASIUM_IDS = {"CartPole-v1": "CartPole-v1", "MountainCar-v0": "MountainCar-v0",
-                 "LunarLander-v2": "LunarLander-v3", "LunarLander-v3": "LunarLander-v3"}
-EXIT_USAGE = 2
-
-
-class UsageError(Exception):
-    """A mistake on the command line; the message is one sentence."""
-
 
 def _program(config: Config, episodes: int) -> Program:
     """The run's program, shaped for one snapshot per run and `episodes` episodes."""
@@ -91,9 +83,10 @@ def gymnasium_returns(config: Config, params, episodes: int, seed: int = 0) -> n
         import gymnasium
     except ImportError:
         raise UsageError('gymnasium is not installed; pip install -e ".[gymnasium]" to score in it') from None
-    env_id = GYMNASIUM_IDS.get(config.env)
+    env_id = envs.spec(config.env).gymnasium_id
     if env_id is None:
-        raise UsageError(f"{config.env} has no gymnasium counterpart; gymnasium scoring knows {', '.join(GYMNASIUM_IDS)}")
+        known = ", ".join(s.name for s in envs.specs() if s.gymnasium_id)
+        raise UsageError(f"{config.env} has no gymnasium counterpart; gymnasium scoring knows {known}")
     _, env_params = envs.make(config.env, config.episode_cap)
     cap = int(env_params.max_steps_in_episode)
     q_values = jax.jit(_program(config, episodes).agent.q_values)

@@ -52,9 +52,11 @@ RUNS = {"CartPole-v1": 10, "MountainCar-v0": 10, "LunarLander-v2": 20}
 
 
 def paper_env(env_name: str) -> str | None:
-    """The paper's task for one of our env names (LunarLander-v3 -> LunarLander-v2)."""
-    if env_name in TABLE2:
-        return env_name
-    if env_name.startswith("LunarLander"):
-        return "LunarLander-v2"
-    return None
+    """The paper's task for one of our env names (`EnvSpec.paper_name`: LunarLander-v3
+    -> LunarLander-v2); None for an env that is not one of the paper's."""
+    from vbdsqn_jax import envs
+
+    try:
+        return envs.spec(env_name).paper_name
+    except KeyError:
+        return None

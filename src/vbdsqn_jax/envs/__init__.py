@@ -1,12 +1,20 @@
-"""One registry for every environment the trainer can run.
+"""One registry for every environment the trainer can run, and everything the library
+knows about each.
 
-`make(name)` returns a gymnax environment and its default params, with the
-episode caps the paper uses. Environments are gymnax `Environment`s: pure
-`reset_env` / `step_env` over pytree states, so they jit, vmap and scan.
+    envs.register(envs.EnvSpec("Acrobot-v1", lambda: gymnax.make("Acrobot-v1"), reward_scale=1.0))
+    env, params = envs.make("Acrobot-v1")
+    envs.spec("LunarLander-v2").gymnasium_id          # "LunarLander-v3"
+
+`make(name)` returns a gymnax environment and its default params, with the episode
+caps the paper uses. Environments are gymnax `Environment`s: pure `reset_env` /
+`step_env` over pytree states, so they jit, vmap and scan. An `EnvSpec` holds the
+facts the trainer, the divergence check, gymnasium scoring and the report ask of an
+env, so adding one is one `register` call.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from typing import TYPE_CHECKING, Callable
 
 if TYPE_CHECKING:
@@ -15,21 +23,62 @@ if TYPE_CHECKING:
 # Factories import gymnax when called, not here: importing gymnax starts JAX's
 # backends, and `vbdsqn_jax.use_cpu_cores` must run before that.
 EnvFactory = Callable[..., "tuple[Environment, EnvParams]"]
-
-_REGISTRY: dict[str, EnvFactory] = {}
-_NATIVE: set[str] = set()  # environments with a native (C++) step
 BACKENDS = ("auto", "native", "jax")
 
 
-def register(name: str, factory: EnvFactory, native: bool = False) -> None:
-    """Registers `factory` under `name`: `factory()` -> `(env, params)`, and for an
-    environment with a native step (`native=True`) `factory(backend)` with backend
-    "native" or "jax"."""
-    if name in _REGISTRY:
-        raise ValueError(f"environment {name!r} is already registered")
-    _REGISTRY[name] = factory
-    if native:
-        _NATIVE.add(name)
+@dataclasses.dataclass(frozen=True)
+class EnvSpec:
+    """One environment and what the library knows about it.
+
+    Attributes:
+      name: the config's `env` value.
+      factory: `factory()` -> `(env, params)`; with `native`, `factory(backend)` with
+        backend "native" or "jax".
+      native: whether the env has a native (C++) step (`resolve_backend`).
+      reward_scale: the largest |reward| of one step, for the divergence check's
+        bound on |Q| (`divergence.q_bound`); None turns the check off for this env.
+      gymnasium_id: the gymnasium environment `evaluate --gymnasium` scores in; None:
+        no counterpart.
+      paper_name: the paper's task these runs reproduce (its tables and figures in
+        `paper`); None: not one of the paper's.
+      port_of: the simulator the env's JAX step reproduces ("Box2D"), named in the
+        report's backend line; None for an env that is JAX from the start.
+    """
+
+    name: str
+    factory: EnvFactory
+    native: bool = False
+    reward_scale: float | None = None
+    gymnasium_id: str | None = None
+    paper_name: str | None = None
+    port_of: str | None = None
+
+
+_REGISTRY: dict[str, EnvSpec] = {}
+
+
+def register(spec: EnvSpec) -> None:
+    """Registers an environment under `spec.name`."""
+    if spec.name in _REGISTRY:
+        raise ValueError(f"environment {spec.name!r} is already registered")
+    _REGISTRY[spec.name] = spec
+
+
+def spec(name: str) -> EnvSpec:
+    """The EnvSpec registered under `name`.
+
+    Raises:
+      KeyError: if `name` is not registered; the message lists the valid names.
+    """
+    try:
+        return _REGISTRY[name]
+    except KeyError:
+        raise KeyError(f"unknown environment {name!r}; valid names are: {', '.join(names())}") from None
+
+
+def specs() -> tuple[EnvSpec, ...]:
+    """Every registered EnvSpec, sorted by name."""
+    return tuple(_REGISTRY[n] for n in names())
 
 
 def resolve_backend(name: str, backend: str = "auto") -> str:
@@ -44,9 +93,10 @@ def resolve_backend(name: str, backend: str = "auto") -> str:
     """
     if backend not in BACKENDS:
         raise ValueError(f"`backend` is {backend!r}, but it must be one of {', '.join(BACKENDS)}")
-    if name not in _NATIVE:
+    if not spec(name).native:
         if backend == "native":
-            raise ValueError(f"`backend` is native, but {name} has no native step (only {', '.join(sorted(_NATIVE))} has)")
+            native = ", ".join(s.name for s in specs() if s.native)
+            raise ValueError(f"`backend` is native, but {name} has no native step (only {native} has)")
         return "jax"
     from vbdsqn_jax.envs.lunar_lander.env import resolve_backend as resolve_lunar
 
@@ -70,14 +120,9 @@ def make(name: str, episode_cap: int | None = None, backend: str = "auto") -> tu
     Raises:
       KeyError: if `name` is not registered; the message lists the valid names.
     """
-    try:
-        factory = _REGISTRY[name]
-    except KeyError:
-        raise KeyError(
-            f"unknown environment {name!r}; valid names are: {', '.join(names())}"
-        ) from None
+    registered = spec(name)
     resolved = resolve_backend(name, backend)
-    env, params = factory(resolved) if name in _NATIVE else factory()
+    env, params = registered.factory(resolved) if registered.native else registered.factory()
     if episode_cap is not None:
         params = params.replace(max_steps_in_episode=int(episode_cap))
     return env, params
@@ -106,8 +151,12 @@ def _lunar_lander(backend: str) -> tuple[Environment, EnvParams]:
     return env, env.default_params  # 1000-step cap, as gymnasium's registration
 
 
-register("CartPole-v1", _cartpole)
-register("MountainCar-v0", _mountain_car)
-register("LunarLander-v3", _lunar_lander, native=True)
-# Without wind, v2 and v3 share their dynamics (v3 changed wind seeding and bounds).
-register("LunarLander-v2", _lunar_lander, native=True)
+register(EnvSpec("CartPole-v1", _cartpole, reward_scale=1.0, gymnasium_id="CartPole-v1", paper_name="CartPole-v1"))
+register(EnvSpec("MountainCar-v0", _mountain_car, reward_scale=1.0, gymnasium_id="MountainCar-v0",
+                 paper_name="MountainCar-v0"))
+# Without wind, v2 and v3 share their dynamics (v3 changed wind seeding and bounds), so
+# both are the paper's LunarLander-v2 and both score in gymnasium's LunarLander-v3 (the
+# v2 registration is gone from gymnasium). Reward scale: the ±100 of a crash or a landing.
+for _name in ("LunarLander-v3", "LunarLander-v2"):
+    register(EnvSpec(_name, _lunar_lander, native=True, reward_scale=100.0, gymnasium_id="LunarLander-v3",
+                     paper_name="LunarLander-v2", port_of="Box2D"))

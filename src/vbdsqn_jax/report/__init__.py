@@ -28,7 +28,7 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
-from vbdsqn_jax import stats
+from vbdsqn_jax import envs, stats
 from vbdsqn_jax.report.context import CURVE_REPS, RANDOM_EPISODES, Context, algorithm_label, uses_tau
 from vbdsqn_jax.rundir import FIGURES, REPORT, STATUS, atomic_write
 from vbdsqn_jax.report.figures import diagnostics, learning_curves, tau_sensitivity, training_returns
@@ -42,7 +42,8 @@ def _backend_line(c) -> str:
     if c.backend == "native":
         return "native (the C++ port through XLA FFI, CPU)"
     if c.backend == "jax":
-        return "JAX" + (" (the JAX port of Box2D)" if c.env.startswith("LunarLander") else "")
+        port_of = envs.spec(c.env).port_of if c.env in envs.names() else None
+        return "JAX" + (f" (the JAX port of {port_of})" if port_of else "")
     return "JAX (a run from before the backend was recorded, when every step ran in JAX)"
 
 
