@@ -1,11 +1,15 @@
 """The run directory format: save_tables / load_tables round trip and one-sentence errors."""
 
+from pathlib import Path
+
 import numpy as np
 import pandas as pd
 import pytest
 
 from vbdsqn_jax import Config
-from vbdsqn_jax.rundir import RunDirError, load_tables, save_tables
+from vbdsqn_jax.rundir import RunDirError, load_policies, load_tables, save_tables
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 class FakeResults:
@@ -99,3 +103,46 @@ def test_missing_damaged_or_incomplete_files_raise_one_sentence(tmp_path):
     with pytest.raises(RunDirError) as e:
         load_tables(run_dir)
     _one_sentence(e.value, "config.yaml", "tau")
+
+
+# Run directories committed under docs/results/ from before three format changes: the
+# readers keep them loading (CHANGELOG.md says what was dropped instead).
+OLD_POLICIES = ROOT / "docs" / "results" / "readings" / "cartpole-default"
+NO_BACKEND = ROOT / "docs" / "results" / "mountaincar-paper"
+
+
+def test_policies_stored_by_layer_number_load_as_the_mlps_dense_layers():
+    with np.load(OLD_POLICIES / "policies.npz") as data:
+        assert all(k.startswith("layer") for k in data.files)  # the old naming, still committed
+        kernel0 = data["layer0/kernel"]
+    params = load_policies(OLD_POLICIES)
+    assert sorted(params["params"]) == ["Dense_0", "Dense_1", "Dense_2"]
+    np.testing.assert_array_equal(params["params"]["Dense_0"]["kernel"], kernel0)
+
+
+def test_a_config_from_before_the_backend_key_reports_the_jax_step():
+    from vbdsqn_jax.config import load
+    from vbdsqn_jax.report import _backend_line
+
+    assert "backend" not in (NO_BACKEND / "config.yaml").read_text()
+    config = load(NO_BACKEND / "config.yaml")
+    assert config.backend == "auto"
+    assert _backend_line(config).startswith("JAX (a run from before the backend was recorded")
+
+
+def test_a_random_policy_cache_from_before_episode_cap_stays_valid_for_an_uncapped_run(tmp_path, monkeypatch):
+    import json
+
+    import vbdsqn_jax.baselines
+    from vbdsqn_jax.report.context import Context
+    from vbdsqn_jax.report.tables import random_policy
+
+    cached = json.loads((OLD_POLICIES / "random_policy.json").read_text())
+    assert "episode_cap" not in cached
+
+    def measure(*args, **kwargs):
+        raise AssertionError("the committed cache should have been used")
+
+    monkeypatch.setattr(vbdsqn_jax.baselines, "random_policy_returns", measure)
+    ctx = Context(load_tables(OLD_POLICIES), "std", 0.2, cached["episodes"], 100, out=tmp_path)
+    assert ctx.c.episode_cap is None and random_policy(ctx)["returns"] == cached["returns"]

@@ -23,7 +23,7 @@ import numpy as np
 
 from vbdsqn_jax.config import Config
 from vbdsqn_jax.results import Records
-from vbdsqn_jax.rundir import atomic_write
+from vbdsqn_jax.rundir import atomic_savez
 from vbdsqn_jax.runner import Runner
 from vbdsqn_jax.experiment import Experiment
 
@@ -75,12 +75,7 @@ def save(path: str | Path, runner: Runner) -> None:
     # Env steps of all runs together: the same in every process's file at the same chunk.
     arrays["meta/progress"] = np.asarray(int(runner.env_steps.sum()), np.int64)
     arrays["meta/config"] = np.asarray(yaml.safe_dump(runner.config.to_dict(), sort_keys=False))
-
-    def write(tmp: Path) -> None:
-        with open(tmp, "wb") as f:  # a file object: np.savez would append ".npz" to the name
-            np.savez(f, **arrays)
-
-    atomic_write(path, write, durable=True, previous=previous(path))
+    atomic_savez(path, arrays, durable=True, previous=previous(path))
 
 
 # What reading a truncated, empty or foreign file raises.

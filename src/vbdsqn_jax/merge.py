@@ -34,6 +34,7 @@ from typing import Sequence
 import numpy as np
 import pandas as pd
 
+from vbdsqn_jax.cli import EXIT_USAGE
 from vbdsqn_jax.config import Config, load
 from vbdsqn_jax.rundir import (EXIT_WRITE_FAILED, CONFIG, DIAGNOSTICS, EPISODES, EVALUATIONS, LOCK, POLICIES, STATUS,
                                RunDirError, RunTables, WriteError, atomic_write, load_policies, load_tables, read_status, save_frames,
@@ -43,7 +44,6 @@ from vbdsqn_jax.runs import run_specs
 # Keys that may differ between shards: which seeds a shard holds and how many devices
 # it ran on, never how a run trains or where its chunks (and so its diagnostics) end.
 SHARD_KEYS = frozenset({"name", "seeds", "first_seed", "devices"})
-EXIT_USAGE = 2
 
 
 def _run_key(spec) -> tuple:

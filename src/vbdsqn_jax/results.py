@@ -25,16 +25,6 @@ RECORD_COLUMNS = {
     "episodes": ("return", "length", "end_step"),
     "updates": ("env_step", "updates", *METRICS),
 }
-# Record names of checkpoints written before the records were keyed by table.
-_LEGACY_NAMES = {
-    "eval_run": "evaluations/run", "eval_episode": "evaluations/episode", "eval_env_step": "evaluations/env_step",
-    "eval_flags": "evaluations/flags", "eval_returns": "evaluations/returns", "ep_run": "episodes/run",
-    "ep_return": "episodes/return", "ep_length": "episodes/length", "ep_end_step": "episodes/end_step",
-    "diag_run": "updates/run", "diag_env_step": "updates/env_step", "diag_updates": "updates/updates",
-    "diag_loss": "updates/loss", "diag_beta": "updates/beta", "diag_q": "updates/q",
-}
-
-
 class Records:
     """Flat records gathered chunk by chunk: per table ("evaluations", "episodes",
     "updates"), one list per column, one entry per evaluation point / training
@@ -77,10 +67,10 @@ class Records:
 
     @classmethod
     def from_dict(cls, arrays: dict[str, np.ndarray]) -> "Records":
-        """The inverse of `to_dict`; also reads the names of older checkpoints."""
+        """The inverse of `to_dict`."""
         out = cls()
         for name, value in arrays.items():
-            table, _, column = _LEGACY_NAMES.get(name, name).partition("/")
+            table, _, column = name.partition("/")
             if table in out.tables and column in out.tables[table]:
                 out.tables[table][column] = list(value) if value.ndim > 1 else value.tolist()
         return out

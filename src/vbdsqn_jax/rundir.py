@@ -186,6 +186,17 @@ def atomic_write(path: Path, write: Callable[[Path], object], *, durable: bool =
         _fsync_dir(path.parent)
 
 
+def atomic_savez(path: Path, arrays: dict[str, np.ndarray], *, durable: bool = False,
+                 previous: Path | None = None) -> None:
+    """`np.savez` of `arrays` to exactly `path` through `atomic_write` (same options)."""
+
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as f:  # a file object: np.savez would append ".npz" to the name
+            np.savez(f, **arrays)
+
+    atomic_write(path, write, durable=durable, previous=previous)
+
+
 def _fsync_dir(directory: Path) -> None:
     try:
         fd = os.open(directory, os.O_RDONLY)
@@ -249,13 +260,7 @@ def save_policies(run_dir: str | Path, params: Any, name: str = POLICIES) -> Pat
     have a leading [run] axis, one array per leaf named by its path
     ("params/Dense_0/kernel"), so any network's parameters round-trip."""
     path = Path(run_dir) / name
-    arrays = {k: np.asarray(v) for k, v in traverse_util.flatten_dict(params, sep="/").items()}
-
-    def write(p: Path) -> None:
-        with open(p, "wb") as f:  # a file object: np.savez would append ".npz" to the name
-            np.savez(f, **arrays)
-
-    atomic_write(path, write)
+    atomic_savez(path, {k: np.asarray(v) for k, v in traverse_util.flatten_dict(params, sep="/").items()})
     return path
 
 

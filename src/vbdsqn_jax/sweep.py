@@ -45,6 +45,7 @@ import numpy as np
 import yaml
 
 from vbdsqn_jax import checkpoint, divergence, envs
+from vbdsqn_jax.cli import EXIT_USAGE, OneLineParser, UsageError
 from vbdsqn_jax.config import Config, ConfigError, evaluates, load, warnings_for
 from vbdsqn_jax.devices import DeviceError, cpu_kind, use_unrolled_threefry, with_devices
 from vbdsqn_jax.experiment import Experiment
@@ -54,23 +55,13 @@ from vbdsqn_jax.rundir import (CHECKPOINT, CONFIG, EXIT_WRITE_FAILED, LOCK, STAT
                                read_status, save_policies, save_tables, writable)
 
 MEMORY_FRACTION = 0.75  # of the machine's memory, the most an experiment's state may take
-EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130
 EXIT_PREEMPTED = 75  # EX_TEMPFAIL: stopped by SIGTERM / SIGUSR1, resume later
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGUSR1)
 
 
-class UsageError(Exception):
-    """A mistake on the command line; the message is one sentence."""
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str):  # one line, exit 2, no usage dump
-        raise UsageError(f"{message} (see --help)")
-
-
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(
+    p = OneLineParser(
         prog="python -m vbdsqn_jax.sweep",
         description="Train DQN / DSN / VBDSQN × τ × seeds as one compiled JAX program and write a report.",
     )
