@@ -237,6 +237,20 @@ def test_dry_run_trains_nothing(tmp_path, capsys):
     assert not run_dir.exists()
 
 
+def test_dry_run_does_not_time_an_experiment_that_would_not_fit(capsys, monkeypatch):
+    from vbdsqn_jax import sweep
+
+    monkeypatch.setattr(sweep, "machine_memory", lambda: 1_000)  # 1 kB: even smoke's state does not fit
+
+    def build(*args, **kwargs):
+        raise AssertionError("timing would build the state")
+
+    monkeypatch.setattr(sweep, "estimate_time", build)
+    assert main([str(SMOKE), "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    assert "time: not timed, since the state would take more than 75% of this machine's memory" in out
+
+
 def test_time_estimate_times_the_programs_own_steps_and_scales_them_to_the_budget():
     from vbdsqn_jax.experiment import Experiment
     from vbdsqn_jax.runner import estimate_time

@@ -483,8 +483,12 @@ def print_keys() -> None:
 
 # Measured sweep throughputs (env steps summed over runs per second, evaluation
 # included) behind --dry-run's time estimate: (rate, where it was measured).
-def _time_line(config: Config, experiment: Experiment) -> str:
-    """The dry run's time estimate: the experiment's own program timed here and now."""
+def _time_line(config: Config, experiment: Experiment, state_bytes: int, have: int | None) -> str:
+    """The dry run's time estimate: the experiment's own program timed here and now,
+    unless its state would not fit (timing it would build that state)."""
+    if have and state_bytes > MEMORY_FRACTION * have:
+        return (f"time: not timed, since the state would take more than {MEMORY_FRACTION:.0%} of this machine's memory "
+                "(timing builds it)")
     print(f"timing {experiment.num_runs} runs' training step on this machine (compiling first) ...",
           file=sys.stderr, flush=True)
     t = estimate_time(experiment)
@@ -528,7 +532,7 @@ def dry_run(args) -> int:
               f"in chunks of {config.chunk_steps:,}")
     print(f"memory: state ≈ {_size(bytes_)}" + (f" of {_size(have)}" if have else ""))
     print(disk_line(experiment, Path(args.out) if args.out else Path("runs")))
-    print(_time_line(config, experiment))
+    print(_time_line(config, experiment, bytes_, have))
     for warning in warnings_for(config):
         print(f"warning: {warning}")
     print("nothing was trained (--dry-run)")
