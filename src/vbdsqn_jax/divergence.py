@@ -24,10 +24,8 @@ MARGIN = 10.0
 def reward_scale(env: str) -> float | None:
     """The largest |reward| of one step of `env` (`EnvSpec.reward_scale`), None where
     the env declares none or is not registered."""
-    try:
-        return envs.spec(env).reward_scale
-    except KeyError:
-        return None
+    registered = envs.find(env)
+    return None if registered is None else registered.reward_scale
 
 
 def q_bound(config: Config) -> float:
@@ -60,6 +58,7 @@ def describe(row, config: Config) -> str:
 
     algo = ALGORITHMS[row.algorithm]
     tau = f" τ={row.tau:g}" if algo.uses_tau else ""
+    scale = reward_scale(config.env)
     return (f"run {algo.label}{tau} seed {int(row.seed)} diverged by env step {int(row.env_step):,}: "
             f"mean Q {row.q:.3g}, mean loss {row.loss:.3g} (bound |Q| <= {q_bound(config):.3g}, from rewards up to "
-            f"{reward_scale(config.env) or math.nan:g} and γ {config.gamma:g})")
+            f"{math.nan if scale is None else scale:g} and γ {config.gamma:g})")

@@ -56,7 +56,5 @@ def paper_env(env_name: str) -> str | None:
     -> LunarLander-v2); None for an env that is not one of the paper's."""
     from vbdsqn_jax import envs
 
-    try:
-        return envs.spec(env_name).paper_name
-    except KeyError:
-        return None
+    registered = envs.find(env_name)
+    return None if registered is None else registered.paper_name

@@ -99,8 +99,8 @@ class TimeEstimate:
     """How long an experiment's training takes on this machine, from a short timing of
     its own compiled program (`estimate_time`), in seconds.
 
-    compile_s: compiling the chunk (from JAX's persistent cache, if it is on and holds
-      the program, as a second run finds it).
+    compile_s: building the initial state and compiling the chunk (from JAX's
+      persistent cache, if it is on and holds the program, as a second run finds it).
     acting_step_s, update_step_s: one env step of every run, without and with its
       gradient update (acting alone before `learning_starts`, acting and learning
       after), evaluation off.

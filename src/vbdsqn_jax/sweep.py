@@ -289,11 +289,17 @@ def _check_disk(experiment: Experiment, run_dir: Path, force: bool) -> None:
                          "give --out on another disk, or --force to try anyway")
 
 
+def _exceeds_memory(state_bytes: int, have: int | None) -> bool:
+    """Whether a state of `state_bytes` takes more than MEMORY_FRACTION of the machine's
+    `have` bytes (False where the machine does not say)."""
+    return bool(have) and state_bytes > MEMORY_FRACTION * have
+
+
 def _check_memory(experiment: Experiment, force: bool) -> int:
     """The experiment's estimated state in bytes; refuses one that cannot fit."""
     need = estimate_memory(experiment)
     have = machine_memory()
-    if have and need > MEMORY_FRACTION * have and not force:
+    if _exceeds_memory(need, have) and not force:
         raise UsageError(
             f"this experiment needs about {_size(need)} for its state, more than "
             f"{MEMORY_FRACTION:.0%} of this machine's {_size(have)}; use fewer seeds, "
@@ -481,12 +487,10 @@ def print_keys() -> None:
     print(tabulate(rows, headers=["key", "default", "meaning"]))
 
 
-# Measured sweep throughputs (env steps summed over runs per second, evaluation
-# included) behind --dry-run's time estimate: (rate, where it was measured).
 def _time_line(config: Config, experiment: Experiment, state_bytes: int, have: int | None) -> str:
     """The dry run's time estimate: the experiment's own program timed here and now,
     unless its state would not fit (timing it would build that state)."""
-    if have and state_bytes > MEMORY_FRACTION * have:
+    if _exceeds_memory(state_bytes, have):
         return (f"time: not timed, since the state would take more than {MEMORY_FRACTION:.0%} of this machine's memory "
                 "(timing builds it)")
     print(f"timing {experiment.num_runs} runs' training step on this machine (compiling first) ...",

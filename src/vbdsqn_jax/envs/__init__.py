@@ -76,6 +76,12 @@ def spec(name: str) -> EnvSpec:
         raise KeyError(f"unknown environment {name!r}; valid names are: {', '.join(names())}") from None
 
 
+def find(name: str) -> EnvSpec | None:
+    """The EnvSpec registered under `name`, or None (a run directory may name an env
+    this installation does not register)."""
+    return _REGISTRY.get(name)
+
+
 def specs() -> tuple[EnvSpec, ...]:
     """Every registered EnvSpec, sorted by name."""
     return tuple(_REGISTRY[n] for n in names())

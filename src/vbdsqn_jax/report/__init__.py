@@ -42,7 +42,8 @@ def _backend_line(c) -> str:
     if c.backend == "native":
         return "native (the C++ port through XLA FFI, CPU)"
     if c.backend == "jax":
-        port_of = envs.spec(c.env).port_of if c.env in envs.names() else None
+        registered = envs.find(c.env)
+        port_of = None if registered is None else registered.port_of
         return "JAX" + (f" (the JAX port of {port_of})" if port_of else "")
     return "JAX (a run from before the backend was recorded, when every step ran in JAX)"
 
