@@ -116,7 +116,10 @@ def compare_refs(args) -> int:
         if pairs:
             ratios[part] = [tb / ta for ta, tb in pairs]
             print(f"{part}: time {refs[-1]} / {refs[0]} = {', '.join(f'{x:.3f}' for x in ratios[part])}")
-    write_json(dict(refs=refs, rounds=args.rounds, reports=reports, time_ratios=ratios), args.out)
+    from vbdsqn_jax.devices import cpu_kind
+
+    write_json(dict(refs=refs, rounds=args.rounds, cpu=cpu_kind(), cores=os.cpu_count(), reports=reports,
+                    time_ratios=ratios), args.out)
     return 0
 
 
