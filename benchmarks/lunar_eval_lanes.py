@@ -61,7 +61,8 @@ def child(run_dir: Path, runs: int, capacity: int, repeats: int, profile: bool) 
     import jax
     import jax.numpy as jnp
 
-    from vbdsqn_jax import checkpoint, lanes, rollout
+    from vbdsqn_jax import lanes, rollout
+    from vbdsqn_jax.runner import Runner
     from vbdsqn_jax.config import load
     from vbdsqn_jax.envs.lunar_lander import LunarLander
     from vbdsqn_jax.experiment import Experiment
@@ -77,7 +78,7 @@ def child(run_dir: Path, runs: int, capacity: int, repeats: int, profile: bool) 
 
         rollout.lanes = types.SimpleNamespace(**{**vars(lanes), "where_lanes": spy})
 
-    runner = checkpoint.restore(run_dir / "checkpoint.npz", load(run_dir / CONFIG))
+    runner = Runner.restore(run_dir / "checkpoint.npz", load(run_dir / CONFIG))
     experiment = Experiment(load(run_dir / CONFIG, ["devices=1"]))
     device = jax.devices()[0]
     first = lambda tree: jax.tree.map(lambda x: jax.device_put(x[:runs], device), tree)  # noqa: E731

@@ -54,14 +54,14 @@ def main(argv=None) -> int:
     use_unrolled_threefry()
     import jax
 
-    from vbdsqn_jax import checkpoint
+    from vbdsqn_jax.runner import Runner
     from vbdsqn_jax.config import load
     from vbdsqn_jax.devices import cpu_kind
     from vbdsqn_jax.experiment import Experiment
     from vbdsqn_jax.rundir import CHECKPOINT, CONFIG
 
     config = load(args.run_dir / CONFIG)
-    runner = checkpoint.restore(args.run_dir / CHECKPOINT, config)
+    runner = Runner.restore(args.run_dir / CHECKPOINT, config)
     experiment = Experiment(load(args.run_dir / CONFIG, ["devices=1"]))
     device = jax.devices()[0]
     first = lambda tree: jax.tree.map(lambda x: jax.device_put(x[: args.runs], device), tree)  # noqa: E731

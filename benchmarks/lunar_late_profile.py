@@ -54,7 +54,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 from jax.sharding import Mesh, NamedSharding, PartitionSpec  # noqa: E402
 
-from vbdsqn_jax import checkpoint  # noqa: E402
+from vbdsqn_jax.runner import Runner  # noqa: E402
 from vbdsqn_jax.config import load  # noqa: E402
 from vbdsqn_jax.experiment import Experiment  # noqa: E402
 from vbdsqn_jax.rundir import CONFIG  # noqa: E402
@@ -146,7 +146,7 @@ def main(argv=None) -> int:
 
     # Restored on the devices it was saved from, then moved (without any padding
     # runs) to the --devices devices, split over them as the sweep splits its runs.
-    runner = checkpoint.restore(args.run_dir / "checkpoint.npz", load(args.run_dir / CONFIG))
+    runner = Runner.restore(args.run_dir / "checkpoint.npz", load(args.run_dir / CONFIG))
     config = load(args.run_dir / CONFIG, [f"chunk_steps={args.steps}", f"devices={args.devices}"])
     experiment = Experiment(config)
     program, hparams = experiment.program, experiment.hparams

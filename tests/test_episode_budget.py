@@ -55,11 +55,11 @@ def test_runs_stop_at_their_episode_budget_and_match_the_step_budget_run_until_t
 
 def test_the_report_states_the_episode_budget(tmp_path):
     from vbdsqn_jax import report
-    from vbdsqn_jax.rundir import save_tables
+    from vbdsqn_jax.rundir import RunDir
 
     results = run_experiment(Config(**BASE, total_episodes=6, total_steps=5_000), progress=False)
     assert (results.episodes().groupby("run").size() == 6).all()  # each run stopped at its budget
-    save_tables(results, tmp_path)
+    RunDir(tmp_path).save_results(results)
     text = report.write_report(tmp_path, reps=50).read_text()
     assert "6 training episodes per run (at most 5,000 env steps)" in text
     assert "provisional" not in text

@@ -7,7 +7,7 @@ import pytest
 
 from vbdsqn_jax import evaluate
 from vbdsqn_jax.config import Config, load
-from vbdsqn_jax.rundir import CONFIG, POLICIES, RESCORED, load_policies, save_policies
+from vbdsqn_jax.rundir import CONFIG, POLICIES, RESCORED, RunDir
 
 from smoke_runs import train_reference
 
@@ -54,12 +54,12 @@ def test_the_policy_decides():
 
 def test_policies_round_trip(tmp_path):
     params = _constant_policy(3, action=1)
-    save_policies(tmp_path, params)
-    back = load_policies(tmp_path)
+    RunDir(tmp_path).save_policies(params)
+    back = RunDir(tmp_path).policies()
     assert jax.tree.structure(back) == jax.tree.structure(params)
     for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(back), strict=True):
         np.testing.assert_array_equal(a, b)
-    assert load_policies(tmp_path / "nowhere") is None
+    assert RunDir(tmp_path / "nowhere").policies() is None
 
 
 def test_policies_of_the_earlier_layer_format_load(tmp_path):
@@ -68,7 +68,7 @@ def test_policies_of_the_earlier_layer_format_load(tmp_path):
     layers = {f"layer{i}/{k}": v for i, layer in enumerate(params["params"].values()) for k, v in layer.items()}
     with open(tmp_path / POLICIES, "wb") as f:
         np.savez(f, **layers)
-    back = load_policies(tmp_path)
+    back = RunDir(tmp_path).policies()
     for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(back), strict=True):
         np.testing.assert_array_equal(a, b)
 
@@ -79,9 +79,9 @@ def test_evaluate_replays_the_final_in_training_evaluation(reference):
     the trainer's own evaluation, so each run's final evaluation comes back exactly."""
     config = load(reference / CONFIG)
     final = pd.read_parquet(reference / "evaluations.parquet").query("schedule == 'final'").sort_values("run")
-    ours = evaluate.jax_returns(config, load_policies(reference), config.eval_episodes)
+    ours = evaluate.jax_returns(config, RunDir(reference).policies(), config.eval_episodes)
     np.testing.assert_array_equal(ours, np.stack(final.eval_returns.to_numpy()))
-    fresh = evaluate.jax_returns(config, load_policies(reference), config.eval_episodes, seed=3)
+    fresh = evaluate.jax_returns(config, RunDir(reference).policies(), config.eval_episodes, seed=3)
     assert fresh.shape == ours.shape and not np.array_equal(fresh, ours)
 
 

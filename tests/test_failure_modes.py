@@ -17,7 +17,8 @@ import pytest
 from vbdsqn_jax import checkpoint, stats
 from vbdsqn_jax.config import INT32_MAX, Config, ConfigError, from_dict, warnings_for
 from vbdsqn_jax.rundir import CHECKPOINT, LOCK
-from vbdsqn_jax.sweep import UsageError, build_parser, lock_run_dir, main, split_config_argument
+from vbdsqn_jax.rundir import RunDir, RunDirError
+from vbdsqn_jax.sweep import build_parser, main, split_config_argument
 
 from smoke_runs import SMOKE
 from test_sweep import assert_same_tables
@@ -153,15 +154,15 @@ def test_a_failed_mkdir_removes_the_parents_it_made(tmp_path, capsys, monkeypatc
 
 def test_a_locked_run_directory_is_refused(stopped, tmp_path, capsys):
     run_dir = _copy(stopped, tmp_path / "run")
-    held = lock_run_dir(run_dir)
+    held = RunDir(run_dir).lock()
     try:
         code, err = run_cli(["--resume", run_dir], capsys)
         assert code == 2 and "in use by another sweep" in err
-        with pytest.raises(UsageError):
-            lock_run_dir(run_dir)
+        with pytest.raises(RunDirError):
+            RunDir(run_dir).lock()
     finally:
         held.close()
-    lock_run_dir(run_dir).close()  # free again once the holder is gone
+    RunDir(run_dir).lock().close()  # free again once the holder is gone
 
 
 def test_the_lock_dies_with_its_process(tmp_path):

@@ -13,8 +13,7 @@ from vbdsqn_jax import Config
 from vbdsqn_jax.experiment import Experiment
 from vbdsqn_jax.merge import main as merge_main
 from vbdsqn_jax.merge import merge, merged_config
-from vbdsqn_jax.rundir import (DIAGNOSTICS, EPISODES, EVALUATIONS, POLICIES, RESCORED, STATUS, RunDirError,
-                               load_policies, load_tables, save_frames, save_policies)
+from vbdsqn_jax.rundir import DIAGNOSTICS, EPISODES, EVALUATIONS, POLICIES, RESCORED, STATUS, RunDir, RunDirError
 from vbdsqn_jax.runs import make_hparams, run_specs
 from vbdsqn_jax.sweep import main as sweep_main
 from smoke_runs import QUIET, SMOKE
@@ -61,9 +60,10 @@ def _tables(config: Config) -> dict:
 
 def _shard(tmp_path, first_seed: int, seeds: int, elapsed: float = 10.0, complete: bool = True, **changes):
     config = SHARD.replace(name=f"s{first_seed}", first_seed=first_seed, seeds=seeds, **changes)
-    run_dir = save_frames(tmp_path / config.name, config, _tables(config))
+    run_dir = tmp_path / config.name
+    RunDir(run_dir).save_frames(config, _tables(config))
     specs = run_specs(config)
-    save_policies(run_dir, {"params": {"Dense_0": {"kernel": np.array([[[s.seed, s.tau or 0]] for s in specs], np.float32)}}})
+    RunDir(run_dir).save_policies({"params": {"Dense_0": {"kernel": np.array([[[s.seed, s.tau or 0]] for s in specs], np.float32)}}})
     status = dict(complete=complete, env_step=100 + first_seed, total_steps=100, episodes=7 + first_seed, total_episodes=None, runs=len(specs),
                   chunks=2, elapsed_s=elapsed, compile_s=1.0, cpus=[f"cpu{first_seed}"])
     (run_dir / STATUS).write_text(json.dumps(status))
@@ -75,14 +75,14 @@ def test_merge_writes_what_one_sweep_of_all_seeds_writes(tmp_path):
     # Shards given out of order, of uneven sizes, and laid out on other devices.
     shards = [_shard(tmp_path, 2, 1, elapsed=5.0, devices=1), _shard(tmp_path, 0, 2, elapsed=20.0)]
     out = merge(tmp_path / "merged", shards, name="all", write_report=False)
-    merged = load_tables(out)
+    merged = RunDir(out).tables()
     assert merged.config == SHARD.replace(name="all", seeds=3, devices=1)  # the first shard's layout
     full = _tables(merged.config)
     for name, attr in ((EVALUATIONS, "evaluations"), (EPISODES, "episodes"), (DIAGNOSTICS, "diagnostics")):
         got, want = getattr(merged, attr), full[name]
         pd.testing.assert_frame_equal(got.drop(columns="eval_returns", errors="ignore"),
                                       want.drop(columns="eval_returns", errors="ignore"), check_dtype=False)
-    kernel = load_policies(out)["params"]["Dense_0"]["kernel"]
+    kernel = RunDir(out).policies()["params"]["Dense_0"]["kernel"]
     np.testing.assert_array_equal(kernel[:, 0], [[s.seed, s.tau or 0] for s in run_specs(merged.config)])
     status = json.loads((out / STATUS).read_text())
     assert status["complete"] and status["runs"] == 9 and status["episodes"] == 7 and status["env_step"] == 100
@@ -97,7 +97,7 @@ def test_merge_passes_empty_tables_through(tmp_path):
     for d in shards:
         frame = pd.read_parquet(d / DIAGNOSTICS)
         frame.iloc[:0].to_parquet(d / DIAGNOSTICS, index=False)
-    merged = load_tables(merge(tmp_path / "merged", shards, write_report=False))
+    merged = RunDir(merge(tmp_path / "merged", shards, write_report=False)).tables()
     assert merged.diagnostics.empty and len(merged.episodes) == 6
 
 
@@ -164,12 +164,12 @@ def test_merged_shards_equal_one_sweep_of_every_seed(tmp_path):
     for s in (0, 1):
         assert sweep_main([str(SMOKE), "--set", *one, f"first_seed={s}", "seeds=1", "--out", str(tmp_path / f"s{s}"), *QUIET]) == 0
     out = merge(tmp_path / "merged", [tmp_path / "s1", tmp_path / "s0"], name="smoke", write_report=False)
-    full, merged = load_tables(tmp_path / "full"), load_tables(out)
+    full, merged = RunDir(tmp_path / "full").tables(), RunDir(out).tables()
     assert merged.config == full.config
     for attr in ("episodes", "diagnostics"):
         pd.testing.assert_frame_equal(getattr(merged, attr), getattr(full, attr))
     pd.testing.assert_frame_equal(merged.evaluations.drop(columns="eval_returns"), full.evaluations.drop(columns="eval_returns"))
-    for a, b in zip(jax.tree.leaves(load_policies(out)), jax.tree.leaves(load_policies(tmp_path / "full")), strict=True):
+    for a, b in zip(jax.tree.leaves(RunDir(out).policies()), jax.tree.leaves(RunDir(tmp_path / "full").policies()), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
 
 

@@ -11,7 +11,14 @@ import pytest
 import scipy.stats
 
 from vbdsqn_jax import Config, report, run_experiment
-from vbdsqn_jax.rundir import load_tables, save_tables
+from vbdsqn_jax.rundir import RunDir
+
+
+def _saved(results, path):
+    """Writes `results` as the run directory `path` and returns the path."""
+    RunDir(path).save_results(results)
+    return path
+
 
 PNG = b"\x89PNG\r\n\x1a\n"
 ALL_FIGURES = {"learning_curve_episodes.png", "learning_curve_steps.png", "tau_sensitivity.png", "diagnostics.png", "training_returns.png"}
@@ -49,7 +56,7 @@ def real_run(tmp_path_factory):
         episode_slots=64, tau_sweep=(1.0,),
     )
     results = run_experiment(config, progress=False)
-    run_dir = save_tables(results, tmp_path_factory.mktemp("real") / "run")
+    run_dir = _saved(results, tmp_path_factory.mktemp("real") / "run")
     path = report.write_report(run_dir, random_episodes=5, reps=200)
     return results, run_dir, path
 
@@ -71,7 +78,7 @@ def test_real_run_writes_report_figures_and_tables(real_run):
     first = results.evaluations().query("schedule == 'episode' and episode == 0")
     first = first[first["algorithm"].ne("vbdsqn") | first["tau"].eq(5.0)]
     assert t2["mean"][1] == pytest.approx(first["eval_return"].mean())
-    loaded = load_tables(run_dir).evaluations
+    loaded = RunDir(run_dir).tables().evaluations
     expected = results.evaluations()
     pd.testing.assert_frame_equal(loaded.drop(columns="eval_returns"), expected.drop(columns="eval_returns"), check_dtype=False)
     for got, want in zip(loaded["eval_returns"], expected["eval_returns"]):
@@ -140,7 +147,7 @@ def synthetic_run(tmp_path, scores, *, points=10, schedule="episode", taus=(5.0,
                 di.append({**base, "env_step": 2000 * k, "updates": 2000, "loss": 0.1, "beta": beta, "q": float(k)})
             run += 1
     results = FakeResults(config, pd.DataFrame(ev), pd.DataFrame(ep), pd.DataFrame(di))
-    run_dir = save_tables(results, tmp_path / name)
+    run_dir = _saved(results, tmp_path / name)
     rs = np.arange(random_episodes, dtype=float) + 10.0
     random = dict(env="CartPole-v1", episodes=random_episodes, seed=0, mean=rs.mean(), std=rs.std(ddof=1), returns=rs.tolist())
     (run_dir / "random_policy.json").write_text(json.dumps(random))

@@ -1,4 +1,4 @@
-"""The run directory format: save_tables / load_tables round trip and one-sentence errors."""
+"""The run directory (`RunDir`): the tables' round trip and one-sentence errors."""
 
 from pathlib import Path
 
@@ -7,13 +7,19 @@ import pandas as pd
 import pytest
 
 from vbdsqn_jax import Config
-from vbdsqn_jax.rundir import RunDirError, load_policies, load_tables, save_tables
+from vbdsqn_jax.rundir import RunDir, RunDirError
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def _saved(results, path):
+    """Writes `results` as the run directory `path` and returns the path."""
+    RunDir(path).save_results(results)
+    return path
+
+
 class FakeResults:
-    """What save_tables reads from a `Results`: the config and three tables."""
+    """What `RunDir.save_results` reads from a `Results`: the config and three tables."""
 
     def __init__(self, config, evaluations, episodes, diagnostics):
         self.config = config
@@ -41,9 +47,9 @@ def tiny_results():
 
 def test_round_trip_keeps_config_tables_and_the_list_column(tmp_path):
     results = tiny_results()
-    run_dir = save_tables(results, tmp_path / "run")
+    run_dir = _saved(results, tmp_path / "run")
     assert sorted(p.name for p in run_dir.iterdir()) == ["config.yaml", "diagnostics.parquet", "episodes.parquet", "evaluations.parquet"]
-    t = load_tables(run_dir)
+    t = RunDir(run_dir).tables()
     assert t.config == results.config
     ev = t.evaluations
     assert list(ev.columns) == list(results.evaluations().columns)
@@ -54,7 +60,7 @@ def test_round_trip_keeps_config_tables_and_the_list_column(tmp_path):
         np.testing.assert_array_equal(got, want)
     pd.testing.assert_frame_equal(t.episodes, results.episodes(), check_dtype=False)
     pd.testing.assert_frame_equal(t.diagnostics, results.diagnostics(), check_dtype=False)
-    save_tables(results, run_dir)  # rewriting in place (the sweep does, per chunk) leaves no temporaries
+    _saved(results, run_dir)  # rewriting in place (the sweep does, per chunk) leaves no temporaries
     assert not any(p.name.startswith(".") for p in run_dir.iterdir())
 
 
@@ -67,41 +73,41 @@ def _one_sentence(err: RunDirError, *words: str) -> None:
 
 def test_missing_or_foreign_directories_raise_one_sentence(tmp_path):
     with pytest.raises(RunDirError) as e:
-        load_tables(tmp_path / "nope")
+        RunDir(tmp_path / "nope").tables()
     _one_sentence(e.value, "nope", "no such directory")
     (tmp_path / "empty").mkdir()
     with pytest.raises(RunDirError) as e:
-        load_tables(tmp_path / "empty")
+        RunDir(tmp_path / "empty").tables()
     _one_sentence(e.value, "not a run directory", "config.yaml")
     (tmp_path / "file").write_text("x")
     with pytest.raises(RunDirError) as e:
-        load_tables(tmp_path / "file")
+        RunDir(tmp_path / "file").tables()
     _one_sentence(e.value, "not a directory")
 
 
 def test_missing_damaged_or_incomplete_files_raise_one_sentence(tmp_path):
-    run_dir = save_tables(tiny_results(), tmp_path / "run")
+    run_dir = _saved(tiny_results(), tmp_path / "run")
     (run_dir / "episodes.parquet").unlink()
     with pytest.raises(RunDirError) as e:
-        load_tables(run_dir)
+        RunDir(run_dir).tables()
     _one_sentence(e.value, "missing episodes.parquet")
 
-    run_dir = save_tables(tiny_results(), tmp_path / "run2")
+    run_dir = _saved(tiny_results(), tmp_path / "run2")
     (run_dir / "evaluations.parquet").write_bytes(b"not parquet")
     with pytest.raises(RunDirError) as e:
-        load_tables(run_dir)
+        RunDir(run_dir).tables()
     _one_sentence(e.value, "evaluations.parquet", "cannot be read as Parquet")
 
-    run_dir = save_tables(tiny_results(), tmp_path / "run3")
+    run_dir = _saved(tiny_results(), tmp_path / "run3")
     tiny_results().diagnostics().drop(columns=["beta"]).to_parquet(run_dir / "diagnostics.parquet")
     with pytest.raises(RunDirError) as e:
-        load_tables(run_dir)
+        RunDir(run_dir).tables()
     _one_sentence(e.value, "diagnostics.parquet", "beta")
 
-    run_dir = save_tables(tiny_results(), tmp_path / "run4")
+    run_dir = _saved(tiny_results(), tmp_path / "run4")
     (run_dir / "config.yaml").write_text("tau: -1\n")
     with pytest.raises(RunDirError) as e:
-        load_tables(run_dir)
+        RunDir(run_dir).tables()
     _one_sentence(e.value, "config.yaml", "tau")
 
 
@@ -115,7 +121,7 @@ def test_policies_stored_by_layer_number_load_as_the_mlps_dense_layers():
     with np.load(OLD_POLICIES / "policies.npz") as data:
         assert all(k.startswith("layer") for k in data.files)  # the old naming, still committed
         kernel0 = data["layer0/kernel"]
-    params = load_policies(OLD_POLICIES)
+    params = RunDir(OLD_POLICIES).policies()
     assert sorted(params["params"]) == ["Dense_0", "Dense_1", "Dense_2"]
     np.testing.assert_array_equal(params["params"]["Dense_0"]["kernel"], kernel0)
 
@@ -144,5 +150,5 @@ def test_a_random_policy_cache_from_before_episode_cap_stays_valid_for_an_uncapp
         raise AssertionError("the committed cache should have been used")
 
     monkeypatch.setattr(vbdsqn_jax.baselines, "random_policy_returns", measure)
-    ctx = Context(load_tables(OLD_POLICIES), "std", 0.2, cached["episodes"], 100, out=tmp_path)
+    ctx = Context(RunDir(OLD_POLICIES).tables(), "std", 0.2, cached["episodes"], 100, out=tmp_path)
     assert ctx.c.episode_cap is None and random_policy(ctx)["returns"] == cached["returns"]

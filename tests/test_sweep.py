@@ -15,9 +15,9 @@ import pytest
 from vbdsqn_jax import checkpoint
 from vbdsqn_jax.config import load
 from vbdsqn_jax.devices import cpu_kind
-from vbdsqn_jax.rundir import load_tables
-from vbdsqn_jax.rundir import CHECKPOINT, STATUS
-from vbdsqn_jax.sweep import code_version, main
+from vbdsqn_jax.rundir import CHECKPOINT, STATUS, RunDir, code_version
+from vbdsqn_jax.runner import Runner
+from vbdsqn_jax.sweep import main
 
 from smoke_runs import MANY_CHUNKS, QUIET, ROOT, SMOKE, train_stopped
 
@@ -47,7 +47,7 @@ def wait_for_chunks(run_dir: Path, proc: subprocess.Popen, chunks: int, timeout:
 
 
 def assert_same_tables(dir_a: Path, dir_b: Path) -> None:
-    a, b = load_tables(dir_a), load_tables(dir_b)
+    a, b = RunDir(dir_a).tables(), RunDir(dir_b).tables()
     assert a.config == b.config.replace(name=a.config.name)
     for name in ("evaluations", "episodes", "diagnostics"):
         pd.testing.assert_frame_equal(getattr(a, name), getattr(b, name), check_exact=True, obj=name)
@@ -70,7 +70,7 @@ def test_smoke_end_to_end_through_the_cli(tmp_path):
     assert status(run_dir)["code"] == [code_version()] and code_version().startswith("vbdsqn-jax ")
     assert f"# code: {code_version()}" in (run_dir / "config.yaml").read_text()
     assert "- **Machine**: " in (run_dir / "report.md").read_text()
-    tables = load_tables(run_dir)
+    tables = RunDir(run_dir).tables()
     evaluations, episodes = tables.evaluations, tables.episodes
     runs = 3 * 2 + 2  # dqn, dsn, vbdsqn at τ = 5 × 2 seeds, + vbdsqn at τ = 1 × 2 seeds
     assert evaluations.run.nunique() == runs
@@ -127,8 +127,8 @@ def test_ctrl_c_saves_and_exits_cleanly(tmp_path, reference, monkeypatch, capsys
     run_dir = tmp_path / "interrupted"
     save = checkpoint.save
 
-    def save_then_interrupt(path, runner):
-        save(path, runner)
+    def save_then_interrupt(path, **saved):
+        save(path, **saved)
         os.kill(os.getpid(), signal.SIGINT)  # handled here, between two Python bytecodes
 
     monkeypatch.setattr(checkpoint, "save", save_then_interrupt)
@@ -175,7 +175,7 @@ def test_force_overwrites(tmp_path):
 def test_checkpoint_write_is_atomic(tmp_path, reference, monkeypatch):
     config = load(reference / "config.yaml")
     path = reference / CHECKPOINT
-    runner = checkpoint.restore(path, config)
+    runner = Runner.restore(path, config)
     before = path.read_bytes()
 
     def crash(file, **arrays):
@@ -184,16 +184,16 @@ def test_checkpoint_write_is_atomic(tmp_path, reference, monkeypatch):
 
     monkeypatch.setattr(np, "savez", crash)
     with pytest.raises(OSError):
-        checkpoint.save(path, runner)
+        checkpoint.save(path, state=runner.state, records=runner.records, config=config, env_steps=runner.env_steps)
     assert path.read_bytes() == before
     monkeypatch.undo()
-    checkpoint.restore(path, config)  # still loads
+    Runner.restore(path, config)  # still loads
 
 
 def test_checkpoint_from_another_config_is_refused(reference, tmp_path, capsys):
     other = load(reference / "config.yaml").replace(hidden=(8,))
     with pytest.raises(checkpoint.CheckpointError, match="does not match"):
-        checkpoint.restore(reference / CHECKPOINT, other)
+        Runner.restore(reference / CHECKPOINT, other)
 
 
 def test_a_diverging_run_is_named_and_marked_in_the_report(tmp_path, capsys):
@@ -211,9 +211,8 @@ def test_a_diverging_run_is_named_and_marked_in_the_report(tmp_path, capsys):
 
 def test_a_learning_run_is_not_flagged(reference):
     from vbdsqn_jax import divergence
-    from vbdsqn_jax.rundir import load_tables
 
-    t = load_tables(reference)
+    t = RunDir(reference).tables()
     assert divergence.diverged(t.diagnostics, t.config).empty
     assert divergence.q_bound(t.config) == pytest.approx(1000.0)
 
@@ -238,14 +237,14 @@ def test_dry_run_trains_nothing(tmp_path, capsys):
 
 
 def test_dry_run_does_not_time_an_experiment_that_would_not_fit(capsys, monkeypatch):
-    from vbdsqn_jax import sweep
+    from vbdsqn_jax import plan
 
-    monkeypatch.setattr(sweep, "machine_memory", lambda: 1_000)  # 1 kB: even smoke's state does not fit
+    monkeypatch.setattr(plan, "machine_memory", lambda: 1_000)  # 1 kB: even smoke's state does not fit
 
     def build(*args, **kwargs):
         raise AssertionError("timing would build the state")
 
-    monkeypatch.setattr(sweep, "estimate_time", build)
+    monkeypatch.setattr(plan, "estimate_time", build)
     assert main([str(SMOKE), "--dry-run"]) == 0
     out = capsys.readouterr().out
     assert "time: not timed, since the state would take more than 75% of this machine's memory" in out
@@ -253,7 +252,7 @@ def test_dry_run_does_not_time_an_experiment_that_would_not_fit(capsys, monkeypa
 
 def test_time_estimate_times_the_programs_own_steps_and_scales_them_to_the_budget():
     from vbdsqn_jax.experiment import Experiment
-    from vbdsqn_jax.runner import estimate_time
+    from vbdsqn_jax.plan import estimate_time
 
     config = load(SMOKE, ["total_steps=1000000", "chunk_steps=150"])
     t = estimate_time(Experiment(config), steps=500)

@@ -28,7 +28,8 @@ import pandas as pd
 import pytest
 
 from vbdsqn_jax import report
-from vbdsqn_jax.rundir import CHECKPOINT, EXIT_WRITE_FAILED, LOCK, POLICIES, RANDOM_CACHE, STATUS, TABLE_FILES
+from vbdsqn_jax.files import EXIT_WRITE_FAILED
+from vbdsqn_jax.rundir import CHECKPOINT, LOCK, POLICIES, RANDOM_CACHE, STATUS, TABLE_FILES
 
 from smoke_runs import SMOKE
 from test_failure_modes import run_cli
@@ -247,9 +248,9 @@ def test_resume_names_the_keys_that_differ_from_the_checkpoint(stopped, tmp_path
 
 
 def test_a_sweep_that_cannot_fit_on_the_disk_is_refused_before_it_trains(tmp_path, capsys, monkeypatch):
-    import vbdsqn_jax.sweep as sweep
+    from vbdsqn_jax import plan
 
-    monkeypatch.setattr(sweep, "free_disk", lambda path: 100_000)
+    monkeypatch.setattr(plan, "free_disk", lambda path: 100_000)
     out = tmp_path / "run"
     code, err = run_cli([SMOKE, "--out", out], capsys)
     assert code == 2 and "Traceback" not in err

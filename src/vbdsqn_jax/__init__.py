@@ -5,7 +5,8 @@ Loss functions (rlax style, one transition each; batch with `jax.vmap`):
 `mixed_td_error`, `adaptive_td_error` (the one the trainer vmaps: any algorithm of
 the family, β from a rule of `BETA_RULES`), and `mse_loss`.
 
-Training: `Config` → `run_experiment(config)` → `Results` (arrays and DataFrames).
+Training: `Config` → `run_experiment(config)` → `Results` (arrays and DataFrames);
+`RunDir(path)` reads and writes a run directory (the sweep's output).
 On a multi-core CPU call `use_cpu_cores()` right after import, before JAX runs
 anything, so the runs of an experiment are spread over the cores; on CPU,
 `use_unrolled_threefry()` makes the PRNG faster for every program of the process
@@ -29,6 +30,7 @@ from vbdsqn_jax.losses import (
 )
 from vbdsqn_jax.results import Results
 from vbdsqn_jax.runner import Runner, run_experiment
+from vbdsqn_jax.rundir import RunDir
 
 __version__ = "0.1.0"
 
@@ -39,6 +41,7 @@ __all__ = [
     "ConfigError",
     "Experiment",
     "Results",
+    "RunDir",
     "Runner",
     "TargetCoefficients",
     "adaptive_td_error",

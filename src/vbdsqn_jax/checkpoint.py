@@ -14,6 +14,7 @@ from __future__ import annotations
 import os
 import zipfile
 from pathlib import Path
+from typing import TYPE_CHECKING, NamedTuple
 
 import yaml
 
@@ -22,10 +23,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from vbdsqn_jax.config import Config
+from vbdsqn_jax.files import atomic_savez
 from vbdsqn_jax.results import Records
-from vbdsqn_jax.rundir import atomic_savez
-from vbdsqn_jax.runner import Runner
-from vbdsqn_jax.experiment import Experiment
+from vbdsqn_jax.state import TrainState
+
+if TYPE_CHECKING:  # restoring takes the experiment's template; this module builds none
+    from vbdsqn_jax.experiment import Experiment
 
 FORMAT_VERSION = 1
 
@@ -62,19 +65,34 @@ def _local(x) -> np.ndarray:
     return np.concatenate([np.asarray(sh.data) for sh in shards])
 
 
-def save(path: str | Path, runner: Runner) -> None:
-    """Writes the runner's state and records to `path` atomically. With several
-    processes each writes its own file, holding the runs of its devices."""
+class Restored(NamedTuple):
+    """What a restore gives: the state (placed for the experiment's devices), the
+    records gathered so far, the file they came from, and a sentence when that was a
+    fallback (None otherwise)."""
+
+    state: TrainState
+    records: Records
+    path: Path
+    note: str | None = None
+
+
+def save(path: str | Path, *, state: TrainState, records: Records, config: Config, env_steps: np.ndarray) -> None:
+    """Writes `state` and `records` to `path` atomically. With several processes each
+    writes its own file, holding the runs of its devices.
+
+    env_steps: [run] env steps done by each (real) run, read once per chunk by the
+    runner (it gathers across processes).
+    """
     path = Path(path)
-    leaves = jax.tree.leaves(runner.state)
+    leaves = jax.tree.leaves(state)
     arrays = {f"state/{i:05d}": _local(x) for i, x in enumerate(leaves)}
-    for name, value in runner.records.to_dict().items():
+    for name, value in records.to_dict().items():
         arrays[f"records/{name}"] = value
     arrays["meta/format"] = np.asarray(FORMAT_VERSION)
-    arrays["meta/env_step"] = np.asarray(runner.env_step)
+    arrays["meta/env_step"] = np.asarray(int(np.min(env_steps)))
     # Env steps of all runs together: the same in every process's file at the same chunk.
-    arrays["meta/progress"] = np.asarray(int(runner.env_steps.sum()), np.int64)
-    arrays["meta/config"] = np.asarray(yaml.safe_dump(runner.config.to_dict(), sort_keys=False))
+    arrays["meta/progress"] = np.asarray(int(np.sum(env_steps)), np.int64)
+    arrays["meta/config"] = np.asarray(yaml.safe_dump(config.to_dict(), sort_keys=False))
     atomic_savez(path, arrays, durable=True, previous=previous(path))
 
 
@@ -139,17 +157,16 @@ def _mismatch(path: Path, arrays: dict[str, np.ndarray], config: Config) -> Chec
                            f"{'; '.join(differences)}; undo the edit of config.yaml, or start a new run")
 
 
-def restore(path: str | Path, config: Config) -> Runner:
-    """A Runner for `config` continuing from the checkpoint at `path` (with
-    `jax.distributed`, this process's file)."""
+def restore(path: str | Path, experiment: "Experiment") -> tuple[TrainState, Records]:
+    """The state and records of the checkpoint at `path` (with `jax.distributed`,
+    this process's file), rebuilt on `experiment`'s template and placed for its
+    devices; a checkpoint of another config is refused (CheckpointError)."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"{path}: no checkpoint file.")
     arrays = _read(path)
-
-    experiment = Experiment(config)
-    template = experiment.state_shapes()
-    template_leaves, treedef = jax.tree.flatten(template)
+    config = experiment.config
+    template_leaves, treedef = jax.tree.flatten(experiment.state_shapes())
     stored = sorted(k for k in arrays if k.startswith("state/"))
     if len(stored) != len(template_leaves):
         raise _mismatch(path, arrays, config)
@@ -171,30 +188,63 @@ def restore(path: str | Path, config: Config) -> Runner:
         leaves.append(jax.random.wrap_key_data(leaf) if _is_key(spec) else leaf)
     state = experiment.place(jax.tree.unflatten(treedef, leaves))
     records = Records.from_dict({k.split("/", 1)[1]: v for k, v in arrays.items() if k.startswith("records/")})
-    return Runner(config, state=state, records=records, experiment=experiment)
+    return state, records
 
 
-def restore_latest(path: str | Path, config: Config) -> tuple[Runner, Path, str | None]:
+def restore_latest(path: str | Path, experiment: "Experiment") -> Restored:
     """Restores from `path`, or from the previous checkpoint if `path` cannot be read.
 
-    Returns (runner, the file used, a sentence about the fallback or None). Raises
-    CheckpointError when neither file gives a checkpoint of this config.
+    Raises CheckpointError when neither file gives a checkpoint of this experiment.
     """
     path = Path(path)
     prev = previous(path)
     if not path.is_file() and prev.is_file():  # a save that failed between its two renames
         note = f"{path.name} is missing; continuing from the previous checkpoint, {prev.name}, one chunk earlier."
-        return restore(prev, config), prev, note
+        return Restored(*restore(prev, experiment), prev, note)
     try:
-        return restore(path, config), path, None
+        return Restored(*restore(path, experiment), path)
     except CorruptCheckpoint as err:
         if not prev.is_file():
             raise CheckpointError(f"{path}: the checkpoint cannot be read ({err.reason}) and there is no "
                                   "previous one to fall back to; rerun with --force to start the run over.") from None
-        runner = restore(prev, config)
+        restored = restore(prev, experiment)
         # Set the damaged file aside, so the next save does not keep it as "previous".
         aside = path.with_name(f"{path.stem}.corrupt{path.suffix}")
         os.replace(path, aside)
         note = (f"{path.name} cannot be read ({err.reason}) and was moved to {aside.name}; continuing from "
                 f"the previous checkpoint, {prev.name}, one chunk earlier.")
-        return runner, prev, note
+        return Restored(*restored, prev, note)
+
+
+def restore_common(path: str | Path, experiment: "Experiment") -> Restored:
+    """With several processes, every process restores the same chunk: a process killed
+    while the others were writing a newer checkpoint leaves them one chunk ahead, and
+    they go back to their previous checkpoint. Every process must call it together."""
+    from jax.experimental import multihost_utils
+
+    path = Path(path)
+    files = {p: progress(p) for p in (path, previous(path))}
+    latest = files[path] if files[path] is not None else files[previous(path)]
+    everyone = multihost_utils.process_allgather(np.asarray(-1 if latest is None else latest, np.int64))
+    common = int(np.min(everyone))
+    chosen = [p for p, at in files.items() if at == common]
+    if common < 0 or not chosen:
+        raise CheckpointError(f"the processes' checkpoints in {path.parent} are not at a common chunk "
+                              f"(env steps {sorted(set(everyone.tolist()))}); rerun with --force to start over")
+    note = None if chosen[0] == path else f"{path.name} was ahead of another process's; continuing from {chosen[0].name}"
+    return Restored(*restore(chosen[0], experiment), chosen[0], note)
+
+
+def trained_config(path: str | Path) -> dict:
+    """The config the latest readable checkpoint at `path` (or its fallback) was
+    written with; {} when neither says (the restore that follows reports a damaged
+    pair)."""
+    path = Path(path)
+    for candidate in (path, previous(path)):
+        try:
+            saved = saved_config(candidate) if candidate.is_file() else None
+        except CheckpointError:
+            continue
+        if saved is not None:
+            return saved
+    return {}

@@ -476,3 +476,34 @@ def load(path: str | Path, overrides: Sequence[str] = ()) -> Config:
     if overrides:
         config = from_dict(parse_overrides(overrides), "--set", base=config)
     return config
+
+
+def keys_table() -> str:
+    """Every config key, its default and its meaning, as a plain-text table
+    (`python -m vbdsqn_jax.sweep --keys`)."""
+    from tabulate import tabulate
+
+    defaults = Config().to_dict()
+    rows = [(k, yaml.safe_dump(defaults[k], default_flow_style=True).strip().removesuffix("...").strip(), KEY_HELP[k])
+            for k in FIELDS]
+    return tabulate(rows, headers=["key", "default", "meaning"])
+
+
+def with_backend(config: Config, trained: dict | None = None) -> Config:
+    """The config with `backend` resolved to the one the run uses (native or jax), so
+    config.yaml, the checkpoint and the report record it. `trained`: the config a
+    resumed run's checkpoint was written with; the run continues on its backend.
+    Raises ConfigError, one sentence, for a backend the env or the machine lacks."""
+    want = config.backend
+    if trained is not None:
+        # Checkpoints from before the native step have no backend: they ran the JAX port.
+        was = trained.get("backend", "jax")
+        if want == "auto":
+            want = was
+        elif want != was:
+            raise ConfigError(f"this run was trained with the {was} backend and its config.yaml now asks for {want}; "
+                              f"a run resumes only on the backend it started with ({was})")
+    try:
+        return config.replace(backend=envs.resolve_backend(config.env, want))
+    except ValueError as err:
+        raise ConfigError(str(err)) from None

@@ -95,6 +95,53 @@ def with_devices(config):
     return config if config.devices else config.replace(devices=count)
 
 
+def start_distributed(config):
+    """Starts JAX's distributed runtime (before JAX runs anything) for a `Config` and
+    returns (the config with the global device count recorded: `devices` devices over
+    all processes, one per process by default; this process's index; the process
+    count). Raises DeviceError, one sentence, when the runtime cannot start or the
+    processes cannot share `devices` evenly."""
+    hint = int(os.environ.get("JAX_NUM_PROCESSES") or os.environ.get("SLURM_NTASKS")
+               or os.environ.get("OMPI_COMM_WORLD_SIZE") or 1)
+    local = max(1, config.devices // hint) if config.devices else 1
+    jax.config.update("jax_num_cpu_devices", local)  # CPU only; a GPU process keeps its GPUs
+    kwargs = {k: int(os.environ[v]) for k, v in (("num_processes", "JAX_NUM_PROCESSES"), ("process_id", "JAX_PROCESS_ID"))
+              if os.environ.get(v)}
+    try:
+        jax.distributed.initialize(**kwargs)  # JAX reads JAX_COORDINATOR_ADDRESS, detects SLURM / Open MPI
+    except (ValueError, RuntimeError) as err:
+        raise DeviceError(f"--distributed could not start JAX's distributed runtime ({err}); set "
+                          "JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES and JAX_PROCESS_ID, or run under SLURM or Open MPI") from None
+    index, count = jax.process_index(), jax.process_count()
+    if config.devices and config.devices % count:
+        raise DeviceError(f"`devices` is {config.devices}, which {count} processes cannot share evenly; "
+                          "set it to a multiple of the process count")
+    return (config if config.devices else config.replace(devices=len(jax.devices()))), index, count
+
+
+def barrier(name: str) -> None:
+    """Waits until every process of a `jax.distributed` run reaches `name` (nothing
+    to wait for in a single process)."""
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices(name)
+
+
+def enable_compilation_cache() -> None:
+    """Keeps compiled programs on disk, so a resumed or repeated run skips compiling.
+
+    JAX's own JAX_COMPILATION_CACHE_DIR wins; otherwise ~/.cache/vbdsqn_jax/xla.
+    """
+    if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        return
+    from pathlib import Path
+
+    root = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    jax.config.update("jax_compilation_cache_dir", str(root / "vbdsqn_jax" / "xla"))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
 def resolve_devices(requested: int) -> int:
     """Devices to split the runs axis over: `requested`, or every device for 0 (with
     `jax.distributed`, the devices of every process)."""

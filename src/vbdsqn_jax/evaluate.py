@@ -32,10 +32,10 @@ from tabulate import tabulate
 from vbdsqn_jax import envs
 from vbdsqn_jax.checkpoint import CheckpointError
 from vbdsqn_jax.cli import EXIT_USAGE, UsageError
-from vbdsqn_jax.config import ALGORITHMS, Config, ConfigError, load
+from vbdsqn_jax.config import ALGORITHMS, Config, ConfigError
 from vbdsqn_jax.devices import TRAINER_COMPILER_OPTIONS, with_devices
-from vbdsqn_jax.rundir import (CHECKPOINT, CONFIG, EXIT_WRITE_FAILED, RESCORED, RunDirError, WriteError, atomic_write,
-                               load_policies, make_dirs, writable)
+from vbdsqn_jax.files import EXIT_WRITE_FAILED, WriteError, atomic_write, make_dirs, writable
+from vbdsqn_jax.rundir import CONFIG, RESCORED, RunDir, RunDirError
 from vbdsqn_jax.runs import make_hparams, run_specs
 from vbdsqn_jax.schedule import EVAL_FINAL, EvalSlots
 from vbdsqn_jax.train import Program, Static, run_keys
@@ -48,7 +48,7 @@ def _program(config: Config, episodes: int) -> Program:
 def jax_returns(config: Config, params, episodes: int, seed: int | None = None) -> np.ndarray:
     """Returns f32 [run, episodes] of the runs' policies in our JAX environment.
 
-    params: the runs' Q-network parameters (leaves [run, ...], as `load_policies`).
+    params: the runs' Q-network parameters (leaves [run, ...], as `RunDir.policies` reads them).
     The episodes are played by the trainer's own evaluation (`Program.evaluate`, one
     snapshot per run taken at the final env step) with each run's evaluation policy.
     With `seed` None they use each run's own evaluation keys, so with `episodes`
@@ -113,16 +113,17 @@ def gymnasium_returns(config: Config, params, episodes: int, seed: int = 0) -> n
     return out
 
 
-def _policies(run_dir: Path, config: Config):
-    params = load_policies(run_dir)
+def _policies(run_dir: RunDir, config: Config):
+    """The final networks of a finished run, or of an unfinished one its checkpoint's."""
+    params = run_dir.policies()
     if params is not None:
         return params
-    ckpt = run_dir / CHECKPOINT
-    if not ckpt.is_file():
+    if not run_dir.checkpoint_file.is_file():
         raise UsageError(f"{run_dir} has neither policies.npz nor checkpoint.npz, so there are no networks to score")
-    from vbdsqn_jax import checkpoint
+    from vbdsqn_jax.runner import Runner
 
-    return checkpoint.restore(ckpt, with_devices(config)).final_params()
+    # Read only: no fallback to the previous checkpoint, which would move files aside.
+    return Runner.restore(run_dir.checkpoint_file, with_devices(config)).final_params()
 
 
 def rescore(run_dir: Path, episodes: int | None, gymnasium: bool, seed: int | None = None) -> pd.DataFrame:
@@ -130,9 +131,8 @@ def rescore(run_dir: Path, episodes: int | None, gymnasium: bool, seed: int | No
 
     episodes None: the run's eval_episodes. seed None: the JAX side plays each run's
     own evaluation episodes (`jax_returns`) and gymnasium's are seeded from 0."""
-    if not (run_dir / CONFIG).is_file():
-        raise UsageError(f"{run_dir} is not a run directory (it has no {CONFIG})")
-    config = load(run_dir / CONFIG)
+    run_dir = RunDir(run_dir)
+    config = run_dir.config()
     try:
         envs.resolve_backend(config.env, config.backend)
     except ValueError as err:

@@ -23,8 +23,6 @@ directory (`python -m vbdsqn_jax.evaluate OUT --gymnasium`).
 from __future__ import annotations
 
 import argparse
-import fcntl
-import json
 import os
 import shutil
 import sys
@@ -35,10 +33,9 @@ import numpy as np
 import pandas as pd
 
 from vbdsqn_jax.cli import EXIT_USAGE
-from vbdsqn_jax.config import Config, load
-from vbdsqn_jax.rundir import (EXIT_WRITE_FAILED, CONFIG, DIAGNOSTICS, EPISODES, EVALUATIONS, LOCK, POLICIES, STATUS,
-                               RunDirError, RunTables, WriteError, atomic_write, load_policies, load_tables, read_status, save_frames,
-                               save_policies)
+from vbdsqn_jax.config import Config
+from vbdsqn_jax.files import EXIT_WRITE_FAILED, WriteError
+from vbdsqn_jax.rundir import DIAGNOSTICS, EPISODES, EVALUATIONS, POLICIES, STATUS, RunDir, RunDirError, RunTables
 from vbdsqn_jax.runs import run_specs
 
 # Keys that may differ between shards: which seeds a shard holds and how many devices
@@ -110,7 +107,7 @@ def _merge_policies(shards: Sequence[Path], places: Sequence[np.ndarray], runs: 
     """The params pytree of every merged run (leaves [runs, ...])."""
     import jax
 
-    trees = [load_policies(d) for d in shards]
+    trees = [RunDir(d).policies() for d in shards]
     missing = [str(d) for d, t in zip(shards, trees) if t is None]
     if missing:
         raise RunDirError(f"{missing[0]} has no {POLICIES}; merge finished shards only.")
@@ -172,12 +169,12 @@ def merge(out: str | Path, shards: Sequence[str | Path], *, name: str | None = N
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         if not force:
             raise RunDirError(f"{out} already exists; use --force to overwrite it.")
-        if not (out.is_dir() and (out / CONFIG).is_file() and read_status(out).get("complete")):
+        if not (out.is_dir() and RunDir(out).is_run_dir() and RunDir(out).status().get("complete")):
             raise RunDirError(f"{out} is not a finished run directory; --force overwrites only a finished run directory.")
-        if _in_use(out):
+        if RunDir(out).in_use():
             raise RunDirError(f"{out} is in use by a sweep; wait for it to end or stop it first.")
-    tables: list[RunTables] = [load_tables(d) for d in shards]
-    statuses = [read_status(d) for d in shards]
+    tables: list[RunTables] = [RunDir(d).tables() for d in shards]
+    statuses = [RunDir(d).status() for d in shards]
     for d, s in zip(shards, statuses):
         if not s.get("complete"):
             raise RunDirError(f"{d} has not finished training (its {STATUS} does not say complete); "
@@ -193,10 +190,10 @@ def merge(out: str | Path, shards: Sequence[str | Path], *, name: str | None = N
     try:
         shard_list = ", ".join(f"{d.name} (seed{'s' if t.config.seeds > 1 else ''} {t.config.seed_span})"
                                for d, t in zip(shards, tables))
-        save_frames(tmp, merged, frames, header=f"# merged from seed shards: {shard_list}\n")
-        save_policies(tmp, params)
-        status = _merged_status(shards, [t.config for t in tables], statuses, merged)
-        atomic_write(tmp / STATUS, lambda p: p.write_text(json.dumps(status, indent=2) + "\n"))
+        written = RunDir(tmp)
+        written.save_frames(merged, frames, header=f"# merged from seed shards: {shard_list}\n")
+        written.save_policies(params)
+        written.write_status(_merged_status(shards, [t.config for t in tables], statuses, merged))
         # The old OUT is renamed aside, not deleted, until the new one is in place.
         aside = out.with_name(f".{out.name}.replaced-{os.getpid()}")
         if out.exists():
@@ -225,19 +222,6 @@ def merge(out: str | Path, shards: Sequence[str | Path], *, name: str | None = N
     return out
 
 
-def _in_use(run_dir: Path) -> bool:
-    """Whether a live process holds one of the run directory's sweep locks (`.lock`,
-    `.lock.p{i}`); a lock file a finished sweep left behind is free."""
-    for path in run_dir.glob(LOCK + "*"):
-        with open(path, "a+") as handle:
-            try:
-                fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except OSError:
-                return True
-            fcntl.flock(handle, fcntl.LOCK_UN)
-    return False
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m vbdsqn_jax.merge",
                                      description="Join finished seed shards (the same config with other first_seed/seeds) "
@@ -256,7 +240,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except WriteError as err:
         print(f"error: {err}", file=sys.stderr)
         return EXIT_WRITE_FAILED
-    status, merged = read_status(out), load(out / CONFIG)
+    status, merged = RunDir(out).status(), RunDir(out).config()
     print(f"{out}: {status['runs']} runs, seeds {merged.seed_span}, from {len(args.shards)} shard{'s' if len(args.shards) > 1 else ''}; "
           f"re-score its final networks with `python -m vbdsqn_jax.evaluate {out} --gymnasium`")
     return 0

@@ -1,38 +1,54 @@
-"""The run directory: the one place that knows its file names and formats.
+"""The run directory: the one place that knows its files, their formats and who may
+write them.
 
 A run directory holds
 
-    config.yaml            the resolved config (`Config.to_dict()`)
+    config.yaml            the resolved config (`Config.to_dict()`), headed by the CPU
+                           kind and the code it was started with
     evaluations.parquet    `Results.evaluations()`; `eval_returns` is a list column
     episodes.parquet       `Results.episodes()`
     diagnostics.parquet    `Results.diagnostics()`
+    policies.npz           the final Q-network of every run
+    status.json            progress, wall time, the CPU kinds and code versions
+    checkpoint.npz         the full training state (while training; with several
+                           processes one `checkpoint.p{i}.npz` each)
+    .lock                  the OS lock of the sweep writing it (`.lock.p{i}`)
 
 and, once `vbdsqn_jax.report` has read it, `report.md`, `figures/`, `tables/` and
 `random_policy.json` (the cached random-policy baseline).
 
-`save_tables` writes each file to a temporary name and renames it, so a crash
-mid-write leaves the previous file intact (the sweep calls it after every chunk).
+`RunDir` is the directory as an object: its paths, its lock, its status, its tables,
+its policies and its checkpoint, for the process of a `Layout` that writes it. Every
+file goes through `files.atomic_write`, so a crash mid-write leaves the previous one
+intact.
 """
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
-import errno
+import fcntl
+import functools
 import json
 import os
-import secrets
 import shutil
+import subprocess
+from importlib import metadata
 from pathlib import Path
-from typing import Any, Callable
+from typing import IO, TYPE_CHECKING, Any
 
 import numpy as np
 import pandas as pd
 import yaml
 from flax import traverse_util
 
+from vbdsqn_jax import checkpoint
 from vbdsqn_jax import config as config_lib
 from vbdsqn_jax.config import Config, ConfigError
+from vbdsqn_jax.devices import cpu_kind
+from vbdsqn_jax.files import atomic_savez, atomic_write
+
+if TYPE_CHECKING:
+    from vbdsqn_jax.results import Records
 
 CONFIG = "config.yaml"
 EVALUATIONS = "evaluations.parquet"
@@ -60,83 +76,66 @@ COLUMNS = {
 
 
 class RunDirError(ValueError):
-    """A run directory cannot be read; the message is one sentence naming the path."""
+    """A run directory cannot be read, created or locked; the message is one sentence
+    naming the path."""
 
 
-# sysexits.h's EX_IOERR: what the command-line tools exit with when a write fails.
-EXIT_WRITE_FAILED = 74
+@dataclasses.dataclass(frozen=True)
+class Layout:
+    """Which process this is and the run-directory files it owns: a single process
+    owns checkpoint.npz and .lock, process i of several checkpoint.p{i}.npz and
+    .lock.p{i}; process 0 writes everything else."""
 
+    index: int = 0
+    count: int = 1
 
-class WriteError(OSError):
-    """A file could not be written (full disk, quota, file-size limit, no permission).
-
-    Raised by `atomic_write` after removing its temporary file, so the previous file
-    at `path` is untouched. The message is one sentence naming the file and the reason.
-    """
-
-    def __init__(self, path: Path, reason: str, code: int | None = None):
-        self.path, self.reason, self.code = Path(path), reason, code
-        super().__init__(f"cannot write {path} ({reason})")
-
-    @classmethod
-    def of(cls, path: Path, err: OSError) -> "WriteError":
-        """The WriteError of writing `path` that failed with `err`, its reason and number."""
-        code = getattr(err, "errno", None)
-        return cls(path, _reason(err), code if isinstance(code, int) else None)
+    def _name(self, name: str) -> str:
+        if self.count == 1:
+            return name
+        stem, dot, ext = name.partition(".") if not name.startswith(".") else (name, "", "")
+        return f"{stem}.p{self.index}{dot}{ext}"
 
     @property
-    def remedy(self) -> str:
-        """What lets the write succeed next time: room, or permission."""
-        if self.code in (errno.EACCES, errno.EPERM, errno.EROFS):
-            return f"make {self.path.parent} writable (or copy the run directory somewhere writable)"
-        return "free space"
+    def checkpoint(self) -> str:
+        return self._name(CHECKPOINT)
+
+    @property
+    def lock(self) -> str:
+        return self._name(LOCK)
+
+    @property
+    def writes_results(self) -> bool:
+        """Whether this process writes the shared files (config, tables, status)."""
+        return self.index == 0
 
 
-def _reason(err: BaseException) -> str:
-    """"File too large", "No space left on device": the OS's words for the error
-    number where there is one (pyarrow wraps them in its own), else the first line."""
-    code = getattr(err, "errno", None)
-    if isinstance(code, int) and code > 0:
-        return os.strerror(code)
-    text = str(err).strip()
-    return getattr(err, "strerror", None) or (text.splitlines()[0] if text else type(err).__name__)
+SINGLE = Layout()
 
 
-def _existing(path: str | Path) -> Path | None:
-    """`path`, or the nearest parent of it that exists (where it would be created);
-    None when a parent cannot be searched."""
-    path = Path(path).absolute()
+@functools.lru_cache(maxsize=1)
+def code_version() -> str:
+    """The code that trains: "vbdsqn-jax 0.1.0, git 04729a3" (with ", local changes"
+    when the checkout differs from that commit), or the version alone outside a git
+    checkout."""
     try:
-        while not path.exists() and path != path.parent:
-            path = path.parent
-    except OSError:
-        return None
-    return path
+        version = metadata.version("vbdsqn-jax")
+    except metadata.PackageNotFoundError:  # run from a source tree that was never installed
+        version = "unknown version"
+    here = Path(__file__).resolve().parent
 
+    def git(*args: str) -> str | None:
+        try:
+            p = subprocess.run(["git", "-C", str(here), *args], capture_output=True, text=True, timeout=10)
+        except (OSError, subprocess.SubprocessError):
+            return None
+        return p.stdout.strip() if p.returncode == 0 else None
 
-def writable(directory: str | Path) -> bool:
-    """Whether files can be created in `directory` (or in the nearest existing parent
-    it would be created in)."""
-    existing = _existing(directory)
-    return existing is not None and os.access(existing, os.W_OK | os.X_OK)
-
-
-def free_disk(path: str | Path) -> int | None:
-    """Free bytes on the file system `path` is (or would be created) on; None if unknown."""
-    existing = _existing(path)
-    try:
-        return None if existing is None else shutil.disk_usage(existing).free
-    except OSError:
-        return None
-
-
-def make_dirs(directory: Path) -> Path:
-    """Creates `directory` and its parents; a refusal is a WriteError naming it."""
-    try:
-        directory.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise WriteError.of(directory, err) from None
-    return directory
+    top = git("rev-parse", "--show-toplevel")
+    commit = git("rev-parse", "--short", "HEAD") if top and Path(top).resolve() == here.parent.parent else None
+    if not commit:  # not this project's own checkout (an installed copy inside another repository, say)
+        return f"vbdsqn-jax {version}"
+    dirty = git("status", "--porcelain", "--untracked-files=no", "--", str(here.parent.parent / "src"))
+    return f"vbdsqn-jax {version}, git {commit}" + (", local changes" if dirty else "")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -150,66 +149,6 @@ class RunTables:
     diagnostics: pd.DataFrame
 
 
-def atomic_write(path: Path, write: Callable[[Path], object], *, durable: bool = False,
-                 previous: Path | None = None) -> None:
-    """Calls `write(tmp)` on a temporary name beside `path`, then renames it over
-    `path`: a crash mid-write leaves the previous file intact. The one atomic write of
-    the project's files.
-
-    durable: fsync the file and its directory (checkpoints). previous: where the old
-    file is moved first, so a file damaged later still has its predecessor.
-
-    Raises WriteError when the file system refuses the write; the temporary file is
-    removed and `path` keeps its previous content.
-    """
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}")
-    moved = False
-    try:
-        write(tmp)
-        if durable:
-            with open(tmp, "rb+") as f:
-                os.fsync(f.fileno())
-        if previous is not None and path.exists():
-            os.replace(path, previous)
-            moved = True
-        os.replace(tmp, path)
-    except OSError as err:  # pyarrow's and matplotlib's write errors are OSErrors too
-        if moved and not path.exists():  # put the old file back where it was
-            with contextlib.suppress(OSError):
-                os.replace(previous, path)
-        raise WriteError.of(path, err) from None
-    finally:
-        with contextlib.suppress(OSError):
-            tmp.unlink(missing_ok=True)
-    if durable:
-        _fsync_dir(path.parent)
-
-
-def atomic_savez(path: Path, arrays: dict[str, np.ndarray], *, durable: bool = False,
-                 previous: Path | None = None) -> None:
-    """`np.savez` of `arrays` to exactly `path` through `atomic_write` (same options)."""
-
-    def write(tmp: Path) -> None:
-        with open(tmp, "wb") as f:  # a file object: np.savez would append ".npz" to the name
-            np.savez(f, **arrays)
-
-    atomic_write(path, write, durable=durable, previous=previous)
-
-
-def _fsync_dir(directory: Path) -> None:
-    try:
-        fd = os.open(directory, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
 def _to_arrow_ready(frame: pd.DataFrame) -> pd.DataFrame:
     frame = frame.copy()
     if "eval_returns" in frame:
@@ -217,104 +156,261 @@ def _to_arrow_ready(frame: pd.DataFrame) -> pd.DataFrame:
     return frame
 
 
-def save_tables(results, run_dir: str | Path) -> Path:
-    """Writes `results` (a `vbdsqn_jax.Results`) as a run directory; returns its path.
-
-    Creates the directory if needed and replaces the four files atomically.
-    """
-    return save_frames(run_dir, results.config, {EVALUATIONS: results.evaluations(), EPISODES: results.episodes(),
-                                                 DIAGNOSTICS: results.diagnostics()})
+def _header(text: str) -> str:
+    """The leading comment lines of a config.yaml's text."""
+    lines = text.splitlines(keepends=True)
+    return "".join(lines[: next((i for i, ln in enumerate(lines) if not ln.startswith("#")), len(lines))])
 
 
-def save_frames(run_dir: str | Path, config: Config, frames: dict[str, pd.DataFrame], header: str = "") -> Path:
-    """Writes config.yaml and the three tables (`frames`, keyed by file name, with
-    the columns of COLUMNS) atomically; returns the directory's path.
-
-    header: comment lines to head config.yaml with; by default the ones it already
-    has are kept (the CPU kind the sweep started on).
-    """
-    run_dir = Path(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    text = yaml.safe_dump(config.to_dict(), sort_keys=False)
-    old = run_dir / CONFIG
-    if not header and old.is_file():
-        lines = old.read_text().splitlines(keepends=True)
-        header = "".join(ln for ln in lines[: next((i for i, ln in enumerate(lines) if not ln.startswith("#")), len(lines))])
-    atomic_write(run_dir / CONFIG, lambda p: p.write_text(header + text))
-    for name in TABLE_FILES:
-        frame = _to_arrow_ready(frames[name])
-        atomic_write(run_dir / name, lambda p, f=frame: f.to_parquet(p, index=False))
-    return run_dir
-
-
-def read_status(run_dir: str | Path) -> dict:
-    """The run directory's status.json as a dict; {} when it is missing or unreadable."""
+def _flock(handle: IO) -> bool:
+    """Takes an exclusive OS lock on `handle` without waiting; False if another holds it."""
     try:
-        return json.loads((Path(run_dir) / STATUS).read_text())
-    except (OSError, ValueError):
-        return {}
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        return False
+    return True
 
 
-def save_policies(run_dir: str | Path, params: Any, name: str = POLICIES) -> Path:
-    """Writes the runs' final Q-network parameters: a flax params pytree whose leaves
-    have a leading [run] axis, one array per leaf named by its path
-    ("params/Dense_0/kernel"), so any network's parameters round-trip."""
-    path = Path(run_dir) / name
-    atomic_savez(path, {k: np.asarray(v) for k, v in traverse_util.flatten_dict(params, sep="/").items()})
-    return path
+@dataclasses.dataclass(frozen=True)
+class RunDir:
+    """The run directory at `path`, as the process of `layout` sees it.
 
+        run_dir = RunDir("runs/cartpole-20261221-101500")
+        run_dir.tables()        # RunTables: the config and the three tables
+        run_dir.status()        # status.json as a dict
+        run_dir.policies()      # the final networks, leaves [run, ...]
 
-def load_policies(run_dir: str | Path, name: str = POLICIES) -> dict | None:
-    """The params pytree `save_policies` wrote (leaves [run, ...]), or None when the
-    run directory has none. Files from before parameters were stored by path (entries
-    "layer{i}/kernel") are read as the MLP's `Dense_{i}` layers they were."""
-    path = Path(run_dir) / name
-    if not path.is_file():
-        return None
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            arrays = {k: data[k] for k in data.files}
-    except (OSError, ValueError, KeyError, EOFError) as err:
-        raise RunDirError(f"{path}: cannot be read ({err}).") from None
-    if all(k.startswith("layer") for k in arrays):
-        arrays = {"params/Dense_" + k.removeprefix("layer"): v for k, v in arrays.items()}
-    return traverse_util.unflatten_dict(arrays, sep="/")
-
-
-def load_tables(run_dir: str | Path) -> RunTables:
-    """Reads a run directory written by `save_tables`.
-
-    Raises:
-      RunDirError: the directory is missing, is not a run directory, lacks a file,
-        or a file cannot be read or lacks a column; one sentence naming the path.
+    A sweep creates (`create`) or locks (`lock`) it, writes its config, checkpoints
+    and status while training, and its tables and policies at the end; `merge`,
+    `report` and `evaluate` read it. Only this class knows the file names.
     """
-    run_dir = Path(run_dir)
-    if not run_dir.exists():
-        raise RunDirError(f"{run_dir}: no such directory.")
-    if not run_dir.is_dir():
-        raise RunDirError(f"{run_dir}: not a directory; give a run directory written by the sweep.")
-    expected = ", ".join((CONFIG, *TABLE_FILES))
-    if not (run_dir / CONFIG).is_file():
-        raise RunDirError(f"{run_dir} is not a run directory: it has no {CONFIG} (a run directory holds {expected}).")
-    missing = [name for name in TABLE_FILES if not (run_dir / name).is_file()]
-    if missing:
-        raise RunDirError(f"{run_dir}: missing {', '.join(missing)} (a run directory holds {expected}).")
-    try:
-        config = config_lib.load(run_dir / CONFIG)
-    except ConfigError as err:
-        raise RunDirError(str(err)) from None
-    tables = {}
-    for name in TABLE_FILES:
-        path = run_dir / name
+
+    path: Path
+    layout: Layout = SINGLE
+
+    def __post_init__(self):
+        object.__setattr__(self, "path", Path(self.path))
+
+    def __fspath__(self) -> str:
+        return os.fspath(self.path)
+
+    def __str__(self) -> str:
+        return str(self.path)
+
+    def __truediv__(self, name: str) -> Path:
+        return self.path / name
+
+    @property
+    def checkpoint_file(self) -> Path:
+        """This process's checkpoint."""
+        return self.path / self.layout.checkpoint
+
+    def is_run_dir(self) -> bool:
+        return (self.path / CONFIG).is_file()
+
+    # -- the lock -----------------------------------------------------------------
+
+    def lock(self) -> IO:
+        """An exclusive OS lock on the directory (with several processes, on this
+        process's part of it) for as long as the returned handle is open; the OS
+        releases it when the process ends, even by kill -9."""
+        handle = open(self.path / self.layout.lock, "a+")
+        if not _flock(handle):
+            handle.seek(0)
+            owner = handle.read().strip() or "unknown"
+            handle.close()
+            raise RunDirError(f"{self.path} is in use by another sweep (pid {owner}); wait for it to end or stop it first")
+        handle.seek(0)
+        handle.truncate()
+        handle.write(f"{os.getpid()}\n")
+        handle.flush()
+        return handle
+
+    def in_use(self) -> bool:
+        """Whether a live process holds one of the directory's locks (`.lock`,
+        `.lock.p{i}`); a lock file a finished sweep left behind is free."""
+        for path in self.path.glob(LOCK + "*"):
+            with open(path, "a+") as handle:
+                if not _flock(handle):
+                    return True
+                fcntl.flock(handle, fcntl.LOCK_UN)
+        return False
+
+    def create(self, force: bool) -> IO:
+        """Creates (or, with force, empties) the directory and locks it; returns the
+        lock. On failure, one sentence and nothing left behind."""
+        path = self.path
+        if path.exists() and not path.is_dir():
+            raise RunDirError(f"--out {path} is a file, not a directory; give a directory path")
+        if path.is_dir() and any(not p.name.startswith(LOCK) for p in path.iterdir()):
+            if not force:
+                raise RunDirError(f"run directory {path} already exists; use --resume {path} to continue it or "
+                                  "--force to overwrite it")
+            lock = self.lock()  # never empty a directory another sweep is writing
+            for p in path.iterdir():
+                if not p.name.startswith(LOCK):
+                    shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink()
+            return lock
+        missing = [d for d in (path, *path.parents) if not d.exists()]
         try:
-            frame = pd.read_parquet(path)
-        except Exception as err:  # pyarrow raises several types for a damaged file
-            reason = str(err).strip().splitlines()[0].rstrip(".") if str(err).strip() else type(err).__name__
-            raise RunDirError(f"{path} cannot be read as Parquet ({reason}).") from None
-        absent = [c for c in COLUMNS[name] if c not in frame.columns]
-        if absent:
-            raise RunDirError(f"{path} lacks the column(s) {', '.join(absent)}.")
-        tables[name] = frame
-    evaluations = tables[EVALUATIONS]
-    evaluations["eval_returns"] = [np.asarray(v, dtype=float) for v in evaluations["eval_returns"]]
-    return RunTables(run_dir, config, evaluations, tables[EPISODES], tables[DIAGNOSTICS])
+            path.mkdir(parents=True, exist_ok=True)
+            return self.lock()
+        except OSError as err:
+            for d in missing:  # innermost first
+                try:
+                    d.rmdir()
+                except OSError:
+                    pass
+            raise RunDirError(f"cannot create run directory {path}: {err.strerror or err}") from None
+
+    def check_layout(self) -> None:
+        """A run trained by several processes resumes with as many, and one trained by
+        one process resumes in one."""
+        parts = sorted(p.name for p in self.path.glob("checkpoint.p*.npz")
+                       if ".prev." not in p.name and ".corrupt." not in p.name)
+        if self.layout.count == 1 and parts:
+            raise RunDirError(f"{self.path} was trained by {len(parts)} processes; resume it with --distributed on as many")
+        if self.layout.count > 1 and (self.path / CHECKPOINT).is_file():
+            raise RunDirError(f"{self.path} was trained by one process; resume it without --distributed")
+
+    # -- config and status --------------------------------------------------------
+
+    def config(self) -> Config:
+        """The config in config.yaml."""
+        if not self.is_run_dir():
+            raise RunDirError(f"{self.path} is not a run directory: it has no {CONFIG}")
+        try:
+            return config_lib.load(self.path / CONFIG)
+        except ConfigError as err:
+            raise RunDirError(str(err)) from None
+
+    def write_config(self, config: Config, header: str | None = None) -> None:
+        """Writes config.yaml. header: comment lines to head it with; by default the
+        ones it has (or, for a new file, the CPU kind and code that start the run)."""
+        path = self.path / CONFIG
+        if header is None:
+            header = _header(path.read_text()) if path.is_file() else (
+                f"# started on {cpu_kind()}: the same config and devices give the same bits on this CPU kind\n"
+                f"# code: {code_version()}\n")
+        text = header + yaml.safe_dump(config.to_dict(), sort_keys=False)
+        atomic_write(path, lambda p: p.write_text(text))
+
+    def status(self) -> dict:
+        """status.json as a dict; {} when it is missing or unreadable."""
+        try:
+            return json.loads((self.path / STATUS).read_text())
+        except (OSError, ValueError):
+            return {}
+
+    def write_status(self, status: dict) -> None:
+        atomic_write(self.path / STATUS, lambda p: p.write_text(json.dumps(status, indent=2) + "\n"))
+
+    def record_progress(self, progress: dict) -> None:
+        """Writes status.json: `progress` (how far the runs are, wall time), with every
+        CPU kind and code version the run was trained with (a resume may land on
+        another machine, or run newer code)."""
+        before = self.status()
+        self.write_status({**progress,
+                           "cpus": list(dict.fromkeys([*before.get("cpus", []), cpu_kind()])),
+                           "code": list(dict.fromkeys([*before.get("code", []), code_version()]))})
+
+    # -- tables and policies ------------------------------------------------------
+
+    def save_results(self, results) -> None:
+        """Writes `results` (a `vbdsqn_jax.Results`): config.yaml and the three tables."""
+        self.save_frames(results.config, {EVALUATIONS: results.evaluations(), EPISODES: results.episodes(),
+                                          DIAGNOSTICS: results.diagnostics()})
+
+    def save_frames(self, config: Config, frames: dict[str, pd.DataFrame], header: str | None = None) -> None:
+        """Writes config.yaml (`write_config`) and the three tables (`frames`, keyed
+        by file name, with the columns of COLUMNS), each atomically."""
+        self.path.mkdir(parents=True, exist_ok=True)
+        self.write_config(config, header)
+        for name in TABLE_FILES:
+            frame = _to_arrow_ready(frames[name])
+            atomic_write(self.path / name, lambda p, f=frame: f.to_parquet(p, index=False))
+
+    def tables(self) -> "RunTables":
+        """The config and the three tables.
+
+        Raises:
+          RunDirError: the directory is missing, is not a run directory, lacks a
+            file, or a file cannot be read or lacks a column; one sentence naming
+            the path.
+        """
+        run_dir = self.path
+        if not run_dir.exists():
+            raise RunDirError(f"{run_dir}: no such directory.")
+        if not run_dir.is_dir():
+            raise RunDirError(f"{run_dir}: not a directory; give a run directory written by the sweep.")
+        expected = ", ".join((CONFIG, *TABLE_FILES))
+        if not self.is_run_dir():
+            raise RunDirError(f"{run_dir} is not a run directory: it has no {CONFIG} (a run directory holds {expected}).")
+        missing = [name for name in TABLE_FILES if not (run_dir / name).is_file()]
+        if missing:
+            raise RunDirError(f"{run_dir}: missing {', '.join(missing)} (a run directory holds {expected}).")
+        config = self.config()
+        tables = {}
+        for name in TABLE_FILES:
+            path = run_dir / name
+            try:
+                frame = pd.read_parquet(path)
+            except Exception as err:  # pyarrow raises several types for a damaged file
+                reason = str(err).strip().splitlines()[0].rstrip(".") if str(err).strip() else type(err).__name__
+                raise RunDirError(f"{path} cannot be read as Parquet ({reason}).") from None
+            absent = [c for c in COLUMNS[name] if c not in frame.columns]
+            if absent:
+                raise RunDirError(f"{path} lacks the column(s) {', '.join(absent)}.")
+            tables[name] = frame
+        evaluations = tables[EVALUATIONS]
+        evaluations["eval_returns"] = [np.asarray(v, dtype=float) for v in evaluations["eval_returns"]]
+        return RunTables(run_dir, config, evaluations, tables[EPISODES], tables[DIAGNOSTICS])
+
+    def save_policies(self, params: Any, name: str = POLICIES) -> Path:
+        """Writes the runs' final Q-network parameters: a flax params pytree whose
+        leaves have a leading [run] axis, one array per leaf named by its path
+        ("params/Dense_0/kernel"), so any network's parameters round-trip."""
+        path = self.path / name
+        atomic_savez(path, {k: np.asarray(v) for k, v in traverse_util.flatten_dict(params, sep="/").items()})
+        return path
+
+    def policies(self, name: str = POLICIES) -> dict | None:
+        """The params pytree `save_policies` wrote (leaves [run, ...]), or None when
+        there is none. Files from before parameters were stored by path (entries
+        "layer{i}/kernel") are read as the MLP's `Dense_{i}` layers they were."""
+        path = self.path / name
+        if not path.is_file():
+            return None
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                arrays = {k: data[k] for k in data.files}
+        except (OSError, ValueError, KeyError, EOFError) as err:
+            raise RunDirError(f"{path}: cannot be read ({err}).") from None
+        if all(k.startswith("layer") for k in arrays):
+            arrays = {"params/Dense_" + k.removeprefix("layer"): v for k, v in arrays.items()}
+        return traverse_util.unflatten_dict(arrays, sep="/")
+
+    # -- the checkpoint -----------------------------------------------------------
+
+    def has_checkpoint(self) -> bool:
+        """Whether this process has a checkpoint (or its fallback) to resume from."""
+        return self.checkpoint_file.is_file() or checkpoint.previous(self.checkpoint_file).is_file()
+
+    def save_checkpoint(self, state, records: "Records", config: Config, env_steps: np.ndarray) -> None:
+        """Writes this process's checkpoint (`checkpoint.save`)."""
+        checkpoint.save(self.checkpoint_file, state=state, records=records, config=config, env_steps=env_steps)
+
+    def restore(self, experiment) -> checkpoint.Restored:
+        """The state and records of this process's latest readable checkpoint for
+        `experiment` (with several processes, the newest chunk all of them have)."""
+        if self.layout.count > 1:
+            return checkpoint.restore_common(self.checkpoint_file, experiment)
+        return checkpoint.restore_latest(self.checkpoint_file, experiment)
+
+    def trained_config(self) -> dict:
+        """The config this process's checkpoint was written with ({} when none says)."""
+        return checkpoint.trained_config(self.checkpoint_file)
+
+    def drop_fallback(self) -> None:
+        """Removes the previous checkpoint, kept only as a fallback while training."""
+        checkpoint.previous(self.checkpoint_file).unlink(missing_ok=True)

@@ -11,13 +11,10 @@ metrics, updates the progress bar and (in `vbdsqn_jax.sweep`) writes checkpoints
 
 from __future__ import annotations
 
-import dataclasses
-import os
 import time
 from typing import Callable
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
@@ -26,149 +23,6 @@ from vbdsqn_jax.results import Records, Results
 from vbdsqn_jax.devices import to_host
 from vbdsqn_jax.experiment import Experiment
 from vbdsqn_jax.state import ChunkMetrics, TrainState
-
-
-def _nbytes(tree) -> int:
-    total = 0
-    for leaf in jax.tree.leaves(tree):
-        if jax.dtypes.issubdtype(leaf.dtype, jax.dtypes.prng_key):
-            total += int(np.prod(leaf.shape)) * 8  # a threefry key is 2 x uint32
-        else:
-            total += int(np.prod(leaf.shape)) * np.dtype(leaf.dtype).itemsize
-    return total
-
-
-def estimate_memory(experiment: Experiment) -> int:
-    """Bytes the experiment holds while it trains, estimated without allocating.
-
-    The training state (replay buffers, parameters, optimizer and target networks,
-    evaluation snapshots, logs) plus the evaluation's lanes (environment state and
-    observation of every (run, slot, episode), three copies: the loop carry, its next
-    value and the sub-batch being stepped). XLA's temporaries come on top; they are
-    small next to the buffers.
-    """
-    c = experiment.config
-    state = _nbytes(experiment.state_shapes())
-    lane = _nbytes(jax.eval_shape(lambda k: experiment.program.env.reset(k, experiment.program.env_params), jax.random.key(0)))
-    lanes = experiment.num_runs * c.eval_slots * c.eval_episodes
-    return state + 3 * lanes * lane
-
-
-# Host records are numpy arrays of 8-byte numbers: an episode's row (run, return,
-# length, end_step), an evaluation point's row (run, episode, env step, flags) beside
-# its returns.
-_EPISODE_ROW = 4 * 8
-_EVALUATION_ROW = 4 * 8
-
-
-@dataclasses.dataclass(frozen=True)
-class DiskEstimate:
-    """What a run directory will take on disk, in bytes.
-
-    fixed: what it needs whatever the runs do: three copies of the checkpoint (the
-      training state and the records of step-scheduled evaluations: the checkpoint,
-      its previous copy, and the next one while it is written), and the final
-      networks.
-    per_episode: what each training episode of every run adds (its log row and its
-      share of episode-scheduled evaluations), in both checkpoints and the tables.
-    """
-
-    fixed: int
-    per_episode: int
-
-    def at(self, episodes: int) -> int:
-        """The size with `episodes` training episodes per run."""
-        return self.fixed + self.per_episode * episodes
-
-
-def estimate_disk(experiment: Experiment) -> DiskEstimate:
-    """A run directory's size from the experiment's shapes, without allocating."""
-    c, runs = experiment.config, experiment.num_runs
-    shapes = experiment.state_shapes()
-    point = _EVALUATION_ROW + 4 * c.eval_episodes
-    step_points = (c.total_steps // c.eval_every_steps if c.eval_every_steps else 0) + 1 + int(c.eval_final)
-    checkpoints = 3  # the checkpoint, its previous copy, and the next one being written
-    copies = checkpoints + 1  # and the tables
-    fixed = checkpoints * _nbytes(shapes) + copies * runs * step_points * point + _nbytes(shapes.params)
-    episode = _EPISODE_ROW + (point / c.eval_every_episodes if c.eval_every_episodes else 0)
-    return DiskEstimate(fixed=int(fixed), per_episode=int(copies * runs * episode))
-
-
-@dataclasses.dataclass(frozen=True)
-class TimeEstimate:
-    """How long an experiment's training takes on this machine, from a short timing of
-    its own compiled program (`estimate_time`), in seconds.
-
-    compile_s: building the initial state and compiling the chunk (from JAX's
-      persistent cache, if it is on and holds the program, as a second run finds it).
-    acting_step_s, update_step_s: one env step of every run, without and with its
-      gradient update (acting alone before `learning_starts`, acting and learning
-      after), evaluation off.
-    training_s: the budget's env steps at those rates, compile included (with an
-      episode budget, its step cap: an upper bound). The evaluation is not timed: its
-      cost follows the episode lengths the runs reach.
-    """
-
-    compile_s: float
-    acting_step_s: float
-    update_step_s: float
-    training_s: float
-    steps_timed: int
-
-
-def estimate_time(experiment: Experiment, steps: int = 200) -> TimeEstimate:
-    """Times `steps` env steps of every run of the experiment's own program, without
-    and with updates, and scales them to the budget. Takes the compile plus a few
-    seconds; the state it trains is thrown away.
-
-    The timed chunks run under a budget of their own (no end, learning from the first
-    row or never) and with evaluation off; budget and schedules are traced, so this is
-    the program the sweep runs, and with the persistent cache on, the sweep reuses its
-    compile.
-    """
-    c = experiment.config
-    steps = max(1, min(steps, c.chunk_steps))
-    no_eval = experiment.hparams.replace(
-        eval_every_episodes=jnp.zeros_like(experiment.hparams.eval_every_episodes),
-        eval_every_steps=jnp.zeros_like(experiment.hparams.eval_every_steps),
-        eval_final=jnp.zeros_like(experiment.hparams.eval_final),
-    )
-    endless = 2**31 - 1
-    t0 = time.perf_counter()
-    state = experiment.init()
-    compiled = experiment.lower(state).compile()
-    compile_s = time.perf_counter() - t0
-
-    def seconds_per_step(state, learning_starts: int):
-        """(state, s per env step of every run), the best of two timed chunks."""
-        budget = experiment.budget.replace(total_steps=jnp.int32(endless),
-                                           learning_starts=jnp.int32(learning_starts),
-                                           total_episodes=jnp.int32(0))
-        best = float("inf")
-        for _ in range(2):
-            before = experiment.env_steps(state)
-            t = time.perf_counter()
-            state, metrics = compiled(state, no_eval, budget, jnp.int32(steps))
-            jax.block_until_ready(metrics)
-            done = float(np.mean(experiment.env_steps(state) - before))
-            best = min(best, (time.perf_counter() - t) / max(done, 1.0))
-        return state, best
-
-    state, acting = seconds_per_step(state, endless)  # fills the buffer's first rows, too
-    state, update = seconds_per_step(state, 1)
-    del state
-    learning = min(c.learning_starts, c.total_steps)
-    total = compile_s + learning * acting + (c.total_steps - learning) * update
-    return TimeEstimate(compile_s=compile_s, acting_step_s=acting, update_step_s=update, training_s=total,
-                        steps_timed=steps)
-
-
-def machine_memory() -> int | None:
-    """Physical memory in bytes, or None where the OS does not say."""
-    try:
-        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
-    except (ValueError, OSError, AttributeError):
-        return None
 
 
 class Runner:
@@ -189,6 +43,16 @@ class Runner:
         self.chunk_seconds: float | None = None  # wall time of the last chunk
         self._count_steps()
 
+    @classmethod
+    def restore(cls, path, config: Config) -> "Runner":
+        """The Runner of `config` continuing from the checkpoint file at `path`
+        (`checkpoint.restore`; a run directory's is `RunDir.checkpoint_file`)."""
+        from vbdsqn_jax import checkpoint
+
+        experiment = Experiment(config)
+        state, records = checkpoint.restore(path, experiment)
+        return cls(config, state=state, records=records, experiment=experiment)
+
     def _count_steps(self) -> None:
         """Reads the runs' counters, once per chunk (with several processes this
         gathers from all of them, so it is never read anywhere else).
@@ -202,6 +66,18 @@ class Runner:
         self.episodes: np.ndarray = self.experiment.episodes(self.state)
         self.env_step = int(self.env_steps.min())
         self.done = bool(self.experiment.finished(self.env_steps, self.episodes).all())
+
+    def progress(self, chunks: int, elapsed_s: float, complete: bool) -> dict:
+        """How far the runs are, as a run directory's status.json records it: the
+        budget and what the slowest run has of it, the chunks and wall time so far
+        (`elapsed_s`, over every sitting), the first chunk's compile time."""
+        c = self.config
+        return {
+            "complete": complete, "env_step": self.env_step, "total_steps": c.total_steps,
+            "episodes": int(self.episodes.min()), "total_episodes": c.total_episodes,
+            "runs": self.experiment.num_runs, "chunks": chunks, "elapsed_s": round(elapsed_s, 3),
+            "compile_s": None if self.compile_seconds is None else round(self.compile_seconds, 3),
+        }
 
     def run_chunk(self) -> ChunkMetrics:
         """Runs one compiled chunk and records its metrics."""
@@ -219,7 +95,7 @@ class Runner:
 
     def final_params(self):
         """The runs' final online Q-network parameters as numpy, without padding runs:
-        a params pytree with leaves [run, ...] (what `rundir.save_policies` writes).
+        a params pytree with leaves [run, ...] (what `RunDir.save_policies` writes).
         With several processes every process must call it (it gathers)."""
         n = self.experiment.num_runs
         return jax.tree.map(lambda x: np.asarray(x)[:n], to_host(self.state.params))

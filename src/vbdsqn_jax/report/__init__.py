@@ -23,19 +23,18 @@ algorithm of the config against DQN and DSN, as the paper tests VBDSQN. Modules:
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 from typing import Sequence
 
 from vbdsqn_jax import envs, stats
 from vbdsqn_jax.report.context import CURVE_REPS, RANDOM_EPISODES, Context, algorithm_label, uses_tau
-from vbdsqn_jax.rundir import FIGURES, REPORT, STATUS, atomic_write
+from vbdsqn_jax.files import EXIT_WRITE_FAILED, WriteError, atomic_write, writable
+from vbdsqn_jax.rundir import FIGURES, REPORT, RunDir, RunDirError
 from vbdsqn_jax.report.figures import diagnostics, learning_curves, tau_sensitivity, training_returns
 from vbdsqn_jax.report.tables import main_scores, random_policy, tables_md
-from vbdsqn_jax.rundir import EXIT_WRITE_FAILED, RunDirError, WriteError, load_tables, save_tables, writable
 
-__all__ = ["write_report", "save_tables", "load_tables", "RunDirError", "main"]
+__all__ = ["write_report", "RunDir", "RunDirError", "main"]
 
 
 def _backend_line(c) -> str:
@@ -49,10 +48,7 @@ def _backend_line(c) -> str:
 
 
 def _machine_line(ctx: Context) -> str:
-    try:
-        cpus = json.loads((ctx.dir / STATUS).read_text()).get("cpus", [])
-    except (OSError, ValueError):
-        cpus = []
+    cpus = RunDir(ctx.dir).status().get("cpus", [])
     where = ", then ".join(cpus) if cpus else "not recorded"
     devices = f"{ctx.c.devices} XLA device(s)" if ctx.c.devices else "every local device"
     return (f"{where}; {devices} — the same config and devices give the same bits on the same CPU kind "
@@ -184,7 +180,7 @@ def write_report(
     """Writes `report.md`, `figures/*.png` and `tables/*` into a run directory (or `out`).
 
     Args:
-      run_dir: a directory written by `save_tables` (the sweep's output); only read.
+      run_dir: a run directory (`RunDir`, the sweep's output); only read.
       ci: curve bands, "std" (mean ± 1 std across seeds) or "bootstrap" (95% CI).
       window: the after-convergence window, a fraction in (0, 1] of each run's
         evaluation points (the last ones).
@@ -205,7 +201,7 @@ def write_report(
         raise ValueError(f"ci must be one of {', '.join(stats.CI_METHODS)}, not {ci!r}.")
     if not 0 < window <= 1:
         raise ValueError(f"window must be a fraction in (0, 1], not {window!r}.")
-    tables = load_tables(run_dir)
+    tables = RunDir(run_dir).tables()
     return write(Context(tables, ci, window, random_episodes, reps, out=out))
 
 

@@ -27,7 +27,8 @@ import pandas as pd
 
 from vbdsqn_jax import paper, stats
 from vbdsqn_jax.report.context import algorithm_label, main_runs, schedules
-from vbdsqn_jax.rundir import EXIT_WRITE_FAILED, RunDirError, RunTables, WriteError, atomic_write, load_tables, make_dirs
+from vbdsqn_jax.files import EXIT_WRITE_FAILED, WriteError, atomic_write, make_dirs
+from vbdsqn_jax.rundir import RunDir, RunDirError, RunTables
 
 
 def run_scores(run_dir: str | Path | RunTables, window: float = stats.DEFAULT_WINDOW,
@@ -39,7 +40,7 @@ def run_scores(run_dir: str | Path | RunTables, window: float = stats.DEFAULT_WI
     max_episode: score each run on its evaluations up to this training episode (the
     paper's budgets are in episodes); a run that did not reach it raises RunDirError.
     """
-    tables = run_dir if isinstance(run_dir, RunTables) else load_tables(run_dir)
+    tables = run_dir if isinstance(run_dir, RunTables) else RunDir(run_dir).tables()
     ev = tables.evaluations
     present = schedules(ev)
     if not present:
@@ -68,7 +69,7 @@ def compare(run_dirs: Sequence[str | Path], baseline: str | Path | None = None, 
     """
     run_dirs = [Path(d) for d in run_dirs]
     baseline = Path(baseline) if baseline is not None else run_dirs[0]
-    loaded = {d: load_tables(d) for d in dict.fromkeys([baseline, *run_dirs])}
+    loaded = {d: RunDir(d).tables() for d in dict.fromkeys([baseline, *run_dirs])}
     scored = {d: run_scores(tables, window, max_episode) for d, tables in loaded.items()}
     base_scores = scored[baseline][0]
     rows, tests = [], []
@@ -109,7 +110,7 @@ def curves(run_dirs: Sequence[str | Path], *, max_episode: int | None = None, se
 
     out: dict[str, list] = {}
     for d in map(Path, run_dirs):
-        tables = load_tables(d)
+        tables = RunDir(d).tables()
         ev = tables.evaluations
         if "episode" not in schedules(ev):
             raise RunDirError(f"{d}: no evaluation every N training episodes (`eval_every_episodes: 0`), so no curve to draw.")

@@ -10,7 +10,8 @@ import pandas as pd
 
 from vbdsqn_jax import paper, stats
 from vbdsqn_jax.config import ALGORITHMS, Config
-from vbdsqn_jax.rundir import FIGURES, TABLES, RunTables, make_dirs
+from vbdsqn_jax.files import make_dirs
+from vbdsqn_jax.rundir import FIGURES, TABLES, RunTables
 
 RANDOM_EPISODES = 100
 

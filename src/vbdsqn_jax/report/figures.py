@@ -15,7 +15,8 @@ from vbdsqn_jax import stats
 from vbdsqn_jax.report.context import (
     COLORS, CURVE_GRID, CURVE_REPS, Context, algorithm_label, band_text, legend, main_runs, uses_tau,
 )
-from vbdsqn_jax.rundir import FIGURES, atomic_write
+from vbdsqn_jax.files import atomic_write
+from vbdsqn_jax.rundir import FIGURES
 
 
 class Curve:

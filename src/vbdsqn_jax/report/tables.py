@@ -11,7 +11,8 @@ import pandas as pd
 
 from vbdsqn_jax import divergence, paper, stats
 from vbdsqn_jax.report.context import Context, algorithm_label, legend, main_runs, uses_tau
-from vbdsqn_jax.rundir import RANDOM_CACHE, TABLES, atomic_write
+from vbdsqn_jax.files import atomic_write
+from vbdsqn_jax.rundir import RANDOM_CACHE, TABLES
 
 
 def random_policy(ctx: Context) -> dict | None:

@@ -27,7 +27,7 @@ import scipy.stats
 from vbdsqn_jax import stats
 from vbdsqn_jax.report.compare import run_scores, scoring_parser, window_error, write_out
 from vbdsqn_jax.report.context import algorithm_label, uses_tau
-from vbdsqn_jax.rundir import RunDirError, load_tables
+from vbdsqn_jax.rundir import RunDir, RunDirError
 
 # Keys that say which runs a directory holds or how they were laid out, not how a
 # run trains (results do not depend on chunks, slots or devices): they may differ.
@@ -52,7 +52,7 @@ def tau_scores(run_dirs: Sequence[str | Path], algorithm: str | None = None, *, 
     run_dir, tau, seed, score. Raises RunDirError for directories trained under
     different protocols, a run found twice, or no τ-using runs."""
     run_dirs = [Path(d) for d in run_dirs]
-    loaded = {d: load_tables(d) for d in run_dirs}
+    loaded = {d: RunDir(d).tables() for d in run_dirs}
     configs = {d: tables.config for d, tables in loaded.items()}
     first = configs[run_dirs[0]]
     algorithm = algorithm or first.tested
