@@ -31,6 +31,7 @@ import jax  # noqa: E402
 
 from vbdsqn_jax.config import load  # noqa: E402
 from vbdsqn_jax.devices import cpu_kind  # noqa: E402
+from vbdsqn_jax.experiment import Experiment  # noqa: E402
 from vbdsqn_jax.runner import Runner  # noqa: E402
 
 
@@ -39,7 +40,7 @@ def load_average() -> str:
 
 
 def measure(config) -> dict:
-    runner = Runner(config)
+    runner = Runner(Experiment(config))
     t = time.perf_counter()
     runner.run_chunk()
     first = time.perf_counter() - t

@@ -157,18 +157,24 @@ def resolve_devices(requested: int) -> int:
     return requested
 
 
-@functools.lru_cache(maxsize=None)
-def split_runs(init: Callable, run_chunk: Callable, devices: tuple) -> tuple[Callable, Callable, NamedSharding]:
-    """`init(hparams)` and `run_chunk(state, hparams, budget, chunk_steps)`, jitted with
-    the runs axis (the leading axis of state and hparams) split over `devices`; the
-    budget and chunk_steps (scalars) are replicated.
+@functools.lru_cache(maxsize=16)
+def split_runs(program, devices: tuple) -> tuple[Callable, Callable, NamedSharding]:
+    """A program's `init(hparams)` and `run_chunk(state, hparams, budget,
+    chunk_steps)` (a `train.Program`, or anything hashable with those two methods),
+    jitted with the runs axis (the leading axis of state and hparams) split over
+    `devices`; the budget and chunk_steps (scalars) are replicated.
+
+    Cached by (program, devices): a second experiment with the same static config (a
+    resume, a re-run in the same process, the tests) reuses the jitted functions, and
+    with them their traces and executables. (The key is the program: its bound
+    methods compare by identity.)
 
     Each device trains its block of runs with its own while loop: runs never talk
     to each other, so no collective is needed, and a device whose block needs an
     early chunk end does not stop the others. Results are the same as on one device
-    (a run's randomness depends on nothing but itself). init and run_chunk must be
-    hashable (bound methods of a hashable Program are).
+    (a run's randomness depends on nothing but itself).
     """
+    init, run_chunk = program.init, program.run_chunk
     mesh = Mesh(np.array(devices), ("runs",))
     runs = PartitionSpec("runs")
     sharded_init = jax.jit(

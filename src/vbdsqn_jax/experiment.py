@@ -4,6 +4,7 @@ program, placed on the devices the config asks for."""
 from __future__ import annotations
 
 import functools
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -11,7 +12,7 @@ import numpy as np
 
 from vbdsqn_jax.config import Config
 from vbdsqn_jax.devices import resolve_devices, split_runs, to_host
-from vbdsqn_jax.runs import make_budget, make_hparams, run_specs
+from vbdsqn_jax.runs import HParams, runs_axis
 from vbdsqn_jax.state import ChunkMetrics, TrainState
 from vbdsqn_jax.train import Program, Static, compiled_init, compiled_run_chunk
 
@@ -25,13 +26,21 @@ from vbdsqn_jax.train import Program, Static, compiled_init, compiled_run_chunk
 MIN_RUNS_PER_DEVICE = 2
 
 
-@functools.lru_cache(maxsize=16)
-def _split_program(program: Program, devices: tuple) -> tuple:
-    """`split_runs` of the program, one per (Static, devices): a second experiment
-    with the same static config (a resume, a re-run in the same process, the tests)
-    reuses the jitted functions, and with them their traces and executables, rather
-    than tracing, lowering and loading the same program again."""
-    return split_runs(program.init, program.run_chunk, devices)
+def _padded(hparams: HParams, runs: int) -> HParams:
+    """`hparams` with copies of its last run appended up to `runs` runs."""
+    def pad(x):
+        extra = runs - x.shape[0]
+        return x if extra == 0 else jnp.concatenate([x, jnp.repeat(x[-1:], extra, axis=0)])
+
+    return jax.tree.map(pad, hparams)
+
+
+class Counters(NamedTuple):
+    """How far the runs are, read from the state once per chunk."""
+
+    env_steps: np.ndarray  # int [run]: env steps done by each (real) run
+    episodes: np.ndarray  # int [run]: training episodes completed by each (real) run
+    done: bool  # every run has its budget
 
 
 class Experiment:
@@ -55,23 +64,23 @@ class Experiment:
     """
 
     def __init__(self, config: Config):
+        # The config is read once, top down: the program's static shape, then the
+        # runs and their numbers, then the devices they are split over.
         self.config = config
-        self.runs = run_specs(config)
         self.program = Program(Static.from_config(config))
+        self.runs, hparams, self.budget = runs_axis(config)
         self.num_devices = min(resolve_devices(config.devices), len(self.runs))
         padded = max(-(-len(self.runs) // self.num_devices), MIN_RUNS_PER_DEVICE) * self.num_devices
-        specs = self.runs + (self.runs[-1],) * (padded - len(self.runs))
-        hparams = make_hparams(config, specs)
+        hparams = _padded(hparams, padded)
         if self.num_devices > 1:
             devices = tuple(jax.devices()[: self.num_devices])
-            self.init_fn, self.chunk_fn, self.sharding = _split_program(self.program, devices)
+            self.init_fn, self.chunk_fn, self.sharding = split_runs(self.program, devices)
             hparams = jax.device_put(hparams, self.sharding)
         else:
             self.init_fn = functools.partial(compiled_init, self.program)
             self.chunk_fn = functools.partial(compiled_run_chunk, self.program)
             self.sharding = None
         self.hparams = hparams
-        self.budget = make_budget(config)
 
     @property
     def num_runs(self) -> int:
@@ -113,22 +122,22 @@ class Experiment:
             return compiled_run_chunk.lower(self.program, *args)
         return self.chunk_fn.lower(*args)
 
+    def counters(self, state: TrainState) -> Counters:
+        """How far every (real) run is: its env steps and training episodes, and
+        whether all have their budget (`total_steps`, or with an episode budget
+        `total_episodes` or the step cap). With several processes this gathers from
+        all of them, so every process must call it together."""
+        steps, episodes = to_host((state.step, state.episodes))
+        steps, episodes = np.asarray(steps)[: self.num_runs], np.asarray(episodes)[: self.num_runs]
+        finished = steps >= self.config.total_steps
+        if self.config.episode_budget:
+            finished |= episodes >= self.config.total_episodes
+        return Counters(steps, episodes, bool(finished.all()))
+
     def env_steps(self, state: TrainState) -> np.ndarray:
         """[run] env steps done by each (real) run."""
-        return np.asarray(to_host(state.step))[: self.num_runs]
-
-    def episodes(self, state: TrainState) -> np.ndarray:
-        """[run] training episodes completed by each (real) run."""
-        return np.asarray(to_host(state.episodes))[: self.num_runs]
-
-    def finished(self, env_steps: np.ndarray, episodes: np.ndarray) -> np.ndarray:
-        """bool [run]: the runs that have their budget (`total_steps`, or with an
-        episode budget `total_episodes` or the step cap)."""
-        done = env_steps >= self.config.total_steps
-        if self.config.episode_budget:
-            done |= episodes >= self.config.total_episodes
-        return done
+        return self.counters(state).env_steps
 
     def done(self, state: TrainState) -> bool:
         """Whether every run has its budget."""
-        return bool(self.finished(self.env_steps(state), self.episodes(state)).all())
+        return self.counters(state).done

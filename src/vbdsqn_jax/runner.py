@@ -26,22 +26,23 @@ from vbdsqn_jax.state import ChunkMetrics, TrainState
 
 
 class Runner:
-    """An experiment in progress: the compiled Experiment, its state and its records."""
+    """An experiment in progress: the compiled Experiment, its state and its records.
 
-    def __init__(
-        self,
-        config: Config,
-        state: TrainState | None = None,
-        records: Records | None = None,
-        experiment: Experiment | None = None,
-    ):
-        self.experiment = experiment or Experiment(config)
-        self.config = config
-        self.state = self.experiment.init() if state is None else state
+    The experiment holds the config (`Runner.config` is the experiment's); a Runner
+    adds only what changes as the runs train.
+    """
+
+    def __init__(self, experiment: Experiment, state: TrainState | None = None, records: Records | None = None):
+        self.experiment = experiment
+        self.state = experiment.init() if state is None else state
         self.records = Records() if records is None else records
         self.compile_seconds: float | None = None
         self.chunk_seconds: float | None = None  # wall time of the last chunk
         self._count_steps()
+
+    @property
+    def config(self) -> Config:
+        return self.experiment.config
 
     @classmethod
     def restore(cls, path, config: Config) -> "Runner":
@@ -51,7 +52,7 @@ class Runner:
 
         experiment = Experiment(config)
         state, records = checkpoint.restore(path, experiment)
-        return cls(config, state=state, records=records, experiment=experiment)
+        return cls(experiment, state, records)
 
     def _count_steps(self) -> None:
         """Reads the runs' counters, once per chunk (with several processes this
@@ -60,12 +61,10 @@ class Runner:
         Sets env_steps ([run] env steps done by each run; runs on different devices
         may differ between chunks), episodes ([run] training episodes), env_step
         (the env steps of the run furthest behind) and done (every run has its
-        budget: `Experiment.finished`).
+        budget: `Experiment.counters`).
         """
-        self.env_steps: np.ndarray = self.experiment.env_steps(self.state)
-        self.episodes: np.ndarray = self.experiment.episodes(self.state)
+        self.env_steps, self.episodes, self.done = self.experiment.counters(self.state)
         self.env_step = int(self.env_steps.min())
-        self.done = bool(self.experiment.finished(self.env_steps, self.episodes).all())
 
     def progress(self, chunks: int, elapsed_s: float, complete: bool) -> dict:
         """How far the runs are, as a run directory's status.json records it: the
@@ -101,7 +100,7 @@ class Runner:
         return jax.tree.map(lambda x: np.asarray(x)[:n], to_host(self.state.params))
 
     def results(self) -> Results:
-        return Results(self.config, self.experiment.runs, self.records)
+        return Results(self.experiment.config, self.experiment.runs, self.records)
 
     def latest_scores(self) -> dict[str, float]:
         """Mean of each algorithm's runs' latest evaluation return (for progress bars)."""
@@ -179,7 +178,9 @@ def run_experiment(
         it may raise to stop.
       runner: continue this Runner (e.g. restored from a checkpoint) instead of a new one.
     """
-    runner = runner or Runner(config)
+    if runner is None:
+        experiment = Experiment(config)
+        runner = Runner(experiment)
     bar = Progress(runner, enabled=progress)
     try:
         while not runner.done:

@@ -93,6 +93,14 @@ class Budget:
     total_episodes: jax.Array  # int32 []: training episodes per run (0: no episode budget)
 
 
+def runs_axis(config: Config) -> tuple[tuple[RunSpec, ...], HParams, Budget]:
+    """Everything an experiment's runs are, from its config, in one place: the runs
+    (`run_specs`), their traced numbers (`make_hparams`, leaves [run, ...]) and the
+    budget they share (`make_budget`)."""
+    specs = run_specs(config)
+    return specs, make_hparams(config, specs), make_budget(config)
+
+
 def make_budget(config: Config) -> Budget:
     return Budget(
         total_steps=jnp.int32(config.total_steps),

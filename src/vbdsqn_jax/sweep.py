@@ -138,7 +138,7 @@ def _resume(args) -> _Start:
     if changes:
         print(f"note: {run_dir / 'config.yaml'} was edited since the checkpoint ({'; '.join(changes)}); "
               "the run continues with the edited values", file=sys.stderr)
-    runner = Runner(config, state=restored.state, records=restored.records, experiment=experiment)
+    runner = Runner(experiment, restored.state, restored.records)
     return _Start(config, run_dir, lock, runner=runner)
 
 
@@ -192,7 +192,7 @@ def run(args) -> int:
         print(f"warning: {warning}", file=sys.stderr)
     enable_compilation_cache()
     use_unrolled_threefry()  # this process is the sweep's own: same bits, faster on CPU
-    runner = start_from.runner or Runner(config, experiment=start_from.experiment)
+    runner = start_from.runner or Runner(start_from.experiment or Experiment(config))
     exp = runner.experiment
     state_bytes = start_from.state_bytes if start_from.state_bytes is not None else plan.estimate_memory(exp)
     where = f"process {layout.index} of {layout.count}, " if layout.count > 1 else ""
