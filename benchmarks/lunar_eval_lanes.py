@@ -2,7 +2,7 @@
 
     python benchmarks/lunar_eval_lanes.py RUN_DIR [--runs 50] [--capacities 64 256 1024]
 
-The greedy evaluation steps only the live episodes, `LunarLander.lane_capacity` at a
+The greedy evaluation steps only the live episodes, the env's `EnvSpec.lane_capacity` at a
 time (see `Program.evaluate`). Whether a different width, or one chosen per turn
 from the number of live episodes, would pay depends on how the live count falls
 during a wave. This script answers both from a run directory's checkpoint, for two
@@ -61,14 +61,16 @@ def child(run_dir: Path, runs: int, capacity: int, repeats: int, profile: bool) 
     import jax
     import jax.numpy as jnp
 
-    from vbdsqn_jax import lanes, rollout
+    import dataclasses
+
+    from vbdsqn_jax import envs, lanes, rollout
     from vbdsqn_jax.runner import Runner
     from vbdsqn_jax.config import load
-    from vbdsqn_jax.envs.lunar_lander import LunarLander
     from vbdsqn_jax.experiment import Experiment
     from vbdsqn_jax.rundir import CONFIG
 
-    LunarLander.lane_capacity = capacity
+    for name in ("LunarLander-v2", "LunarLander-v3"):  # one capacity per child process
+        envs.register(dataclasses.replace(envs.spec(name), lane_capacity=capacity), replace=True)
     counts: list[int] = []
     if profile:
         # Spy on the evaluation's own calls only (the env uses lanes internally too).

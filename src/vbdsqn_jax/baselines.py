@@ -27,7 +27,7 @@ def _rollouts(env_name: str, episodes: int, episode_cap: int | None):
     def play(key):
         k_play, k_reset = jax.random.split(key)
         out = rollout.returns(uniform, jnp.zeros((1,)), env, params, k_play[None], k_reset[None], episodes,
-                              jnp.ones((1,), jnp.float32), capacity=rollout.lane_capacity(env, episodes))
+                              jnp.ones((1,), jnp.float32), capacity=rollout.lane_capacity(envs.spec(env_name).lane_capacity, episodes))
         return out[0]
 
     return jax.jit(play)

@@ -36,11 +36,11 @@ def snapshot_keys(eval_key: jax.Array, env_step: jax.Array) -> tuple[jax.Array, 
     return keys[0], keys[1]
 
 
-def lane_capacity(env: Any, n_lanes: int) -> int | None:
-    """The sub-batch width for stepping `n_lanes` lanes of `env`: its `lane_capacity`
-    where it has one (never wider than needed, always whole vectors:
-    `lanes.sub_batch_width`), else None (`lanes.where_lanes`' default)."""
-    capacity = getattr(env, "lane_capacity", None)
+def lane_capacity(capacity: int | None, n_lanes: int) -> int | None:
+    """The sub-batch width for stepping `n_lanes` lanes of an env whose `EnvSpec` has
+    `lane_capacity` `capacity` (never wider than needed, always whole vectors:
+    `lanes.sub_batch_width`); None for an env without one (`lanes.where_lanes`'
+    default: all lanes at once)."""
     return lanes.sub_batch_width(n_lanes, capacity) if capacity else None
 
 

@@ -91,14 +91,14 @@ class Program:
     """The pure functions of one experiment's compiled program, closed over Static.
 
     Attributes: static (the Static), env and env_params (the gymnax-style env),
-    env_backend ("native" or "jax"), agent (`agent.Agent` around the Q-network),
+    lane_capacity (its `EnvSpec`'s), agent (`agent.Agent` around the Q-network),
     obs_shape. Hashable by its Static, so it can be a static argument of `jax.jit`.
     """
 
     def __init__(self, static: Static):
         self.static = static
         self.env, self.env_params = envs.make(static.env, static.episode_cap, static.backend)
-        self.env_backend = getattr(self.env, "backend", "jax")  # "native" or "jax"
+        self.lane_capacity = envs.spec(static.env).lane_capacity  # of the evaluation's batched steps
         self.obs_shape = tuple(self.env.observation_space(self.env_params).shape)
         network = QNetwork(
             num_actions=self.env.action_space(self.env_params).n,
@@ -303,7 +303,7 @@ class Program:
         n_slots, n_eps = c.eval_slots, c.eval_episodes
         n_jobs = n_runs * n_slots
         wave = min(wave or n_runs, n_jobs)
-        capacity = rollout.lane_capacity(self.env, wave * n_eps)
+        capacity = rollout.lane_capacity(self.lane_capacity, wave * n_eps)
         jobs = lambda x: x.reshape((n_jobs,) + x.shape[2:])  # noqa: E731  [run, slots, ...] -> [job, ...]
 
         keys, k_reset = jax.vmap(jax.vmap(rollout.snapshot_keys, in_axes=(None, 0)))(eval_key, slots.env_step)

@@ -25,8 +25,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from vbdsqn_jax import envs
 from vbdsqn_jax.envs import make, names
-from vbdsqn_jax.envs.lunar_lander import LunarLander
+from vbdsqn_jax.envs.lunar_lander import LunarLanderBase, make_lunar_lander
 from vbdsqn_jax.envs.lunar_lander import constants as C
 from vbdsqn_jax.envs.lunar_lander import env as E
 from vbdsqn_jax.envs.lunar_lander import native
@@ -46,7 +47,7 @@ _RUNS: dict = {}
 
 def _rollout(backend: str):
     if backend not in _ROLLOUTS:
-        _ROLLOUTS[backend] = R.Rollout(LunarLander(backend=backend), chunk=100)
+        _ROLLOUTS[backend] = R.Rollout(make_lunar_lander(backend), chunk=100)
     return _ROLLOUTS[backend]
 
 
@@ -122,7 +123,8 @@ def test_registry():
     assert {"LunarLander-v3", "LunarLander-v2"} <= set(names())
     env, params = make("LunarLander-v3")
     env2, params2 = make("LunarLander-v2")
-    assert isinstance(env, LunarLander) and isinstance(env2, LunarLander)
+    assert isinstance(env, LunarLanderBase) and isinstance(env2, LunarLanderBase)
+    assert type(env) is type(env2) and env.backend in ("native", "jax")
     assert params.max_steps_in_episode == params2.max_steps_in_episode == 1000
     assert env.num_actions == 4
     assert env.observation_space(params).shape == (8,)
@@ -348,7 +350,7 @@ def test_batched_step_is_the_vmapped_step(n, backend):
     from vbdsqn_jax.envs.lunar_lander import world as Wd
 
     assert (n <= Wd.WHOLE_BATCH_UP_TO) == (n == 48)
-    env = LunarLander(backend=backend)
+    env = make_lunar_lander(backend)
     params = env.default_params
     steps = 250
 
@@ -379,18 +381,18 @@ def test_batched_step_is_the_vmapped_step(n, backend):
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_an_episode_gets_the_same_bits_whatever_the_wave_size(backend):
     """Evaluation steps a wave's live episodes in sub-batches of
-    `lanes.sub_batch_width(lanes in the wave, env.lane_capacity)`. Each of a
+    `lanes.sub_batch_width(lanes in the wave, envs.spec("LunarLander-v3").lane_capacity)`. Each of a
     100-episode wave (2 runs x 50 episodes) must be stepped as in a 256-episode one:
     the batched step rounds differently in a sub-batch that is not whole vectors."""
     from vbdsqn_jax import lanes
 
-    env = LunarLander(backend=backend)
+    env = make_lunar_lander(backend)
     params = env.default_params
     keys = jax.random.split(jax.random.key(0), 256)
     actions = jax.random.randint(jax.random.key(1), (40, 256), 0, 4)
 
     def roll(n):
-        width = lanes.sub_batch_width(n, env.lane_capacity)
+        width = lanes.sub_batch_width(n, envs.spec("LunarLander-v3").lane_capacity)
 
         def one(k, s, a):
             obs, s, *_ = env.step(k, s, a, params)

@@ -20,7 +20,7 @@ import pytest
 import yaml
 
 from vbdsqn_jax import Config, envs
-from vbdsqn_jax.envs.lunar_lander import LunarLander, native, native_constants
+from vbdsqn_jax.envs.lunar_lander import make_lunar_lander, native, native_constants
 
 ROOT = Path(__file__).resolve().parents[2]
 needs_native = pytest.mark.skipif(not native.available(), reason=f"native step unavailable: {native.unavailable_reason()}")
@@ -48,7 +48,7 @@ def test_library_builds_warnings_clean():
 def test_state_leaves_cover_the_env_state():
     """The FFI's leaf list is exactly the EnvState pytree, shapes and dtypes included
     (shapes only: nothing is computed)."""
-    _, st = jax.eval_shape(LunarLander(backend="jax").reset_from_draws, jnp.ones(12), jnp.zeros(2))
+    _, st = jax.eval_shape(make_lunar_lander("jax").reset_from_draws, jnp.ones(12), jnp.zeros(2))
     leaves = jax.eval_shape(native.state_leaves, st)
     assert len(leaves) == len(jax.tree.leaves(st)) == len(native.STATE_LEAVES)
     for (path, dtype, shape), leaf in zip(native.STATE_LEAVES, leaves):
@@ -62,7 +62,7 @@ def test_state_leaves_cover_the_env_state():
 
 def test_unknown_backend_is_one_sentence():
     with pytest.raises(ValueError, match=r"^`backend` is 'gpu', but it must be one of auto, native, jax$"):
-        LunarLander(backend="gpu")
+        make_lunar_lander("gpu")
     with pytest.raises(ValueError, match="CartPole-v1 has no native step"):
         envs.make("CartPole-v1", backend="native")
     assert envs.resolve_backend("CartPole-v1", "auto") == "jax"
@@ -72,8 +72,8 @@ def test_auto_falls_back_to_jax_without_a_compiler(tmp_path):
     """No compiler: `auto` runs the JAX port after one warning line; `native` is one
     sentence; the sweep says it and exits 2."""
     no_cxx = dict(CXX=str(tmp_path / "no-such-compiler"), VBDSQN_JAX_CACHE=str(tmp_path / "cache"))
-    res = _python("from vbdsqn_jax.envs.lunar_lander import LunarLander; "
-                  "print(LunarLander().backend, LunarLander(backend='auto').backend)", **no_cxx)
+    res = _python("from vbdsqn_jax.envs.lunar_lander import make_lunar_lander; "
+                  "print(make_lunar_lander().backend, make_lunar_lander('auto').backend)", **no_cxx)
     assert res.returncode == 0, res.stderr
     assert res.stdout.split() == ["jax", "jax"]
     warning = [ln for ln in res.stderr.splitlines() if "native" in ln]
@@ -132,7 +132,7 @@ def test_sweep_records_the_backend_and_resumes_only_on_it(tmp_path, capsys):
 def test_native_step_is_one_call_whatever_the_batch_nesting():
     """Under nested vmaps, jit and scan (as a third-party trainer would call it) the
     native step gives every world the bits it gets alone."""
-    env = LunarLander(backend="native")
+    env = make_lunar_lander("native")
     params = env.default_params
     keys = jax.random.split(jax.random.key(0), 6).reshape(2, 3)
     step = jax.vmap(jax.vmap(env.step, in_axes=(0, 0, 0, None)), in_axes=(0, 0, 0, None))
@@ -205,7 +205,7 @@ def test_env_draws_are_the_same_bits_in_every_compiled_context(unrolled_threefry
 def test_native_reset_is_the_same_bits_inside_the_evaluation_loop(unrolled_threefry):
     """The evaluation resets its episodes inside `lanes.where_lanes`, at a width that
     follows from the runs per device: every width must give the reset of plain vmap."""
-    env = LunarLander(backend="native")
+    env = make_lunar_lander("native")
     _assert_same_in_every_context(lambda k: env.reset(k, env.default_params), jax.random.split(jax.random.key(5), 200))
 
 
@@ -246,3 +246,24 @@ def test_a_native_run_trained_alone_equals_the_run_among_others():
         for ca, co in zip(c_all, c_one, strict=True):
             np.testing.assert_array_equal(ca["evaluations"]["returns"][i], co["evaluations"]["returns"][j])
             np.testing.assert_array_equal(ca["episodes"]["return"][i], co["episodes"]["return"][j])
+
+
+def test_the_jax_port_imports_nothing_native():
+    """The two LunarLanders share env.py, which imports neither the FFI binding nor the
+    module that picks a backend: the imports run one way (native.py -> env.py)."""
+    import ast
+
+    tree = ast.parse((ROOT / "src/vbdsqn_jax/envs/lunar_lander/env.py").read_text())
+    imported = {a.name for node in ast.walk(tree) if isinstance(node, ast.ImportFrom) for a in node.names}
+    imported |= {node.module for node in ast.walk(tree) if isinstance(node, ast.ImportFrom) and node.module}
+    assert not {n for n in imported if n.split(".")[-1] in ("native", "backends")}, imported
+
+
+def test_the_two_classes_share_state_spaces_and_draws():
+    from vbdsqn_jax.envs.lunar_lander import LunarLander, LunarLanderBase, NativeLunarLander
+
+    ours, theirs = LunarLander(), NativeLunarLander()
+    assert isinstance(ours, LunarLanderBase) and isinstance(theirs, LunarLanderBase)
+    assert ours != theirs and hash(ours) != hash(theirs)  # separate jit cache entries
+    assert ours.observation_space(ours.default_params).shape == theirs.observation_space(theirs.default_params).shape
+    assert ours.reset_env.__func__ is theirs.reset_env.__func__  # the same draws, from the same keys

@@ -43,6 +43,11 @@ class EnvSpec:
         `paper`); None: not one of the paper's.
       port_of: the simulator the env's JAX step reproduces ("Box2D"), named in the
         report's backend line; None for an env that is JAX from the start.
+      lane_capacity: the sub-batch width in which the evaluation steps a changing
+        subset of many episodes (`lanes.where_lanes`); None steps them all at once.
+        An env whose batched step is costly per call (LunarLander's, near its best
+        speed per episode from ~256 episodes: benchmarks/README.md) sets it, so a few
+        long episodes do not pay for a whole pool.
     """
 
     name: str
@@ -52,15 +57,17 @@ class EnvSpec:
     gymnasium_id: str | None = None
     paper_name: str | None = None
     port_of: str | None = None
+    lane_capacity: int | None = None
 
 
 _REGISTRY: dict[str, EnvSpec] = {}
 
 
-def register(spec: EnvSpec) -> None:
-    """Registers an environment under `spec.name`."""
-    if spec.name in _REGISTRY:
-        raise ValueError(f"environment {spec.name!r} is already registered")
+def register(spec: EnvSpec, *, replace: bool = False) -> None:
+    """Registers an environment under `spec.name`; `replace` overrides a registration
+    (e.g. `dataclasses.replace(envs.spec(name), lane_capacity=64)`)."""
+    if spec.name in _REGISTRY and not replace:
+        raise ValueError(f"environment {spec.name!r} is already registered; pass replace=True to override it")
     _REGISTRY[spec.name] = spec
 
 
@@ -104,7 +111,7 @@ def resolve_backend(name: str, backend: str = "auto") -> str:
             native = ", ".join(s.name for s in specs() if s.native)
             raise ValueError(f"`backend` is native, but {name} has no native step (only {native} has)")
         return "jax"
-    from vbdsqn_jax.envs.lunar_lander.env import resolve_backend as resolve_lunar
+    from vbdsqn_jax.envs.lunar_lander.backends import resolve_backend as resolve_lunar
 
     return resolve_lunar(backend)
 
@@ -151,9 +158,9 @@ def _mountain_car() -> tuple[Environment, EnvParams]:
 
 def _lunar_lander(backend: str) -> tuple[Environment, EnvParams]:
     # Imported lazily: the other environments need none of the Box2D port.
-    from vbdsqn_jax.envs.lunar_lander import LunarLander
+    from vbdsqn_jax.envs.lunar_lander import make_lunar_lander
 
-    env = LunarLander(backend=backend)
+    env = make_lunar_lander(backend)
     return env, env.default_params  # 1000-step cap, as gymnasium's registration
 
 
@@ -165,4 +172,4 @@ register(EnvSpec("MountainCar-v0", _mountain_car, reward_scale=1.0, gymnasium_id
 # v2 registration is gone from gymnasium). Reward scale: the ±100 of a crash or a landing.
 for _name in ("LunarLander-v3", "LunarLander-v2"):
     register(EnvSpec(_name, _lunar_lander, native=True, reward_scale=100.0, gymnasium_id="LunarLander-v3",
-                     paper_name="LunarLander-v2", port_of="Box2D"))
+                     paper_name="LunarLander-v2", port_of="Box2D", lane_capacity=256))

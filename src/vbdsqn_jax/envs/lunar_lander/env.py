@@ -12,7 +12,6 @@ The Box2D part starts at `world.py`, whose docstring maps its modules.
 from __future__ import annotations
 
 import functools
-import sys
 
 import jax
 import jax.numpy as jnp
@@ -21,11 +20,9 @@ from flax import struct
 from gymnax.environments import environment, spaces
 
 from vbdsqn_jax import lanes
-from vbdsqn_jax.envs import BACKENDS
 from vbdsqn_jax.envs.lunar_lander import constants as C
 from vbdsqn_jax.envs.lunar_lander import bodies as B
 from vbdsqn_jax.envs.lunar_lander import joint as J
-from vbdsqn_jax.envs.lunar_lander import native
 from vbdsqn_jax.envs.lunar_lander import pairs as P
 from vbdsqn_jax.envs.lunar_lander import world as Wd
 from vbdsqn_jax.envs.lunar_lander.math2d import mul_xf
@@ -214,48 +211,42 @@ def apply_engines(world: Wd.World, action, dispersion) -> tuple[Wd.World, jax.Ar
     return world, main.astype(jnp.float32), side.astype(jnp.float32)
 
 
-class LunarLander(environment.Environment[EnvState, EnvParams]):
-    """gymnasium's LunarLander-v3 (discrete, no wind) on a port of Box2D 2.3.
+class LunarLanderBase(environment.Environment[EnvState, EnvParams]):
+    """What the two LunarLanders share: gymnasium's LunarLander-v3 (discrete, no
+    wind) on a port of Box2D 2.3, its state, params, spaces and draws.
 
     - Observation: f32 [8] (x, y, vx, vy, angle, angular velocity, leg contacts).
     - Actions: Discrete(4): 0 noop, 1 left engine, 2 main engine, 3 right engine.
     - Reward, termination: as gymnasium (+100 when the lander falls asleep, -100 on
       hull contact or |x| >= 1); truncation after `max_steps_in_episode` (1000).
 
+    Two subclasses step the worlds: `LunarLander` (the JAX port, any device) and
+    `native.NativeLunarLander` (the C++ port through XLA FFI, CPU); they take the same
+    keys and draws and give the same bits (tests/envs/test_lunar_native.py).
+    `make_lunar_lander(backend)` picks one. `backend` names the subclass's.
+
     Args:
       velocity_iterations, position_iterations: Box2D solver iteration counts
         (static; gymnasium uses 6 * 30 and 2 * 30). Lower counts trade fidelity for
         speed; `benchmarks/lunar_lander_speed.py` measures both.
-      backend: "native" steps the worlds with the C++ port through XLA FFI (CPU only;
-        `native.py`), "jax" with the JAX port (any device), "auto" (default) picks
-        native on CPU where the library builds and JAX elsewhere, with one warning
-        line when it falls back on a CPU. `self.backend` is the resolved choice.
-
-    `lane_capacity`: the sub-batch size in which callers that step a changing subset
-    of many episodes (the trainer's evaluation) should step them. The batched step
-    runs near its best speed per episode from ~256 episodes (benchmarks/README.md),
-    so stepping the live episodes 256 at a time keeps a few long episodes from
-    paying for a whole pool.
     """
 
-    lane_capacity = 256
+    backend: str  # "jax" or "native": who steps the worlds
 
-    def __init__(self, velocity_iterations: int = 180, position_iterations: int = 60, backend: str = "auto"):
+    def __init__(self, velocity_iterations: int = 180, position_iterations: int = 60):
         super().__init__()
         self.velocity_iterations = int(velocity_iterations)
         self.position_iterations = int(position_iterations)
-        self.backend = resolve_backend(backend)
         self.obs_shape = (8,)
 
     def __hash__(self):
-        return hash((type(self), self.velocity_iterations, self.position_iterations, self.backend))
+        return hash((type(self), self.velocity_iterations, self.position_iterations))
 
     def __eq__(self, other):
         return (
             type(self) is type(other)
             and self.velocity_iterations == other.velocity_iterations
             and self.position_iterations == other.position_iterations
-            and self.backend == other.backend
         )
 
     @property
@@ -266,11 +257,66 @@ class LunarLander(environment.Environment[EnvState, EnvParams]):
     def default_params(self) -> EnvParams:
         return EnvParams()
 
-    # ---- explicit-draw API (the gymnasium harness drives these directly) ------------
+    # ---- what each backend steps ------------------------------------------------------
     def reset_from_draws(self, heights, force) -> tuple[jax.Array, EnvState]:
         """reset_env with given draws. heights f32 [12], force f32 [2] -> (obs [8], state)."""
-        if self.backend == "native":
-            return native.reset(heights, force, **self._iterations)
+        raise NotImplementedError
+
+    def step_with_dispersion(self, state: EnvState, action, dispersion):
+        """step_env with the two dispersion draws given: f32 [2] in [-1, 1).
+
+        Returns (obs [8], state, reward [], terminated bool []).
+        """
+        raise NotImplementedError
+
+    def step_batch(self, key, state: EnvState, action, params: EnvParams):
+        """gymnax's `step` (step, time limit, auto-reset) for a batch of episodes
+        (leading axis N on key, state and action): bit for bit `jax.vmap(self.step)`."""
+        raise NotImplementedError
+
+    # ---- gymnax interface ----------------------------------------------------------
+    def reset_env(self, key, params: EnvParams) -> tuple[jax.Array, EnvState]:
+        k_terrain, k_force, _ = jax.random.split(key, 3)
+        # The third key stands for the two dispersion values gymnasium draws inside
+        # reset's step(0); with action 0 they do not change the physics.
+        return self.reset_from_draws(draw_terrain(k_terrain), draw_force(k_force))
+
+    def get_obs(self, state: EnvState, params=None, key=None) -> jax.Array:
+        return observation(state.world)
+
+    def is_terminated(self, state: EnvState, params: EnvParams) -> jax.Array:
+        return outcome(state) != OUTCOME_RUNNING
+
+    @property
+    def name(self) -> str:
+        return "LunarLander-v3"
+
+    @property
+    def num_actions(self) -> int:
+        return 4
+
+    def action_space(self, params: EnvParams | None = None) -> spaces.Discrete:
+        return spaces.Discrete(4)
+
+    def observation_space(self, params: EnvParams) -> spaces.Box:
+        high = jnp.array([2.5, 2.5, 10.0, 10.0, 2 * np.pi, 10.0, 1.0, 1.0], jnp.float32)
+        low = jnp.array([-2.5, -2.5, -10.0, -10.0, -2 * np.pi, -10.0, 0.0, 0.0], jnp.float32)
+        return spaces.Box(low, high, (8,), dtype=jnp.float32)
+
+
+class LunarLander(LunarLanderBase):
+    """LunarLander-v3 on the JAX port of Box2D (any device; `LunarLanderBase` has
+    the observation, actions and rewards).
+
+    Batching: `jax.vmap(env.step)` runs `step_batch` (a `custom_vmap` rule on `step`),
+    which gives the same bits as vmapping the plain per-episode step but resets only
+    the episodes that ended and runs continuous collision only for those near the
+    terrain. `step_batch` can be called directly on a batch, too.
+    """
+
+    backend = "jax"
+
+    def reset_from_draws(self, heights, force) -> tuple[jax.Array, EnvState]:
         smooth_y = smooth_terrain(heights)
         edges = Wd.terrain_edges(smooth_y)
         # No contact can exist in this step (see world_step), so skip their code.
@@ -286,12 +332,6 @@ class LunarLander(environment.Environment[EnvState, EnvParams]):
         return obs, state
 
     def step_with_dispersion(self, state: EnvState, action, dispersion):
-        """step_env with the two dispersion draws given: f32 [2] in [-1, 1).
-
-        Returns (obs [8], state, reward [], terminated bool []).
-        """
-        if self.backend == "native":
-            return native.step(state, action, dispersion, **self._iterations)[:4]
         world, edges, powers = self._before_world_step(state, action, dispersion)
         world = Wd.world_step(
             world, edges, jnp.zeros(2, jnp.float32), self.velocity_iterations,
@@ -326,11 +366,6 @@ class LunarLander(environment.Environment[EnvState, EnvParams]):
         The same result for every episode as `jax.vmap(self.step_env)`, with the
         continuous-collision loop run only for the episodes that need it.
         """
-        if self.backend == "native":
-            obs, new, reward, terminated, out = native.step(
-                state, action, jax.vmap(draw_dispersion)(key), **self._iterations
-            )
-            return obs, new, reward, terminated, {"outcome": out}
         world, edges, powers = jax.vmap(self._before_world_step)(
             state, action, jax.vmap(draw_dispersion)(key)
         )
@@ -343,14 +378,8 @@ class LunarLander(environment.Environment[EnvState, EnvParams]):
         return obs, new, reward, terminated, {"outcome": jax.vmap(outcome)(new)}
 
     def step_batch(self, key, state: EnvState, action, params: EnvParams):
-        """gymnax's `step` (step, time limit, auto-reset) for a batch of episodes.
-
-        Bit for bit `jax.vmap(self.step)` of the plain per-episode step, which is
-        what `jax.vmap(env.step)` calls (see `step`): only the episodes that ended
-        pay for a reset, only those near the terrain for continuous collision.
-        """
-        if self.backend == "native":
-            return self._native_step(key, state, action, params, batched=True)
+        """Only the episodes that ended pay for a reset, only those near the terrain
+        for continuous collision."""
         keys = jax.vmap(jax.random.split)(key)
         key_step, key_reset = keys[:, 0], keys[:, 1]
         obs_st, state_st, reward, terminated, info = self.step_env_batch(
@@ -364,36 +393,11 @@ class LunarLander(environment.Environment[EnvState, EnvParams]):
         info = {**info, "terminated": terminated, "truncated": truncated, "final_observation": obs_st}
         return obs, state, reward, terminated, truncated, info
 
-    # ---- gymnax interface ----------------------------------------------------------
-    def reset_env(self, key, params: EnvParams) -> tuple[jax.Array, EnvState]:
-        k_terrain, k_force, _ = jax.random.split(key, 3)
-        # The third key stands for the two dispersion values gymnasium draws inside
-        # reset's step(0); with action 0 they do not change the physics.
-        return self.reset_from_draws(draw_terrain(k_terrain), draw_force(k_force))
-
     def step_env(self, key, state: EnvState, action, params: EnvParams):
-        if self.backend == "native":
-            obs, state, reward, terminated, out = native.step(
-                state, action, draw_dispersion(key), **self._iterations
-            )
-            return obs, state, reward, terminated, {"outcome": out}
         obs, state, reward, terminated = self.step_with_dispersion(
             state, action, draw_dispersion(key)
         )
         return obs, state, reward, terminated, {"outcome": outcome(state)}
-
-    def _native_step(self, key, state: EnvState, action, params: EnvParams, batched: bool = False):
-        """gymnax's `step` in one native call: the same keys and draws as the JAX
-        port's (dispersion from the step key; terrain and force from the reset key),
-        with the reset done only where the episode ended. `batched`: key [N] and the
-        state have a leading batch axis. Under `jax.vmap` the whole batch is one call."""
-        draws = jax.vmap(_step_draws) if batched else _step_draws
-        dispersion, heights, force = draws(key)
-        obs, new, reward, terminated, truncated, final_obs, out = native.step_autoreset(
-            state, action, dispersion, heights, force, params.max_steps_in_episode, **self._iterations,
-        )
-        info = {"outcome": out, "terminated": terminated, "truncated": truncated, "final_observation": final_obs}
-        return obs, new, reward, terminated, truncated, info
 
     def step(self, key, state: EnvState, action, params: EnvParams | None = None):
         """gymnax's `step` for one episode; under `jax.vmap` it becomes `step_batch`.
@@ -402,8 +406,6 @@ class LunarLander(environment.Environment[EnvState, EnvParams]):
         """
         if params is None:
             params = self.default_params
-        if self.backend == "native":
-            return self._native_step(key, state, jnp.asarray(action, jnp.int32), params)
         return self._step(key, state, jnp.asarray(action, jnp.int32), params)
 
     @functools.cached_property
@@ -428,68 +430,13 @@ class LunarLander(environment.Environment[EnvState, EnvParams]):
 
         return step
 
-    def get_obs(self, state: EnvState, params=None, key=None) -> jax.Array:
-        return observation(state.world)
 
-    def is_terminated(self, state: EnvState, params: EnvParams) -> jax.Array:
-        return outcome(state) != OUTCOME_RUNNING
-
-    @property
-    def name(self) -> str:
-        return "LunarLander-v3"
-
-    @property
-    def num_actions(self) -> int:
-        return 4
-
-    def action_space(self, params: EnvParams | None = None) -> spaces.Discrete:
-        return spaces.Discrete(4)
-
-    def observation_space(self, params: EnvParams) -> spaces.Box:
-        high = jnp.array([2.5, 2.5, 10.0, 10.0, 2 * np.pi, 10.0, 1.0, 1.0], jnp.float32)
-        low = jnp.array([-2.5, -2.5, -10.0, -10.0, -2 * np.pi, -10.0, 0.0, 0.0], jnp.float32)
-        return spaces.Box(low, high, (8,), dtype=jnp.float32)
-
-
-def _step_draws(key):
+def step_draws(key):
     """The draws of one gymnax step: (dispersion [2], reset heights [12], reset force [2]),
     keyed as `step_batch` keys them."""
     key_step, key_reset = jax.random.split(key)
     k_terrain, k_force, _ = jax.random.split(key_reset, 3)
     return draw_dispersion(key_step), draw_terrain(k_terrain), draw_force(k_force)
-
-
-_warned = False
-
-
-def resolve_backend(backend: str) -> str:
-    """"native" or "jax" for a requested backend (one of BACKENDS).
-
-    Raises ValueError for an unknown name, and for "native" where the library cannot
-    be built or loaded (the message says why).
-    """
-    global _warned
-    if backend not in BACKENDS:
-        raise ValueError(f"`backend` is {backend!r}, but it must be one of {', '.join(BACKENDS)}")
-    if backend == "jax":
-        return "jax"
-    on_cpu = jax.default_backend() == "cpu"
-    if backend == "native":
-        if not on_cpu:
-            raise ValueError(f"`backend` is native, which runs on CPU only, but JAX's default device is a {jax.default_backend()}")
-        reason = native.unavailable_reason()
-        if reason:
-            raise ValueError(f"`backend` is native, but the native LunarLander step is not available here: {reason}")
-        return "native"
-    if not on_cpu:
-        return "jax"
-    reason = native.unavailable_reason()
-    if reason:
-        if not _warned:
-            print(f"vbdsqn-jax: native LunarLander step unavailable ({reason}); using the JAX port", file=sys.stderr)
-            _warned = True
-        return "jax"
-    return "native"
 
 
 def outcome(state: EnvState) -> jax.Array:

@@ -37,6 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from vbdsqn_jax.envs.lunar_lander import constants as C
+from vbdsqn_jax.envs.lunar_lander.env import EnvParams, EnvState, LunarLanderBase, draw_dispersion, step_draws
 
 SOURCE_DIR = pathlib.Path(__file__).with_name("cpp")
 # -ffp-contract=off: no fused multiply-adds, so every product is rounded as in the
@@ -222,7 +223,7 @@ def state_leaves(state) -> list[jax.Array]:
 
 def state_from_leaves(leaves):
     """An EnvState from leaves in the native interface's order."""
-    from vbdsqn_jax.envs.lunar_lander import bodies as B, env as E, joint as J, pairs as P, world as Wd
+    from vbdsqn_jax.envs.lunar_lander import bodies as B, joint as J, pairs as P, world as Wd
 
     d = {path: leaf for (path, _, _), leaf in zip(STATE_LEAVES, leaves)}
     sub = lambda prefix, cls: cls(**{f: d[f"{prefix}.{f}"] for f in cls._fields})  # noqa: E731
@@ -231,7 +232,7 @@ def state_from_leaves(leaves):
         pairs=sub("world.pairs", P.Pairs),
         **{f: d[f"world.{f}"] for f in Wd.World._fields if f not in ("bodies", "joints", "pairs")},
     )
-    return E.EnvState(world=world, smooth_y=d["smooth_y"], prev_shaping=d["prev_shaping"],
+    return EnvState(world=world, smooth_y=d["smooth_y"], prev_shaping=d["prev_shaping"],
                       last_action=d["last_action"], time=d["time"])
 
 
@@ -298,6 +299,53 @@ def step_autoreset(state, action, dispersion, heights, force, max_steps,
     obs, st = out[0], state_from_leaves(out[1 : n + 1])
     reward, terminated, outcome, truncated, final_obs = out[n + 1 :]
     return obs, st, reward, terminated, truncated, final_obs, outcome
+
+
+# --- the env -----------------------------------------------------------------------------
+
+
+class NativeLunarLander(LunarLanderBase):
+    """LunarLander-v3 stepped by the C++ port (CPU; `LunarLanderBase` has the
+    observation, actions and rewards). The same keys, draws and bits as the JAX
+    port's `LunarLander`.
+
+    Batching: every operation is one FFI call whose batch is explicit
+    (`vmap_method="broadcast_all"`): under `jax.vmap`, however nested, the batch grows
+    leading dimensions and the kernel steps every world of it in one call, resetting
+    only the worlds whose episode ended. `step_batch` is `jax.vmap(step)`.
+    """
+
+    backend = "native"
+
+    def reset_from_draws(self, heights, force) -> tuple[jax.Array, EnvState]:
+        return reset(heights, force, **self._iterations)
+
+    def step_with_dispersion(self, state: EnvState, action, dispersion):
+        return step(state, action, dispersion, **self._iterations)[:4]
+
+    def step_env(self, key, state: EnvState, action, params: EnvParams):
+        obs, state, reward, terminated, out = step(state, action, draw_dispersion(key), **self._iterations)
+        return obs, state, reward, terminated, {"outcome": out}
+
+    def step(self, key, state: EnvState, action, params: EnvParams | None = None):
+        """gymnax's `step` in one native call: the same keys and draws as the JAX
+        port's (dispersion from the step key; terrain and force from the reset key),
+        with the reset done only where the episode ended.
+
+        Returns (obs, state, reward, terminated, truncated, info) as gymnax does.
+        """
+        if params is None:
+            params = self.default_params
+        dispersion, heights, force = step_draws(key)
+        obs, new, reward, terminated, truncated, final_obs, out = step_autoreset(
+            state, jnp.asarray(action, jnp.int32), dispersion, heights, force, params.max_steps_in_episode,
+            **self._iterations,
+        )
+        info = {"outcome": out, "terminated": terminated, "truncated": truncated, "final_observation": final_obs}
+        return obs, new, reward, terminated, truncated, info
+
+    def step_batch(self, key, state: EnvState, action, params: EnvParams):
+        return jax.vmap(self.step, in_axes=(0, 0, 0, None))(key, state, action, params)
 
 
 # --- test entry points: the narrow phase and time of impact ---------------------------

@@ -262,8 +262,10 @@ def native_vs_jax(free_episodes: int = 20, heuristic_episodes: int = 100) -> dic
     (XLA_FLAGS=--xla_cpu_max_isa=AVX on x86-64): the native step never fuses, so
     that the comparison sees the two algorithms, not XLA's contraction.
     """
+    from vbdsqn_jax.envs.lunar_lander.backends import make_lunar_lander
+
     n = max(free_episodes, heuristic_episodes)
-    runs = {b: Rollout(E.LunarLander(backend=b), chunk=100) for b in ("jax", "native")}
+    runs = {b: Rollout(make_lunar_lander(b), chunk=100) for b in ("jax", "native")}
     keys = jax.random.split(jax.random.key(11), n)
     h, f, d = jax.vmap(lambda k: episode_draws(k, MAX_STEPS))(keys)
     acts = jax.random.randint(jax.random.key(12), (n, MAX_STEPS), 0, 4)
