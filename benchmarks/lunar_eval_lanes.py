@@ -3,7 +3,7 @@
     python benchmarks/lunar_eval_lanes.py RUN_DIR [--runs 50] [--capacities 64 256 1024]
 
 The greedy evaluation steps only the live episodes, the env's `EnvSpec.lane_capacity` at a
-time (see `Program.evaluate`). Whether a different width, or one chosen per turn
+time (see `evaluation.evaluate`). Whether a different width, or one chosen per turn
 from the number of live episodes, would pay depends on how the live count falls
 during a wave. This script answers both from a run directory's checkpoint, for two
 sets of networks: the checkpoint's (late in training) and freshly initialised ones

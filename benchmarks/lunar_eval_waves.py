@@ -2,7 +2,7 @@
 
     python benchmarks/lunar_eval_waves.py RUN_DIR [--runs 10] [--used 1 2 4] [--repeats 3]
 
-`Program.evaluate` plays a chunk's snapshots in waves of one per run (`wave` = runs),
+`evaluation.evaluate` plays a chunk's snapshots in waves of one per run (`wave` = runs),
 so a chunk that took one snapshot per run plays one wave whatever `eval_slots` is.
 The alternative is one wave of every slot (`wave` = runs x eval_slots): unused slots
 then step nothing (their lanes start dead), but the policy still runs on their lanes

@@ -48,7 +48,7 @@ def test_a_run_has_the_same_bits_among_1_9_or_50_runs_at_the_config_shape(name):
             np.testing.assert_array_equal(np.asarray(a)[i], np.asarray(b)[0])
         # Slots that never fill end every chunk at chunk_steps, so the chunks are the same.
         for ca, co in zip(c_all, c_one, strict=True):
-            assert co["evaluations"]["count"][0] > 0 or co["episodes"]["count"][0] > 0
+            assert co.evaluations.count[0] > 0 or co.episodes.count[0] > 0
             for table in ("evaluations", "episodes", "updates"):
                 for a, b in zip(jax.tree.leaves(ca[table]), jax.tree.leaves(co[table]), strict=True):
                     np.testing.assert_array_equal(np.asarray(a)[i], np.asarray(b)[0])

@@ -98,11 +98,11 @@ def test_state_and_metric_shapes_and_finiteness():
     chex.assert_shape(state.params["params"]["Dense_2"]["kernel"], (runs, 16, 2))
     chex.assert_shape(state.eval_slots.params["params"]["Dense_1"]["kernel"], (runs, cfg.eval_slots, 16, 16))
     state, metrics = exp.run_chunk(state)
-    ev, ep, up = metrics["evaluations"], metrics["episodes"], metrics["updates"]
-    chex.assert_shape(ev["returns"], (runs, cfg.eval_slots, cfg.eval_episodes))
-    chex.assert_shape([ev["episode"], ev["env_step"], ev["flags"]], (runs, cfg.eval_slots))
-    chex.assert_shape([ep["return"], ep["length"], ep["end_step"]], (runs, cfg.episode_slots))
-    chex.assert_shape([ev["count"], ep["count"], *up.values()], (runs,))
+    ev, ep, up = metrics.evaluations, metrics.episodes, metrics.updates
+    chex.assert_shape(ev.returns, (runs, cfg.eval_slots, cfg.eval_episodes))
+    chex.assert_shape([ev.episode, ev.env_step, ev.flags], (runs, cfg.eval_slots))
+    chex.assert_shape([ep.returns, ep.lengths, ep.end_step], (runs, cfg.episode_slots))
+    chex.assert_shape([ev.count, ep.count, *up.values()], (runs,))
     assert set(up) == {"updates", *METRICS}
     chex.assert_tree_all_finite(state.params)
     chex.assert_tree_all_finite(state.opt_state)
@@ -162,13 +162,13 @@ def test_truncation_bootstraps_and_termination_does_not():
     np.testing.assert_array_equal(buf.next_obs[inner], buf.obs[inner + 1])
     assert np.all(np.abs(buf.next_obs[ends[:-1]] - buf.obs[ends[:-1] + 1]).max(axis=1) > 1e-3)
     np.testing.assert_allclose(buf.next_obs[ends, 0], buf.obs[ends, 0] + 0.02 * buf.obs[ends, 1], atol=1e-6)
-    assert int(chunks[0]["episodes"]["count"][0]) == 10
-    np.testing.assert_array_equal(chunks[0]["episodes"]["length"][0, :10], 6)
+    assert int(chunks[0].episodes.count[0]) == 10
+    np.testing.assert_array_equal(chunks[0].episodes.lengths[0, :10], 6)
 
     # And CartPole's real terminations are stored as terminal (the TINY program).
     exp = Experiment(tiny(total_steps=200, chunk_steps=200, eval_every_episodes=0, eval_final=False))
     state, chunks = run_all(exp)
-    lengths = chunks[0]["episodes"]["length"][0, : int(chunks[0]["episodes"]["count"][0])]
+    lengths = chunks[0].episodes.lengths[0, : int(chunks[0].episodes.count[0])]
     assert lengths.max() < 1000
     np.testing.assert_array_equal(np.nonzero(np.asarray(state.buffer.terminated[0, :200]))[0] + 1, np.cumsum(lengths))
 
@@ -192,7 +192,7 @@ def test_different_seeds_differ():
     state, chunks = run_all(exp)
     # Each seed's first training episodes (over all chunks: a chunk may end inside one).
     first_returns = [
-        tuple(np.concatenate([c["episodes"]["return"][r, : c["episodes"]["count"][r]] for c in chunks])[:2]) for r in range(3)
+        tuple(np.concatenate([c.episodes.returns[r, : c.episodes.count[r]] for c in chunks])[:2]) for r in range(3)
     ]
     assert all(len(f) == 2 for f in first_returns) and len(set(first_returns)) == 3
     # A different root seed changes seed 0 too.
@@ -220,8 +220,8 @@ def test_vmapped_runs_equal_runs_trained_alone():
             i = next(s.index for s in specs if (s.algorithm, s.tau, s.seed) == (spec.algorithm, spec.tau, spec.seed))
             assert tree_equal(pick(state_all.params, i), pick(state_one.params, j)), (name, spec)
             for ca, co in zip(chunks_all, chunks_one, strict=True):
-                np.testing.assert_array_equal(ca["evaluations"]["returns"][i], co["evaluations"]["returns"][j])
-                np.testing.assert_array_equal(ca["episodes"]["return"][i], co["episodes"]["return"][j])
+                np.testing.assert_array_equal(ca.evaluations.returns[i], co.evaluations.returns[j])
+                np.testing.assert_array_equal(ca.episodes.returns[i], co.episodes.returns[j])
 
 
 @pytest.mark.optimized

@@ -29,7 +29,7 @@ import pandas as pd
 from scipy import stats as scipy_stats
 from tabulate import tabulate
 
-from vbdsqn_jax import envs
+from vbdsqn_jax import envs, evaluation
 from vbdsqn_jax.checkpoint import CheckpointError
 from vbdsqn_jax.cli import EXIT_USAGE, UsageError
 from vbdsqn_jax.config import ALGORITHMS, Config, ConfigError
@@ -37,7 +37,6 @@ from vbdsqn_jax.devices import TRAINER_COMPILER_OPTIONS, with_devices
 from vbdsqn_jax.files import EXIT_WRITE_FAILED, WriteError, atomic_write, make_dirs, writable
 from vbdsqn_jax.rundir import CONFIG, RESCORED, RunDir, RunDirError
 from vbdsqn_jax.runs import make_hparams, run_specs
-from vbdsqn_jax.schedule import EVAL_FINAL, EvalSlots
 from vbdsqn_jax.train import Program, Static, run_keys
 
 def _program(config: Config, episodes: int) -> Program:
@@ -49,7 +48,7 @@ def jax_returns(config: Config, params, episodes: int, seed: int | None = None) 
     """Returns f32 [run, episodes] of the runs' policies in our JAX environment.
 
     params: the runs' Q-network parameters (leaves [run, ...], as `RunDir.policies` reads them).
-    The episodes are played by the trainer's own evaluation (`Program.evaluate`, one
+    The episodes are played by the trainer's own evaluation (`evaluation.evaluate`, one
     snapshot per run taken at the final env step) with each run's evaluation policy.
     With `seed` None they use each run's own evaluation keys, so with `episodes`
     equal to the config's `eval_episodes` they are the episodes of the run's final
@@ -63,13 +62,7 @@ def jax_returns(config: Config, params, episodes: int, seed: int | None = None) 
         eval_key = jax.vmap(lambda hp: run_keys(hp)[3])(hparams)
     else:
         eval_key = jax.vmap(jax.random.fold_in, in_axes=(None, 0))(jax.random.key(seed), jnp.arange(n))
-    slots = EvalSlots(
-        params=jax.tree.map(lambda p: jnp.asarray(p)[:, None], params),
-        episode=jnp.zeros((n, 1), jnp.int32),
-        env_step=jnp.full((n, 1), config.total_steps, jnp.int32),
-        flags=jnp.full((n, 1), EVAL_FINAL, jnp.int32),
-        count=jnp.ones((n,), jnp.int32),
-    )
+    slots = evaluation.final_snapshots(params, config.total_steps)
     # Compiled as the trainer's programs are, so it replays their evaluation bit for bit.
     evaluate = jax.jit(program.evaluate, compiler_options=TRAINER_COMPILER_OPTIONS)
     return np.asarray(evaluate(slots, eval_key, hparams))[:, 0]

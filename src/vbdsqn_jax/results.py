@@ -6,23 +6,26 @@ episodes), so the arrays are padded: NaN for returns, -1 for indices.
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Sequence
 
 import numpy as np
 import pandas as pd
 
-from vbdsqn_jax.update import METRICS
+from vbdsqn_jax import evaluation
 from vbdsqn_jax.config import ALGORITHMS, Config
 from vbdsqn_jax.runs import RunSpec
-from vbdsqn_jax.schedule import SCHEDULES
-from vbdsqn_jax.state import ChunkMetrics
+from vbdsqn_jax.state import ChunkMetrics, EpisodeLog
+from vbdsqn_jax.update import METRICS
 
-# The columns each record table keeps (besides its "run" column), by the names the
-# compiled chunk gives them. "updates" holds the agent's metrics, averaged over the
-# chunk's updates: one column per name of `update.METRICS`.
+# The typed records of a chunk whose fields are host columns ("run" comes first),
+# each by its name in `ChunkMetrics`.
+RECORD_TYPES = {"evaluations": evaluation.EvalRecord, "episodes": EpisodeLog}
+# The columns each record table keeps (besides its "run" column). "updates" holds the
+# agent's metrics, averaged over the chunk's updates: one column per name of
+# `update.METRICS`, with the env step at the chunk's end.
 RECORD_COLUMNS = {
-    "evaluations": ("episode", "env_step", "flags", "returns"),
-    "episodes": ("return", "length", "end_step"),
+    **{table: evaluation.record_columns(record) for table, record in RECORD_TYPES.items()},
     "updates": ("env_step", "updates", *METRICS),
 }
 class Records:
@@ -42,17 +45,19 @@ class Records:
     def add_chunk(self, metrics: ChunkMetrics, env_steps: np.ndarray) -> None:
         """Appends the valid entries of one chunk's metrics (numpy or jax arrays);
         `env_steps` [run] are the runs' step counts at the chunk's end."""
-        for table in ("evaluations", "episodes"):
-            m = {k: np.asarray(v) for k, v in metrics[table].items()}
+        for table, record_type in RECORD_TYPES.items():
+            record = getattr(metrics, table)
+            fields = {f.metadata.get("column", f.name): np.asarray(getattr(record, f.name))
+                      for f in dataclasses.fields(record_type)}
             columns = RECORD_COLUMNS[table]
-            slot = np.arange(m[columns[0]].shape[1])
-            run, idx = np.nonzero(slot[None, :] < m["count"][:, None])
+            slot = np.arange(fields[columns[0]].shape[1])
+            run, idx = np.nonzero(slot[None, :] < fields["count"][:, None])
             out = self.tables[table]
             out["run"].extend(run.tolist())
             for name in columns:
-                values = m[name][run, idx]
+                values = fields[name][run, idx]
                 out[name].extend(list(values) if values.ndim > 1 else values.tolist())
-        sums = {k: np.asarray(v) for k, v in metrics["updates"].items()}
+        sums = {k: np.asarray(v) for k, v in metrics.updates.items()}
         out = self.tables["updates"]
         for r in np.nonzero(sums["updates"] > 0)[0]:
             out["run"].append(int(r))
@@ -114,28 +119,7 @@ class Results:
         A snapshot taken for two schedules at once (e.g. the untrained policy) gives
         one row per schedule.
         """
-        r = self.records["evaluations"]
-        rows = []
-        flags = np.asarray(r["flags"], dtype=int)
-        returns = np.asarray(r["returns"], dtype=float).reshape(len(flags), -1)
-        for bit, name in SCHEDULES.items():
-            sel = np.nonzero(flags & bit)[0]
-            if sel.size == 0:
-                continue
-            run_index = np.asarray(r["run"], dtype=int)[sel]
-            frame = pd.DataFrame(self._run_columns(run_index))
-            frame["schedule"] = name
-            frame["episode"] = np.asarray(r["episode"], dtype=int)[sel]
-            frame["env_step"] = np.asarray(r["env_step"], dtype=int)[sel]
-            frame["eval_return"] = returns[sel].mean(axis=1)
-            frame["eval_std"] = returns[sel].std(axis=1)
-            frame["eval_returns"] = list(returns[sel])
-            rows.append(frame)
-        if not rows:
-            return pd.DataFrame(columns=["run", "algorithm", "label", "tau", "seed", "schedule", "episode", "env_step",
-                                         "eval_return", "eval_std", "eval_returns"])
-        out = pd.concat(rows, ignore_index=True)
-        return out.sort_values(["run", "schedule", "env_step"], kind="stable").reset_index(drop=True)
+        return evaluation.table(self.records["evaluations"], self._run_columns)
 
     def episodes(self) -> pd.DataFrame:
         """Tidy table of training episodes: run, algorithm, label, tau, seed, episode, return, length, end_step."""

@@ -1,6 +1,6 @@
 """The one evaluation rollout: whole episodes of a fixed policy, many jobs at once.
 
-Used by the trainer's in-training evaluation (`train.Program.evaluate`), by
+Used by the trainer's in-training evaluation (`evaluation.evaluate`), by
 `python -m vbdsqn_jax.evaluate` and by the random-policy baseline
 (`baselines.random_policy_returns`), so all three play episodes the same way, and
 the same network with the same keys scores the same bits in each.

@@ -41,7 +41,7 @@ import pandas as pd
 import yaml
 from flax import traverse_util
 
-from vbdsqn_jax import checkpoint
+from vbdsqn_jax import checkpoint, evaluation
 from vbdsqn_jax import config as config_lib
 from vbdsqn_jax.config import Config, ConfigError
 from vbdsqn_jax.devices import cpu_kind
@@ -69,7 +69,7 @@ RESCORED = "rescored.csv"  # `python -m vbdsqn_jax.evaluate`
 
 RUN_COLUMNS = ["run", "algorithm", "label", "tau", "seed"]
 COLUMNS = {
-    EVALUATIONS: [*RUN_COLUMNS, "schedule", "episode", "env_step", "eval_return", "eval_std", "eval_returns"],
+    EVALUATIONS: [*RUN_COLUMNS, *evaluation.COLUMNS],
     EPISODES: [*RUN_COLUMNS, "episode", "return", "length", "end_step"],
     DIAGNOSTICS: [*RUN_COLUMNS, "env_step", "updates", "loss", "beta", "q"],
 }

@@ -1,6 +1,6 @@
 """The pytrees the compiled program carries and returns: a run's training state with
-its pending evaluation snapshots (`schedule.EvalSlots`), its episode log and its
-summed update metrics, and what one chunk hands to the host.
+its pending evaluation snapshots (`evaluation.EvalSlots`), its episode log and its
+summed update metrics, and what one chunk hands to the host (`ChunkMetrics`).
 
 The leaves of `TrainState` are a checkpoint's entries, in this order: a change of
 fields, order, shapes or dtypes makes old checkpoints unreadable (they are refused,
@@ -15,17 +15,18 @@ import jax
 from flax import struct
 
 from vbdsqn_jax import buffer as replay
-from vbdsqn_jax.schedule import EvalSlots
+from vbdsqn_jax.evaluation import EvalRecord, EvalSlots
 
 
 @struct.dataclass
 class EpisodeLog:
-    """Training episodes completed during the current chunk. Leaves [slots] per run."""
+    """Training episodes completed during the current chunk. Leaves [slots] per run.
+    Every field but `count` is a column of the host records under its `column`."""
 
-    returns: jax.Array
-    lengths: jax.Array  # int32
-    end_step: jax.Array  # int32: env step at which the episode ended
-    count: jax.Array  # int32 []
+    returns: jax.Array = struct.field(metadata={"column": "return"})
+    lengths: jax.Array = struct.field(metadata={"column": "length"})  # int32
+    end_step: jax.Array = struct.field(metadata={"column": "end_step"})  # int32: env step at which the episode ended
+    count: jax.Array = struct.field(metadata={"column": "count"})  # int32 []
 
 
 @struct.dataclass
@@ -51,10 +52,11 @@ class TrainState:
     metric_sums: dict[str, jax.Array]
 
 
-# What one chunk returns to the host: a dict of dicts of arrays with leading [run]
-# axes, carried by name into `results.Records`:
-#   "evaluations": returns [run, eval_slots, eval_episodes]; episode, env_step,
-#                  flags [run, eval_slots]; count [run] (the first `count` are valid);
-#   "episodes":    return, length, end_step [run, episode_slots]; count [run];
-#   "updates":     the chunk's `TrainState.metric_sums` ([run] each).
-ChunkMetrics = dict[str, dict[str, jax.Array]]
+@struct.dataclass
+class ChunkMetrics:
+    """What one chunk returns to the host, leaves with a leading [run] axis; each field
+    is a table of `results.Records` under its name."""
+
+    evaluations: EvalRecord  # the chunk's evaluation points
+    episodes: EpisodeLog  # the chunk's training episodes ([run, episode_slots])
+    updates: dict[str, jax.Array]  # the chunk's `TrainState.metric_sums` ([run] each)

@@ -16,8 +16,8 @@ Shape of the program:
 
 Four pieces, each readable alone: the agent (`agent.Agent`: network, acting and
 optimizer), the update (`update`: sample, paired forward, TD error, gradient,
-optimizer step: the hot path), the schedule (`schedule`: when to snapshot, evaluate and copy) and the
-rollout (`rollout.returns`: the evaluation episodes). `Program` puts them in one
+optimizer step: the hot path), the schedule (`schedule`: when to learn and copy) and the
+evaluation (`evaluation`: when to snapshot, how to play and record the episodes). `Program` puts them in one
 loop. The host (`experiment.Experiment`) only calls `run_chunk` again and again; it
 never steps an environment or an agent itself. Algorithms differ only by traced
 scalars (`losses.adaptive_td_error`), so DQN, DSN and VBDSQN runs share every
@@ -32,13 +32,13 @@ import jax
 import jax.numpy as jnp
 
 from vbdsqn_jax import buffer as replay
-from vbdsqn_jax import envs, rollout, schedule, update
+from vbdsqn_jax import envs, evaluation, schedule, update
 from vbdsqn_jax.agent import Agent, epsilon
 from vbdsqn_jax.config import Config
 from vbdsqn_jax.devices import TRAINER_COMPILER_OPTIONS
 from vbdsqn_jax.networks import QNetwork
 from vbdsqn_jax.runs import Budget, HParams
-from vbdsqn_jax.schedule import EvalSlots
+from vbdsqn_jax.evaluation import EvalSlots, Moment
 from vbdsqn_jax.state import ChunkMetrics, EpisodeLog, TrainState
 from vbdsqn_jax.update import METRICS
 
@@ -107,12 +107,15 @@ class Program:
             initializer=static.init,
         )
         self.agent = Agent(network, static.clip)
+        # The evaluation schedules the program is traced with, part of its identity so
+        # that a program with another set never reuses this one's compilation.
+        self.schedules = evaluation.SCHEDULES
 
     def __hash__(self) -> int:
-        return hash(self.static)
+        return hash((self.static, self.schedules))
 
     def __eq__(self, other) -> bool:
-        return isinstance(other, Program) and other.static == self.static
+        return isinstance(other, Program) and (other.static, other.schedules) == (self.static, self.schedules)
 
     # -- init -----------------------------------------------------------------------
 
@@ -126,8 +129,8 @@ class Program:
         key, k_net, k_env, k_eval = run_keys(hp)
         params = self.agent.init(k_net, self.obs_shape)
         obs, env_state = self.env.reset(k_env, self.env_params)
-        slots = schedule.snapshot(
-            schedule.empty_slots(params, c.eval_slots), params, jnp.int32(0), jnp.int32(0), schedule.first_flags(hp)
+        slots = evaluation.snapshot(
+            evaluation.empty_slots(params, c.eval_slots), params, jnp.int32(0), jnp.int32(0), evaluation.first_flags(hp)
         )
         return TrainState(
             params=params,
@@ -167,7 +170,7 @@ class Program:
 
         Returns (state, row, learn_key, eval_flags): the state advanced by one env
         step with its episode bookkeeping, the transition to store (step 8), a key for
-        the update, and the `schedule.EVAL_*` bits of the snapshots this step calls for.
+        the update, and the `evaluation.flags` of the snapshots this step calls for.
         """
         key, k_act, k_env, k_learn = jax.random.split(state.key, 4)
         action = self.agent.act(state.params, state.obs, k_act, epsilon(hp, state.step))
@@ -190,9 +193,9 @@ class Program:
         episode_length = state.episode_length + 1
         log = state.episode_log
         log = EpisodeLog(
-            returns=schedule.write_slot(log.returns, log.count, episode_return, done),
-            lengths=schedule.write_slot(log.lengths, log.count, episode_length, done),
-            end_step=schedule.write_slot(log.end_step, log.count, step, done),
+            returns=evaluation.write_slot(log.returns, log.count, episode_return, done),
+            lengths=evaluation.write_slot(log.lengths, log.count, episode_length, done),
+            end_step=evaluation.write_slot(log.end_step, log.count, step, done),
             count=log.count + done.astype(jnp.int32),
         )
         episodes = state.episodes + done.astype(jnp.int32)
@@ -206,7 +209,7 @@ class Program:
             episode_length=jnp.where(done, 0, episode_length),
             episode_log=log,
         )
-        return state, row, k_learn, schedule.eval_flags(hp, budget, done, episodes, step, self.static.episode_budget)
+        return state, row, k_learn, evaluation.flags(Moment(hp, budget, done, episodes, step, self.static.episode_budget))
 
     def learn(self, state: TrainState, buffer: replay.Transition, step: jax.Array, key: jax.Array, hp: HParams):
         """Table 1 steps 9–15 for one run (`update.learn`), and the update's metrics
@@ -272,7 +275,7 @@ class Program:
         )
         slots = jax.lax.cond(
             jnp.any(flags != 0),
-            lambda: jax.vmap(schedule.snapshot)(s.eval_slots, params, s.episodes, s.step, flags),
+            lambda: jax.vmap(evaluation.snapshot)(s.eval_slots, params, s.episodes, s.step, flags),
             lambda: s.eval_slots,
         )
         return s.replace(
@@ -287,45 +290,11 @@ class Program:
     # -- evaluation -----------------------------------------------------------------
 
     def evaluate(self, slots: EvalSlots, eval_key: jax.Array, hp: HParams, wave: int | None = None) -> jax.Array:
-        """Returns of `eval_episodes` episodes of the evaluation policy per snapshot.
-
-        Args: slots, eval_key, hp with leading [run] axes; wave (static): snapshots
-        evaluated together (default: one per run). Returns f32 [run, slots,
-        eval_episodes]; unused slots (index >= count) score 0.
-
-        The used (run, slot) snapshots are packed into a queue and played `wave` at a
-        time by `rollout.returns`, so a chunk that took one snapshot per run costs one
-        wave whatever `eval_slots` is. A snapshot's returns depend on nothing but its
-        run's key, its step and its parameters: not on the other snapshots of its wave.
-        """
-        c = self.static
-        n_runs = eval_key.shape[0]
-        n_slots, n_eps = c.eval_slots, c.eval_episodes
-        n_jobs = n_runs * n_slots
-        wave = min(wave or n_runs, n_jobs)
-        capacity = rollout.lane_capacity(self.lane_capacity, wave * n_eps)
-        jobs = lambda x: x.reshape((n_jobs,) + x.shape[2:])  # noqa: E731  [run, slots, ...] -> [job, ...]
-
-        keys, k_reset = jax.vmap(jax.vmap(rollout.snapshot_keys, in_axes=(None, 0)))(eval_key, slots.env_step)
-        used = jobs(jnp.arange(n_slots)[None, :] < slots.count[:, None])
-        # The used jobs first, then padding (n_jobs) up to a whole number of waves.
-        (queue,) = jnp.nonzero(used, size=-(-n_jobs // wave) * wave, fill_value=n_jobs)
-        job_eps = jobs(jnp.broadcast_to(hp.eval_epsilon[:, None], (n_runs, n_slots)))
-        job_params, job_keys, job_reset = jax.tree.map(jobs, (slots.params, keys, k_reset))
-
-        def evaluate_wave(w, returns):
-            idx = jax.lax.dynamic_slice_in_dim(queue, w * wave, wave)  # [wave] jobs; n_jobs is padding
-            take = lambda x: x[jnp.minimum(idx, n_jobs - 1)]  # noqa: E731
-            params, keys, k_reset, eps = jax.tree.map(take, (job_params, job_keys, job_reset, job_eps))
-            total = rollout.returns(
-                self.agent.q_values, params, self.env, self.env_params, keys, k_reset, n_eps, eps,
-                valid=idx < n_jobs, capacity=capacity,
-            )
-            return returns.at[idx].set(total, mode="drop", unique_indices=True)
-
-        n_waves = -(-jnp.sum(used) // wave)
-        returns = jax.lax.fori_loop(0, n_waves, evaluate_wave, jnp.zeros((n_jobs, n_eps), jnp.float32))
-        return returns.reshape((n_runs, n_slots, n_eps))
+        """`evaluation.evaluate` with this program's agent and env: returns f32 [run,
+        slots, eval_episodes] of the snapshots in `slots` (leaves [run, slots, ...])."""
+        return evaluation.evaluate(slots, eval_key, hp, q_values=self.agent.q_values, env=self.env,
+                                   env_params=self.env_params, eval_episodes=self.static.eval_episodes,
+                                   lane_capacity=self.lane_capacity, wave=wave)
 
     # -- the compiled chunk ---------------------------------------------------------
 
@@ -351,25 +320,16 @@ class Program:
         )
 
         def keep_going(s):
-            room = jnp.all(jax.vmap(schedule.has_room)(s.eval_slots)) & jnp.all(s.episode_log.count < c.episode_slots)
+            room = jnp.all(jax.vmap(evaluation.has_room)(s.eval_slots)) & jnp.all(s.episode_log.count < c.episode_slots)
             step = self.shared_step(s)
             going = jnp.any(self.training(s, budget)) if c.episode_budget else step < budget.total_steps
             return (step - start < chunk_steps) & going & room
 
         state = jax.lax.while_loop(keep_going, lambda s: self.step(s, hparams, budget), state)
 
-        slots, log = state.eval_slots, state.episode_log
-        metrics = {
-            "evaluations": {
-                "returns": self.evaluate(slots, state.eval_key, hparams),
-                "episode": slots.episode,
-                "env_step": slots.env_step,
-                "flags": slots.flags,
-                "count": slots.count,
-            },
-            "episodes": {"return": log.returns, "length": log.lengths, "end_step": log.end_step, "count": log.count},
-            "updates": state.metric_sums,
-        }
+        slots = state.eval_slots
+        metrics = ChunkMetrics(evaluations=evaluation.record(slots, self.evaluate(slots, state.eval_key, hparams)),
+                               episodes=state.episode_log, updates=state.metric_sums)
         state = state.replace(eval_slots=slots.replace(count=jnp.zeros_like(slots.count)))
         return state, metrics
 

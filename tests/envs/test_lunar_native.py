@@ -244,8 +244,8 @@ def test_a_native_run_trained_alone_equals_the_run_among_others():
             np.testing.assert_array_equal(np.asarray(a)[i], np.asarray(b)[j])
         np.testing.assert_array_equal(np.asarray(s_all.obs)[i], np.asarray(s_one.obs)[j])
         for ca, co in zip(c_all, c_one, strict=True):
-            np.testing.assert_array_equal(ca["evaluations"]["returns"][i], co["evaluations"]["returns"][j])
-            np.testing.assert_array_equal(ca["episodes"]["return"][i], co["episodes"]["return"][j])
+            np.testing.assert_array_equal(ca.evaluations.returns[i], co.evaluations.returns[j])
+            np.testing.assert_array_equal(ca.episodes.returns[i], co.episodes.returns[j])
 
 
 def test_the_jax_port_imports_nothing_native():

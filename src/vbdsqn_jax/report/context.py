@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from vbdsqn_jax import paper, stats
+from vbdsqn_jax import evaluation, paper, stats
 from vbdsqn_jax.config import ALGORITHMS, Config
 from vbdsqn_jax.files import make_dirs
 from vbdsqn_jax.rundir import FIGURES, TABLES, RunTables
@@ -60,9 +60,10 @@ def _tau_values(config: Config, table: pd.DataFrame) -> list[float]:
 
 
 def schedules(evaluations: pd.DataFrame) -> list[str]:
-    """The evaluation schedules present, in the order the statistics prefer them: the
-    paper's episode schedule first, then the step schedule, then the final one."""
-    return [s for s in ("episode", "step", "final") if (evaluations["schedule"] == s).any()]
+    """The evaluation schedules present, in the order the statistics prefer them
+    (`evaluation.SCHEDULES`: the paper's episode schedule first, then the step
+    schedule, then the final one)."""
+    return [s for s in evaluation.names() if (evaluations["schedule"] == s).any()]
 
 
 def band_text(ci: str) -> str:
