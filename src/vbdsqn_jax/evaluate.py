@@ -32,11 +32,11 @@ from tabulate import tabulate
 from vbdsqn_jax import envs, evaluation
 from vbdsqn_jax.checkpoint import CheckpointError
 from vbdsqn_jax.cli import EXIT_USAGE, UsageError
-from vbdsqn_jax.config import ALGORITHMS, Config, ConfigError
+from vbdsqn_jax.config import Config, ConfigError
 from vbdsqn_jax.devices import TRAINER_COMPILER_OPTIONS, with_devices
 from vbdsqn_jax.files import EXIT_WRITE_FAILED, WriteError, atomic_write, make_dirs, writable
 from vbdsqn_jax.rundir import CONFIG, RESCORED, RunDir, RunDirError
-from vbdsqn_jax.runs import make_hparams, run_specs
+from vbdsqn_jax.runs import identity_columns, make_hparams, run_specs
 from vbdsqn_jax.train import Program, Static, run_keys
 
 def _program(config: Config, episodes: int) -> Program:
@@ -136,14 +136,8 @@ def rescore(run_dir: Path, episodes: int | None, gymnasium: bool, seed: int | No
     held = jax.tree.leaves(params)[0].shape[0]
     if len(runs) != held:
         raise UsageError(f"{run_dir}: policies.npz holds {held} networks but the config has {len(runs)} runs")
-    table = pd.DataFrame({
-        "run": [r.index for r in runs],
-        "algorithm": [r.algorithm for r in runs],
-        "label": [ALGORITHMS[r.algorithm].label for r in runs],
-        "tau": [r.tau for r in runs],
-        "seed": [r.seed for r in runs],
-        "episodes": episodes,
-    })
+    table = pd.DataFrame(identity_columns(runs, np.arange(len(runs))))
+    table["episodes"] = episodes
     ours = jax_returns(config, params, episodes, seed)
     table["jax_mean"], table["jax_std"] = ours.mean(1), ours.std(1)
     if gymnasium:

@@ -12,6 +12,7 @@ import numpy as np
 
 from vbdsqn_jax.config import Config
 from vbdsqn_jax.devices import resolve_devices, split_runs, to_host
+from vbdsqn_jax import schedule
 from vbdsqn_jax.runs import HParams, runs_axis
 from vbdsqn_jax.state import ChunkMetrics, TrainState
 from vbdsqn_jax.train import Program, Static, compiled_init, compiled_run_chunk
@@ -129,10 +130,9 @@ class Experiment:
         all of them, so every process must call it together."""
         steps, episodes = to_host((state.step, state.episodes))
         steps, episodes = np.asarray(steps)[: self.num_runs], np.asarray(episodes)[: self.num_runs]
-        finished = steps >= self.config.total_steps
-        if self.config.episode_budget:
-            finished |= episodes >= self.config.total_episodes
-        return Counters(steps, episodes, bool(finished.all()))
+        # The device's own rule (`schedule.training`), on the host's copy of the counters.
+        training = schedule.training(self.budget, steps, episodes, self.config.episode_budget)
+        return Counters(steps, episodes, not bool(np.any(training)))
 
     def env_steps(self, state: TrainState) -> np.ndarray:
         """[run] env steps done by each (real) run."""

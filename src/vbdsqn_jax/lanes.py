@@ -26,8 +26,9 @@ def _size(tree: Tree) -> int:
     return jax.tree.leaves(tree)[0].shape[0]
 
 
-def _select(pred: jax.Array, on_true: Tree, on_false: Tree) -> Tree:
-    """Per-lane select of two batched pytrees: pred bool [N]."""
+def select(pred: jax.Array, on_true: Tree, on_false: Tree) -> Tree:
+    """Per-lane select of two batched pytrees: pred bool [N] (or [] for one lane),
+    leaves [N, ...]."""
 
     def sel(a, b):
         return jnp.where(pred.reshape(pred.shape + (1,) * (a.ndim - 1)), a, b)
@@ -172,7 +173,7 @@ def while_lanes(
         def inner_body(state):
             sub, _ = state
             busy = vcond(sub) & valid
-            return _select(busy, vbody(sub, busy), sub), jnp.zeros((), bool)
+            return select(busy, vbody(sub, busy), sub), jnp.zeros((), bool)
 
         sub, _ = jax.lax.while_loop(
             inner_cond, inner_body, (_gather(c, idx), jnp.ones((), bool))

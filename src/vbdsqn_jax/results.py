@@ -13,8 +13,8 @@ import numpy as np
 import pandas as pd
 
 from vbdsqn_jax import evaluation
-from vbdsqn_jax.config import ALGORITHMS, Config
-from vbdsqn_jax.runs import RunSpec
+from vbdsqn_jax.config import Config
+from vbdsqn_jax.runs import RunSpec, identity_columns
 from vbdsqn_jax.state import ChunkMetrics, EpisodeLog
 from vbdsqn_jax.update import METRICS
 
@@ -102,15 +102,7 @@ class Results:
         return "episode" if self.config.eval_every_episodes > 0 else "step"
 
     def _run_columns(self, run_index: np.ndarray) -> dict[str, np.ndarray]:
-        runs = self.runs
-        algo = np.array([runs[i].algorithm for i in run_index], dtype=object)
-        return {
-            "run": run_index,
-            "algorithm": algo,
-            "label": np.array([ALGORITHMS[a].label for a in algo], dtype=object),
-            "tau": np.array([np.nan if runs[i].tau is None else runs[i].tau for i in run_index], dtype=float),
-            "seed": np.array([runs[i].seed for i in run_index], dtype=int),
-        }
+        return identity_columns(self.runs, run_index)
 
     def evaluations(self) -> pd.DataFrame:
         """Tidy table: run, algorithm, label, tau, seed, schedule, episode, env_step,

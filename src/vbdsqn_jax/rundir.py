@@ -41,7 +41,7 @@ import pandas as pd
 import yaml
 from flax import traverse_util
 
-from vbdsqn_jax import checkpoint, evaluation
+from vbdsqn_jax import checkpoint, evaluation, runs
 from vbdsqn_jax import config as config_lib
 from vbdsqn_jax.config import Config, ConfigError
 from vbdsqn_jax.devices import cpu_kind
@@ -67,7 +67,7 @@ TABLES = "tables"
 RANDOM_CACHE = "random_policy.json"  # the measured random-policy baseline
 RESCORED = "rescored.csv"  # `python -m vbdsqn_jax.evaluate`
 
-RUN_COLUMNS = ["run", "algorithm", "label", "tau", "seed"]
+RUN_COLUMNS = list(runs.RUN_COLUMNS)
 COLUMNS = {
     EVALUATIONS: [*RUN_COLUMNS, *evaluation.COLUMNS],
     EPISODES: [*RUN_COLUMNS, "episode", "return", "length", "end_step"],

@@ -41,6 +41,24 @@ def run_specs(config: Config) -> tuple[RunSpec, ...]:
     return tuple(specs)
 
 
+# The columns that name a run in every table of a run directory.
+RUN_COLUMNS = ("run", "algorithm", "label", "tau", "seed")
+
+
+def identity_columns(runs: tuple[RunSpec, ...], index: np.ndarray) -> dict[str, np.ndarray]:
+    """The RUN_COLUMNS of the rows of runs `index` (int [rows]): run index, algorithm,
+    its label, τ (NaN for an algorithm without one) and seed, one array each."""
+    index = np.asarray(index, dtype=int)
+    algo = np.array([runs[i].algorithm for i in index], dtype=object)
+    return {
+        "run": index,
+        "algorithm": algo,
+        "label": np.array([ALGORITHMS[a].label for a in algo], dtype=object),
+        "tau": np.array([np.nan if runs[i].tau is None else runs[i].tau for i in index], dtype=float),
+        "seed": np.array([runs[i].seed for i in index], dtype=int),
+    }
+
+
 def _leaf(dtype) -> dataclasses.Field:
     """A traced HParams field stored as `dtype`."""
     return struct.field(pytree_node=True, metadata={"dtype": dtype})

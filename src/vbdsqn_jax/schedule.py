@@ -19,7 +19,8 @@ from vbdsqn_jax.runs import Budget, HParams
 
 def training(budget: Budget, step: jax.Array, episodes: jax.Array, episode_budget: bool) -> jax.Array:
     """Whether a run still trains: below the step cap and, with an episode budget
-    (static), short of its episodes. bool [] (per run)."""
+    (static), short of its episodes. bool [] per run, or [run] for [run] counters
+    (the host reads the same rule from its copy of them)."""
     going = step < budget.total_steps
     return going & (episodes < budget.total_episodes) if episode_budget else going
 

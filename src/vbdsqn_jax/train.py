@@ -32,7 +32,7 @@ import jax
 import jax.numpy as jnp
 
 from vbdsqn_jax import buffer as replay
-from vbdsqn_jax import envs, evaluation, schedule, update
+from vbdsqn_jax import envs, evaluation, lanes, schedule, update
 from vbdsqn_jax.agent import Agent, epsilon
 from vbdsqn_jax.config import Config
 from vbdsqn_jax.devices import TRAINER_COMPILER_OPTIONS
@@ -41,10 +41,6 @@ from vbdsqn_jax.runs import Budget, HParams
 from vbdsqn_jax.evaluation import EvalSlots, Moment
 from vbdsqn_jax.state import ChunkMetrics, EpisodeLog, TrainState
 from vbdsqn_jax.update import METRICS
-
-
-def _select(pred: jax.Array, on_true, on_false):
-    return jax.tree.map(lambda a, b: jnp.where(pred, a, b), on_true, on_false)
 
 
 # The TrainState fields `Program.act` advances (what a finished run keeps as it was).
@@ -246,7 +242,7 @@ class Program:
         s, rows, learn_keys, flags = jax.vmap(self.act, in_axes=(0, 0, None))(s, hparams, budget)
         if masked:
             active = self.training(before, budget)
-            s = s.replace(**{f: jax.vmap(_select)(active, getattr(s, f), getattr(before, f)) for f in ACT_FIELDS})
+            s = s.replace(**{f: jax.vmap(lanes.select)(active, getattr(s, f), getattr(before, f)) for f in ACT_FIELDS})
             flags = jnp.where(active, flags, 0)
         # Step 8: store; the write position is shared, so this stays in place (a
         # finished run's buffer is never read again).
@@ -260,7 +256,7 @@ class Program:
             lambda: (s.params, s.opt_state, s.metric_sums),
         )
         if masked:
-            params, opt_state, metric_sums = jax.vmap(_select)(
+            params, opt_state, metric_sums = jax.vmap(lanes.select)(
                 active, (params, opt_state, metric_sums), (s.params, s.opt_state, s.metric_sums)
             )
 
@@ -270,7 +266,7 @@ class Program:
             copy = copy & active
         target_params = jax.lax.cond(
             jnp.any(copy),
-            lambda: jax.vmap(_select)(copy, params, s.target_params),
+            lambda: jax.vmap(lanes.select)(copy, params, s.target_params),
             lambda: s.target_params,
         )
         slots = jax.lax.cond(
