@@ -50,7 +50,7 @@ def test_a_run_has_the_same_bits_among_1_9_or_50_runs_at_the_config_shape(name):
         for ca, co in zip(c_all, c_one, strict=True):
             assert co.evaluations.count[0] > 0 or co.episodes.count[0] > 0
             for table in ("evaluations", "episodes", "updates"):
-                for a, b in zip(jax.tree.leaves(ca[table]), jax.tree.leaves(co[table]), strict=True):
+                for a, b in zip(jax.tree.leaves(getattr(ca, table)), jax.tree.leaves(getattr(co, table)), strict=True):
                     np.testing.assert_array_equal(np.asarray(a)[i], np.asarray(b)[0])
 
 

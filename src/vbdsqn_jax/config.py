@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextvars
 import dataclasses
 import difflib
+import itertools
 import math
 import types
 import typing
@@ -70,6 +71,34 @@ ALGORITHMS: dict[str, Algorithm] = {
 INITS = ("flax", "torch", "tensorflow")  # dense-layer initialisers (networks._initializers)
 CLIPS = ("global_norm", "value")  # "gradients were clipped at 10": by global norm, or each element
 MATMUL_DTYPES = ("float32", "bfloat16")
+
+# The keys a `grid` may vary: every hyperparameter that is a traced per-run leaf of
+# `runs.HParams`, so a new value is a new number in one compiled program.
+GRID_KEYS = ("lr", "adam_b1", "adam_b2", "adam_eps", "max_grad_norm", "gamma", "fixed_beta", "eps_start", "eps_end",
+             "eps_decay_steps", "target_period", "eval_epsilon")
+# Why each other kind of key cannot vary inside one program.
+_NOT_GRID = {
+    **dict.fromkeys(("hidden", "init", "clip", "buffer_size", "batch_size", "eval_episodes", "eval_slots",
+                     "episode_slots", "chunk_steps", "matmul_dtype", "env", "episode_cap", "backend", "devices"),
+                    "it shapes the compiled program (its arrays, loops or environment), so every value needs a "
+                    "program of its own: run one config per value"),
+    **dict.fromkeys(("total_steps", "total_episodes", "learning_starts"),
+                    "it is the step budget every run of a program shares: run one config per value"),
+    **dict.fromkeys(("eval_every_episodes", "eval_every_steps", "eval_final"),
+                    "it sets when the runs are evaluated, and every grid point is evaluated on the same schedule "
+                    "so that their scores compare"),
+    "tau": "τ has its own axis: list its values in `tau_sweep`",
+    "tau_sweep": "τ has its own axis: list its values in `tau_sweep`",
+    **dict.fromkeys(("seed", "seeds", "first_seed"), "seeds have their own axis: set `seeds` (and `first_seed`)"),
+    **dict.fromkeys(("name", "algorithms", "tested", "baselines", "grid"),
+                    "it is not a hyperparameter of a run (algorithms are their own axis: list them in `algorithms`)"),
+}
+
+# Other libraries' names of grid keys, for "did you mean".
+_GRID_ALIASES = {"learning_rate": "lr", "discount": "gamma", "target_update_period": "target_period",
+                 "epsilon_start": "eps_start", "epsilon_end": "eps_end"}
+
+GridPoint = tuple[tuple[str, Any], ...]  # (key, value) per grid key, in the grid's order
 
 
 @dataclasses.dataclass(frozen=True)
@@ -148,6 +177,10 @@ class Config:
     # figure and table (of `tested`, when it uses τ).
     tested: str = "vbdsqn"
     baselines: tuple[str, ...] = ("dqn", "dsn")
+    # A sensitivity grid: keys of GRID_KEYS, each with its values ({lr: [1e-4, 3e-4]}
+    # in YAML). The runs are algorithms × τ values × grid points × seeds, one compiled
+    # program; a grid key's own value is replaced by the grid's.
+    grid: tuple[tuple[str, tuple[float, ...]], ...] = ()
 
     def __post_init__(self) -> None:
         validate(self, _SOURCE.get())
@@ -169,6 +202,16 @@ class Config:
         return tuple(dict.fromkeys((float(self.tau), *map(float, self.tau_sweep))))
 
     @property
+    def grid_keys(self) -> tuple[str, ...]:
+        return tuple(key for key, _ in self.grid)
+
+    @property
+    def grid_points(self) -> tuple[GridPoint, ...]:
+        """Every combination of the grid's values, the first key varying slowest:
+        ((("lr", 1e-4), ("target_period", 100)), ...); one empty point without a grid."""
+        return tuple(tuple(zip(self.grid_keys, values)) for values in itertools.product(*(v for _, v in self.grid)))
+
+    @property
     def run_seeds(self) -> range:
         """The run seeds, `first_seed..first_seed+seeds-1`."""
         return range(self.first_seed, self.first_seed + self.seeds)
@@ -185,7 +228,9 @@ class Config:
     def to_dict(self) -> dict[str, Any]:
         """Plain-Python values (lists, not tuples) suitable for YAML / JSON."""
         out = dataclasses.asdict(self)
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in out.items()}
+        out = {k: list(v) if isinstance(v, tuple) else v for k, v in out.items()}
+        out["grid"] = {key: list(values) for key, values in self.grid}
+        return out
 
 
 # One line per key, for `python -m vbdsqn_jax.sweep --keys` (a test checks every key has one).
@@ -232,6 +277,8 @@ KEY_HELP: dict[str, str] = {
     "devices": "XLA devices the runs are split over (0: every local device)",
     "tested": "the algorithm the report tests against the baselines (Table 3, probability of improvement)",
     "baselines": "the algorithms the tested one is compared with",
+    "grid": f"a sensitivity grid, e.g. {{lr: [1e-4, 3e-4]}}: runs for every combination of the values, in one program "
+            f"(keys: {', '.join(GRID_KEYS)})",
 }
 
 
@@ -335,6 +382,34 @@ def validate(config: Config, source: str = "config") -> None:
             _fail(source, f"unknown algorithm {show(name)} in `baselines`; valid algorithms are: {', '.join(ALGORITHMS)}.")
         if name == c.tested:
             _fail(source, f"`baselines` lists {show(name)}, the `tested` algorithm; list the algorithms it is compared with.")
+    _validate_grid(c, source)
+
+
+def _validate_grid(c: Config, source: str) -> None:
+    """Each grid key is one of GRID_KEYS, given at least one value, none twice, each
+    valid for its key (as the key's own value would be)."""
+    seen = set()
+    for key, values in c.grid:
+        if key in seen:
+            _fail(source, f"`grid` lists `{key}` twice; give each key once with all its values.")
+        seen.add(key)
+        if key not in GRID_KEYS:
+            if key in _NOT_GRID:
+                _fail(source, f"`grid` cannot vary `{key}`: {_NOT_GRID[key]}.")
+            close = difflib.get_close_matches(key, [*GRID_KEYS, *_GRID_ALIASES], n=1, cutoff=0.5)
+            close = [_GRID_ALIASES.get(c, c) for c in close]
+            hint = f"did you mean `{close[0]}`?" if close else f"the keys a grid can vary are {', '.join(GRID_KEYS)}."
+            _fail(source, f"`grid` has the unknown key `{key}`; {hint}")
+        if not values:
+            _fail(source, f"`grid` gives `{key}` no values; list at least one.")
+        if len(set(values)) < len(values):
+            _fail(source, f"`grid` lists a value of `{key}` twice ({show(list(values))}); give each value once.")
+        for value in values:
+            try:
+                dataclasses.replace(c, grid=(), **{key: value})
+            except ConfigError as err:
+                message = str(err).split(": ", 1)[-1]
+                _fail(source, f"in `grid`, {message[0].lower()}{message[1:]}")
 
 
 def evaluates(config: Config) -> bool:
@@ -414,6 +489,26 @@ def _coerce(key: str, value: Any, hint: Any, source: str) -> Any:
     raise TypeError(f"unsupported field type {hint!r} for {key}")
 
 
+def _coerce_grid(value: Any, source: str) -> tuple:
+    """A YAML grid ({key: [values]}, or {} / null for none) as the Config holds it:
+    ((key, (values...)), ...), each value of its key's type."""
+    if value is None:
+        return ()
+    if not isinstance(value, Mapping):
+        _fail(source, f"`grid` must map keys to lists of values (e.g. {{lr: [1e-4, 3e-4]}}), not {show(value)}.")
+    out = []
+    for key, values in value.items():
+        key = str(key)
+        hint = _HINTS.get(key, float)
+        if typing.get_origin(hint) in (typing.Union, types.UnionType):  # eps_decay_steps: int | None
+            hint = next(a for a in typing.get_args(hint) if a is not type(None))
+        if not isinstance(values, (list, tuple)):
+            values = [values]
+        out.append((key, tuple(_coerce(f"grid.{key}[{i}]", v, hint, source) if hint in (int, float) else v
+                               for i, v in enumerate(values))))
+    return tuple(out)
+
+
 def _check_key(key: str, source: str) -> None:
     if key not in FIELDS:
         close = difflib.get_close_matches(key, FIELDS, n=1, cutoff=0.5)
@@ -429,7 +524,7 @@ def from_dict(values: Mapping[str, Any], source: str = "config", base: Config | 
     for key, value in values.items():
         key = str(key)
         _check_key(key, source)
-        changes[key] = _coerce(key, value, _HINTS[key], source)
+        changes[key] = _coerce_grid(value, source) if key == "grid" else _coerce(key, value, _HINTS[key], source)
     token = _SOURCE.set(source)  # so that __post_init__'s validation names this source
     try:
         return dataclasses.replace(base or Config(), **changes)

@@ -43,10 +43,6 @@ from vbdsqn_jax.runs import run_specs
 SHARD_KEYS = frozenset({"name", "seeds", "first_seed", "devices"})
 
 
-def _run_key(spec) -> tuple:
-    return spec.algorithm, spec.tau, spec.seed
-
-
 def merged_config(configs: Sequence[Config], name: str | None = None, labels: Sequence[str] | None = None) -> Config:
     """The config of one sweep over the union of the shards' seeds. labels: how
     errors name the shards (default "shard 1", "shard 2", ...).
@@ -79,8 +75,8 @@ def merged_config(configs: Sequence[Config], name: str | None = None, labels: Se
 
 def _placement(shard: Config, merged: Config) -> np.ndarray:
     """int [shard runs]: each shard run's index among the merged runs."""
-    index = {_run_key(spec): spec.index for spec in run_specs(merged)}
-    return np.array([index[_run_key(spec)] for spec in run_specs(shard)], dtype=np.int64)
+    index = {spec.key: spec.index for spec in run_specs(merged)}
+    return np.array([index[spec.key] for spec in run_specs(shard)], dtype=np.int64)
 
 
 def _merge_frames(frames: Sequence[pd.DataFrame], places: Sequence[np.ndarray], merged: Config,

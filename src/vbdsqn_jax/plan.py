@@ -181,6 +181,12 @@ def seeds_text(config: Config) -> str:
     return f"{config.seeds} seeds" + (f" ({config.seed_span})" if config.first_seed else "")
 
 
+def grid_text(config: Config) -> str:
+    """" × 4 lr values (3e-05, 0.0001, 0.0003, 0.001)" per grid key, or "" without a grid."""
+    return "".join(f" × {len(values)} {key} value{'s' if len(values) > 1 else ''} ({', '.join(f'{v:g}' for v in values)})"
+                   for key, values in config.grid)
+
+
 def size_text(n: int) -> str:
     if n >= 2**30:
         return f"{n / 2**30:.1f} GiB"
@@ -271,8 +277,8 @@ def dry_run(config: Config, out: Path) -> None:
     for spec in experiment.runs:
         counts[spec.algorithm] = counts.get(spec.algorithm, 0) + 1
     print("# resolved config\n" + yaml.safe_dump(config.to_dict(), sort_keys=False))
-    print(f"runs: {experiment.num_runs} ({', '.join(f'{a} {n}' for a, n in counts.items())}; τ {list(config.taus)}; "
-          f"{seeds_text(config)}) on {experiment.num_devices} device(s), {cpu_kind()}")
+    print(f"runs: {experiment.num_runs} ({', '.join(f'{a} {n}' for a, n in counts.items())}; τ {list(config.taus)}"
+          f"{grid_text(config)}; {seeds_text(config)}) on {experiment.num_devices} device(s), {cpu_kind()}")
     if config.episode_budget:
         print(f"budget: {config.total_episodes:,} training episodes per run, at most {config.total_steps:,} env steps "
               f"({experiment.num_runs * config.total_steps:,} in all), in chunks of {config.chunk_steps:,}")

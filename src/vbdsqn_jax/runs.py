@@ -1,7 +1,7 @@
 """The runs axis of an experiment and the traced numbers of each run.
 
-An experiment's runs are `algorithms × τ values (τ-using algorithms only) × seeds`
-(`run_specs`). Everything that differs between runs, and everything the compiled
+An experiment's runs are `algorithms × τ values (τ-using algorithms only) × grid
+points × seeds` (`run_specs`; without a `grid`, one point). Everything that differs between runs, and everything the compiled
 program should not be specialised on, is a leaf of `HParams` with a leading [run]
 axis (`make_hparams`), so all runs share one program; what all runs share (the step
 budget) is a `Budget` of scalars (`make_budget`).
@@ -17,27 +17,36 @@ import numpy as np
 from flax import struct
 
 from vbdsqn_jax import losses
-from vbdsqn_jax.config import ALGORITHMS, Config
+from vbdsqn_jax.config import ALGORITHMS, Config, GridPoint
 
 
 @dataclasses.dataclass(frozen=True)
 class RunSpec:
-    """What distinguishes one run; `tau` is None for algorithms that do not use τ."""
+    """What distinguishes one run; `tau` is None for algorithms that do not use τ;
+    `point` holds the run's value of every grid key, (("lr", 3e-4), ...)."""
 
     index: int
     algorithm: str
     tau: float | None
     seed: int
+    point: GridPoint = ()
+
+    @property
+    def key(self) -> tuple:
+        """The run's identity across run directories: (algorithm, τ, grid point, seed)."""
+        return self.algorithm, self.tau, self.point, self.seed
 
 
 def run_specs(config: Config) -> tuple[RunSpec, ...]:
-    """The runs axis: algorithms × τ values (τ-using algorithms only) × seeds."""
+    """The runs axis: algorithms × τ values (τ-using algorithms only) × grid points ×
+    seeds."""
     specs = []
     for name in config.algorithms:
         taus = config.taus if ALGORITHMS[name].uses_tau else (None,)
         for tau in taus:
-            for seed in config.run_seeds:
-                specs.append(RunSpec(len(specs), name, tau, seed))
+            for point in config.grid_points:
+                for seed in config.run_seeds:
+                    specs.append(RunSpec(len(specs), name, tau, seed, point))
     return tuple(specs)
 
 
@@ -47,16 +56,20 @@ RUN_COLUMNS = ("run", "algorithm", "label", "tau", "seed")
 
 def identity_columns(runs: tuple[RunSpec, ...], index: np.ndarray) -> dict[str, np.ndarray]:
     """The RUN_COLUMNS of the rows of runs `index` (int [rows]): run index, algorithm,
-    its label, τ (NaN for an algorithm without one) and seed, one array each."""
+    its label, τ (NaN for an algorithm without one) and seed, one array each, then one
+    column per grid key with the run's value."""
     index = np.asarray(index, dtype=int)
     algo = np.array([runs[i].algorithm for i in index], dtype=object)
-    return {
+    out = {
         "run": index,
         "algorithm": algo,
         "label": np.array([ALGORITHMS[a].label for a in algo], dtype=object),
         "tau": np.array([np.nan if runs[i].tau is None else runs[i].tau for i in index], dtype=float),
         "seed": np.array([runs[i].seed for i in index], dtype=int),
     }
+    for j, (key, value) in enumerate(runs[0].point if runs else ()):
+        out[key] = np.array([runs[i].point[j][1] for i in index], dtype=type(value))
+    return out
 
 
 def _leaf(dtype) -> dataclasses.Field:
@@ -145,6 +158,9 @@ def _run_values(config: Config, run: RunSpec) -> dict:
 def make_hparams(config: Config, runs: tuple[RunSpec, ...]) -> HParams:
     """Stacks the traced numbers of every run: leaves of shape [run] (or [run, rules])."""
     fields = dataclasses.fields(HParams)
-    shared = {f.name: getattr(config, f.name) for f in fields if hasattr(config, f.name)}
-    rows = [shared | _run_values(config, run) for run in runs]
+    # A grid point's values replace the config's own, and what derives from them too
+    # (fixed_beta's β, eps_decay_steps' decay): each run reads the config at its point.
+    at_point = {point: config.replace(grid=(), **dict(point)) if point else config for point in {r.point for r in runs}}
+    rows = [{f.name: getattr(at_point[run.point], f.name) for f in fields if hasattr(config, f.name)}
+            | _run_values(at_point[run.point], run) for run in runs]
     return HParams(**{f.name: jnp.asarray(np.array([row[f.name] for row in rows]), f.metadata["dtype"]) for f in fields})

@@ -197,7 +197,7 @@ def run(args) -> int:
     state_bytes = start_from.state_bytes if start_from.state_bytes is not None else plan.estimate_memory(exp)
     where = f"process {layout.index} of {layout.count}, " if layout.count > 1 else ""
     print(f"run directory: {run_dir}  ({exp.num_runs} runs: {', '.join(config.algorithms)} × "
-          f"τ {list(config.taus)} × {plan.seeds_text(config)}, {where}on {exp.num_devices} device(s); "
+          f"τ {list(config.taus)}{plan.grid_text(config)} × {plan.seeds_text(config)}, {where}on {exp.num_devices} device(s); "
           f"{plan.memory_line(state_bytes)}; {plan.disk_line(exp, run_dir.path)})", file=sys.stderr)
 
     stop = {"requested": False, "code": EXIT_INTERRUPTED}

@@ -69,6 +69,19 @@ def _budget_line(c, reached: int, episodes) -> str:
             + ("" if reached >= c.total_steps else " — **training not finished; this report is provisional**"))
 
 
+def _grid_lines(ctx: Context) -> list[str]:
+    """The grid of a sensitivity run, and which of its points this report shows."""
+    g = ctx.grid_config
+    if not g.grid:
+        return []
+    axes = " × ".join(f"{key} ∈ {{{', '.join(f'{v:g}' for v in values)}}}" for key, values in g.grid)
+    shown = ", ".join(f"{key} = {value:g}" for key, value in ctx.point)
+    keys = " ".join(f"--key {key}" for key in g.grid_keys)
+    return [f"- **Grid**: {axes} ({len(g.grid_points)} points, each with every run above); this report shows the point "
+            f"{shown} (the config's own value where the grid has it, else the grid's first); "
+            f"`python -m vbdsqn_jax.report.sensitivity {ctx.dir} {keys}` covers the grid"]
+
+
 def header(ctx: Context) -> list[str]:
     c, ev = ctx.c, ctx.t.evaluations
     runs = ev["run"].nunique() if len(ev) else 0
@@ -81,6 +94,7 @@ def header(ctx: Context) -> list[str]:
         "",
         f"- **Runs**: {runs} = ({', '.join(groups)}) × {c.seeds} seeds"
         + (f" ({c.seed_span})" if c.first_seed else ""),
+        *_grid_lines(ctx),
         _budget_line(c, reached, episodes),
         f"- **Environment step**: {_backend_line(c)}",
         f"- **Machine**: {_machine_line(ctx)}",

@@ -3,6 +3,7 @@ figures and tables read."""
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -40,13 +41,29 @@ def _algorithms(config: Config, table: pd.DataFrame) -> list[str]:
     return order + sorted(present - set(order))
 
 
+def main_point(config: Config) -> tuple:
+    """The grid point a report of one run directory shows: per grid key the config's
+    own value where the grid has it, else the grid's first value (() without a grid)."""
+    return tuple((key, getattr(config, key) if getattr(config, key) in values else values[0])
+                 for key, values in config.grid)
+
+
+def at_point(table: pd.DataFrame, point: tuple) -> pd.DataFrame:
+    """The rows of `table` (with one column per grid key) at the grid point `point`."""
+    keep = np.ones(len(table), bool)
+    for key, value in point:
+        keep &= np.isclose(table[key].to_numpy(dtype=float), float(value), rtol=1e-12, atol=0.0)
+    return table[keep]
+
+
 def main_runs(config: Config, table: pd.DataFrame) -> pd.DataFrame:
-    """Rows of τ-free algorithms, and of τ-using ones at τ = config.tau only."""
+    """Rows of τ-free algorithms, and of τ-using ones at τ = config.tau only; with a
+    grid, at its main point (`main_point`) only."""
     if not len(table):
         return table
     uses = table["algorithm"].map(uses_tau).astype(bool)
     at_tau = np.isclose(table["tau"].to_numpy(dtype=float), float(config.tau))
-    return table[~uses | at_tau]
+    return at_point(table[~uses | at_tau], main_point(config))
 
 
 def legend(config: Config, algorithm: str) -> str:
@@ -80,6 +97,14 @@ class Context:
 
     def __init__(self, tables: RunTables, ci: str, window: float, random_episodes: int, reps: int,
                  out: Path | None = None):
+        # A grid's report is of one point (`main_point`): its runs, and the config with
+        # that point's values (`report.sensitivity` covers the whole grid).
+        self.grid_config = tables.config
+        self.point = main_point(tables.config)
+        if self.point:
+            tables = dataclasses.replace(
+                tables, config=tables.config.replace(grid=(), **dict(self.point)),
+                **{name: at_point(getattr(tables, name), self.point) for name in ("evaluations", "episodes", "diagnostics")})
         self.t = tables
         self.c = tables.config
         self.ci = ci
