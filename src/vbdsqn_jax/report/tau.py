@@ -11,6 +11,9 @@ of the per-τ groups (the claim stands if p ≥ 0.05) and a Kruskal–Wallis tes
 it, with the spread of the per-τ means. Directories are pooled only if they trained
 under the same protocol (every config key but the run layout's), and a run present in
 two of them is refused rather than counted twice.
+
+It is the τ case of `python -m vbdsqn_jax.report.sensitivity --key tau`, which adds
+the learning speed; this command keeps the paper's single-algorithm table.
 """
 
 from __future__ import annotations
@@ -18,94 +21,51 @@ from __future__ import annotations
 import math
 import sys
 from pathlib import Path
-from typing import NamedTuple, Sequence
+from typing import Sequence
 
-import numpy as np
 import pandas as pd
-import scipy.stats
 
 from vbdsqn_jax import stats
-from vbdsqn_jax.report.compare import run_scores, scoring_parser, window_error, write_out
+from vbdsqn_jax.report import sensitivity
+from vbdsqn_jax.report.compare import scoring_parser, window_error, write_out
 from vbdsqn_jax.report.context import algorithm_label, uses_tau
-from vbdsqn_jax.rundir import RunDir, RunDirError
+from vbdsqn_jax.report.sensitivity import LAYOUT_KEYS, OneWay
+from vbdsqn_jax.rundir import RunDirError
 
-# Keys that say which runs a directory holds or how they were laid out, not how a
-# run trains (results do not depend on chunks, slots or devices): they may differ.
-LAYOUT_KEYS = frozenset({"name", "algorithms", "seeds", "first_seed", "tau", "tau_sweep", "backend", "devices", "chunk_steps",
-                         "eval_slots", "episode_slots"})
+__all__ = ["LAYOUT_KEYS", "TauTest", "main", "per_tau", "tau_scores", "tau_test"]
 
-
-class TauTest(NamedTuple):
-    groups: int
-    runs: int
-    f: float  # one-way ANOVA
-    p_anova: float
-    h: float  # Kruskal–Wallis
-    p_kruskal: float
-    spread: float  # max − min of the per-τ means
+TauTest = OneWay  # the τ case of `sensitivity.one_way`
 
 
 def tau_scores(run_dirs: Sequence[str | Path], algorithm: str | None = None, *, window: float = stats.DEFAULT_WINDOW,
                max_episode: int | None = None) -> tuple[str, pd.DataFrame]:
     """(algorithm, scores): one row per run of `algorithm` (default: the first
-    directory's tested algorithm) at every τ, pooled over `run_dirs`, with columns
-    run_dir, tau, seed, score. Raises RunDirError for directories trained under
-    different protocols, a run found twice, or no τ-using runs."""
-    run_dirs = [Path(d) for d in run_dirs]
-    loaded = {d: RunDir(d).tables() for d in run_dirs}
-    configs = {d: tables.config for d, tables in loaded.items()}
-    first = configs[run_dirs[0]]
-    algorithm = algorithm or first.tested
+    directory's tested algorithm) at every τ, pooled over `run_dirs` by
+    `sensitivity.pool`'s rules, with columns run_dir, tau, seed, score."""
+    if algorithm is None:
+        from vbdsqn_jax.rundir import RunDir
+
+        algorithm = RunDir(run_dirs[0]).config().tested
     if not algorithm or not uses_tau(algorithm):
         raise RunDirError(f"{algorithm or 'no algorithm'} has no τ; name a τ-using algorithm with --algorithm (e.g. vbdsqn).")
-    reference = {k: v for k, v in first.to_dict().items() if k not in LAYOUT_KEYS}
-    for d, config in configs.items():
-        other = {k: v for k, v in config.to_dict().items() if k not in LAYOUT_KEYS}
-        differ = sorted(k for k in reference.keys() | other.keys() if reference.get(k) != other.get(k))
-        if differ:
-            raise RunDirError(f"{d} was trained with other {', '.join(differ)} than {run_dirs[0]}; "
-                              "only runs of one protocol are pooled.")
-    frames = []
-    for d in run_dirs:
-        scores, _ = run_scores(loaded[d], window, max_episode, every_tau=True)
-        scores = scores[scores["algorithm"] == algorithm]
-        frames.append(scores.assign(run_dir=d.name, base_seed=configs[d].seed)[["run_dir", "base_seed", "tau", "seed", "score"]])
-    pooled = pd.concat(frames, ignore_index=True)
-    if pooled.empty:
-        raise RunDirError(f"no {algorithm_label(algorithm)} runs in {', '.join(map(str, run_dirs))}.")
-    twice = pooled[pooled.duplicated(["base_seed", "tau", "seed"], keep=False)]
-    if len(twice):
-        row = twice.iloc[0]
-        where = twice[(twice.tau == row.tau) & (twice.seed == row.seed)].run_dir
-        raise RunDirError(f"the run τ = {row.tau:g}, seed {row.seed} is in {' and '.join(where)}; pass each run once.")
-    return algorithm, pooled.drop(columns="base_seed").sort_values(["tau", "seed"], ignore_index=True)
+    pooled = sensitivity.pool(run_dirs, "tau", algorithms=[algorithm], window=window, max_episode=max_episode)
+    scores = pooled.runs.rename(columns={"value": "tau"})[["run_dir", "tau", "seed", "score"]]
+    return algorithm, scores.sort_values(["tau", "seed"], ignore_index=True)
 
 
 def tau_test(scores: pd.DataFrame) -> TauTest:
     """The ANOVA and Kruskal–Wallis tests of `scores`' per-τ groups (≥ 2 groups)."""
-    groups = [g["score"].to_numpy() for _, g in scores.groupby("tau", sort=True)]
-    if len(groups) < 2:
-        raise RunDirError("the runs have one τ only; a τ test needs two or more.")
-    nan = math.nan
-    anova = scipy.stats.f_oneway(*groups) if all(len(g) > 1 for g in groups) else (nan, nan)
     try:
-        kruskal = scipy.stats.kruskal(*groups)
-    except ValueError:  # every score equal
-        kruskal = (nan, nan)
-    means = [g.mean() for g in groups]
-    return TauTest(len(groups), sum(map(len, groups)), float(anova[0]), float(anova[1]), float(kruskal[0]),
-                   float(kruskal[1]), float(max(means) - min(means)))
+        return sensitivity.one_way(scores.rename(columns={"tau": "value"}))
+    except RunDirError:
+        raise RunDirError("the runs have one τ only; a τ test needs two or more.") from None
 
 
 def per_tau(scores: pd.DataFrame, *, reps: int = stats.DEFAULT_REPS, seed: int = 0) -> pd.DataFrame:
     """One row per τ: tau, run directories, runs, mean, std, iqm, ci_low, ci_high."""
-    rows = []
-    for tau, g in scores.groupby("tau", sort=True):
-        x = g["score"].to_numpy()
-        i = stats.iqm_interval(x, reps=reps, rng=np.random.default_rng(seed))
-        rows.append(dict(tau=tau, run_dir=", ".join(dict.fromkeys(g["run_dir"])), runs=len(x), mean=float(x.mean()),
-                         std=float(x.std(ddof=1)) if len(x) > 1 else math.nan, iqm=i.estimate, ci_low=i.low, ci_high=i.high))
-    return pd.DataFrame(rows)
+    pooled = sensitivity.Pooled("tau", scores.rename(columns={"tau": "value"}).assign(algorithm=""), None, None, ())
+    table = sensitivity.per_value(pooled, reps=reps, seed=seed)
+    return table.drop(columns="algorithm").rename(columns={"value": "tau"})
 
 
 def to_markdown(algorithm: str, table: pd.DataFrame, test: TauTest) -> str:
