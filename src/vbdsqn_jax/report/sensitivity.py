@@ -138,14 +138,14 @@ def pool(run_dirs: Sequence[str | Path], key: str, *, algorithms: Sequence[str] 
             raise RunDirError(f"{d} was trained with other {', '.join(differ)} than {run_dirs[0]}; "
                               "only runs of one protocol are pooled.")
     frames, curves = [], {}
-    for d in run_dirs:
+    for n, d in enumerate(run_dirs):
         t = loaded[d]
         ev = _values(t.config, t.evaluations, key)
         scores, _ = run_scores(dataclasses.replace(t, evaluations=ev), window, max_episode, every_tau=True)
         value = ev.groupby("run")["value"].first()
-        frames.append(scores.assign(run_dir=d.name, base_seed=t.config.seed, value=scores["run"].map(value)))
+        frames.append(scores.assign(run_dir=d.name, dir_index=n, base_seed=t.config.seed, value=scores["run"].map(value)))
         for run, g in ev[ev["schedule"] == "episode"].groupby("run"):
-            curves[(d.name, run)] = g[["episode", "eval_return"]]
+            curves[(n, run)] = g[["episode", "eval_return"]]
     runs = pd.concat(frames, ignore_index=True)
     wanted = list(algorithms) if algorithms else list(dict.fromkeys(runs["algorithm"]))
     runs = runs[runs["algorithm"].isin(wanted)]
@@ -158,9 +158,11 @@ def pool(run_dirs: Sequence[str | Path], key: str, *, algorithms: Sequence[str] 
         where = twice[(twice.algorithm == row.algorithm) & (twice.value == row.value) & (twice.seed == row.seed)].run_dir
         raise RunDirError(f"the run {algorithm_label(row.algorithm)} {key} = {row.value:g}, seed {row.seed} is in "
                           f"{' and '.join(where)}; pass each run once.")
-    mine = [curves.get((d, run)) for d, run in zip(runs["run_dir"], runs["run"])]
+    mine = [curves.get((n, run)) for n, run in zip(runs["dir_index"], runs["run"])]
     if all(c is not None for c in mine):
         reached = int(min(c["episode"].max() for c in mine))
+        if max_episode is not None:  # the runs are scored up to it: so is their speed
+            reached = min(reached, max_episode)
         e = speed_episodes or reached
         if e > reached:
             raise RunDirError(f"--speed-episodes is {e:,}, but a run's evaluations end at training episode {reached:,}; "
