@@ -145,3 +145,18 @@ def test_grid_seed_shards_merge_into_the_grid(tmp_path):
     merged = RunDir(merge(tmp_path / "merged", [tmp_path / "s0", tmp_path / "s1"], write_report=False)).tables()
     full = RunDir(tmp_path / "full").tables()
     pd.testing.assert_frame_equal(merged.evaluations, full.evaluations)
+
+
+def test_a_grid_sweep_resumes_bit_identically(tmp_path):
+    from test_sweep import assert_same_tables
+
+    from vbdsqn_jax.sweep import main
+
+    def sweep(out, *extra):
+        return main([str(CONFIGS / "smoke.yaml"), "--set", "grid={gamma: [0.9, 0.99]}", "total_steps=400",
+                     "chunk_steps=100", "--out", str(out), "--no-progress", "--no-report", *extra])
+
+    assert sweep(tmp_path / "whole") == 0
+    assert sweep(tmp_path / "stopped", "--stop-after-chunks", "2") == 130
+    assert main(["--resume", str(tmp_path / "stopped"), "--no-progress", "--no-report"]) == 0
+    assert_same_tables(tmp_path / "whole", tmp_path / "stopped")
