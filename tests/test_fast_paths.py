@@ -88,7 +88,7 @@ def test_unrolled_threefry_trains_to_the_same_bits():
     for a, b in zip(m_fast, m_plain, strict=True):
         for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
             np.testing.assert_array_equal(x, y)
-        assert np.all(a["evaluations"]["count"] > 0)
+        assert np.all(a.evaluations.count > 0)
 
 
 class _LayerNormQ(nn.Module):
