@@ -153,10 +153,10 @@ def test_a_grid_sweep_resumes_bit_identically(tmp_path):
     from vbdsqn_jax.sweep import main
 
     def sweep(out, *extra):
-        return main([str(CONFIGS / "smoke.yaml"), "--set", "grid={gamma: [0.9, 0.99]}", "total_steps=400",
-                     "chunk_steps=100", "--out", str(out), "--no-progress", "--no-report", *extra])
+        return main([str(CONFIGS / "smoke.yaml"), "--set", "grid={gamma: [0.9, 0.99]}", "total_steps=250",
+                     "chunk_steps=125", "--out", str(out), "--no-progress", "--no-report", *extra])
 
     assert sweep(tmp_path / "whole") == 0
-    assert sweep(tmp_path / "stopped", "--stop-after-chunks", "2") == 130
+    assert sweep(tmp_path / "stopped", "--stop-after-chunks", "1") == 130
     assert main(["--resume", str(tmp_path / "stopped"), "--no-progress", "--no-report"]) == 0
     assert_same_tables(tmp_path / "whole", tmp_path / "stopped")

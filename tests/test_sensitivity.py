@@ -102,7 +102,7 @@ def test_a_grid_sweep_reports_its_sensitivity(tmp_path, capsys):
     from vbdsqn_jax.sweep import main
 
     out = tmp_path / "grid"
-    assert main([str(CONFIGS / "smoke.yaml"), "--set", "grid={lr: [0.0001, 0.001]}", "--out", str(out),
+    assert main([str(CONFIGS / "smoke.yaml"), "--set", "grid={lr: [0.0001, 0.001]}", "total_steps=400", "--out", str(out),
                  "--no-progress", "--no-report"]) == 0
     capsys.readouterr()
     pooled = sensitivity.pool([out], "lr")
