@@ -134,7 +134,8 @@ def main(argv=None):
             r"^\s+(?:ROOT )?%([\w.\-]+) = (\S+?) ([a-z][\w\-]*)\(", hlo, re.M)}
         print(f"\nthe {a.kernels} slowest kernels (µs per step, instruction, kind, output shape):")
         for name, us in by_kernel.most_common(a.kernels):
-            print(f"  {us / a.steps:8.1f}  {name[:36]:36s} {shapes[name][0]:8s} {shapes[name][1]}")
+            kind, shape = shapes.get(name, ("?", "(a tuple)"))  # custom calls return tuples
+            print(f"  {us / a.steps:8.1f}  {name[:36]:36s} {kind:8s} {shape}")
 
     acting, state2, extra2 = compiled_chunk(a.env, a.runs, a.steps, 10**9)
     _, t_act = timed(acting, state2, extra2)
