@@ -9,8 +9,8 @@
 # baseline, the two-way ANOVA algorithm × lr, whose interaction term says whether
 # VBDSQN's advantage depends on the learning rate (p < 0.05); the same for the learning
 # speed. `python -m vbdsqn_jax.report.sensitivity RUN_DIR --key lr`.
-# Cost: 120 runs × 500k = 60M env steps, about 1.5× configs/cartpole.yaml's (`--dry-run`
-# times it on your machine).
+# Cost: 120 runs × 500k = 60M env steps: 2.2 h on a 2-core AVX2 EPYC with the paper's
+# evaluation (`--dry-run` times the training on your machine). Result: docs/results/cartpole-lr/.
 name: cartpole-lr
 env: CartPole-v1
 algorithms: [dqn, dsn, vbdsqn]
