@@ -9,7 +9,7 @@
 # baseline, the two-way ANOVA algorithm × lr, whose interaction term says whether
 # VBDSQN's advantage depends on the learning rate (p < 0.05); the same for the learning
 # speed. `python -m vbdsqn_jax.report.sensitivity RUN_DIR --key lr`.
-# Cost: 120 runs × 500k = 60M env steps: 2.2 h on a 2-core AVX2 EPYC with the paper's
+# Cost: 120 runs × 500k = 60M env steps: 2.7 h of wall time on a 2-core AVX2 EPYC (about 0.5 h of it paused for benchmarks), with the paper's
 # evaluation (`--dry-run` times the training on your machine). Result: docs/results/cartpole-lr/.
 name: cartpole-lr
 env: CartPole-v1
