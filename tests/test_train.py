@@ -10,7 +10,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from vbdsqn_jax import ALGORITHMS, Config, envs, losses, run_experiment
+from vbdsqn_jax import ALGORITHMS, Config, envs, evaluation, losses, run_experiment
 from vbdsqn_jax.agent import epsilon
 from vbdsqn_jax.update import METRICS
 from vbdsqn_jax.devices import DeviceError
@@ -99,8 +99,9 @@ def test_state_and_metric_shapes_and_finiteness():
     chex.assert_shape(state.eval_slots.params["params"]["Dense_1"]["kernel"], (runs, cfg.eval_slots, 16, 16))
     state, metrics = exp.run_chunk(state)
     ev, ep, up = metrics.evaluations, metrics.episodes, metrics.updates
-    chex.assert_shape(ev.returns, (runs, cfg.eval_slots, cfg.eval_episodes))
-    chex.assert_shape([ev.episode, ev.env_step, ev.flags], (runs, cfg.eval_slots))
+    points = evaluation.RECORD_SLOTS_PER_SLOT * cfg.eval_slots
+    chex.assert_shape(ev.returns, (runs, points, cfg.eval_episodes))
+    chex.assert_shape([ev.episode, ev.env_step, ev.flags], (runs, points))
     chex.assert_shape([ep.returns, ep.lengths, ep.end_step], (runs, cfg.episode_slots))
     chex.assert_shape([ev.count, ep.count, *up.values()], (runs,))
     assert set(up) == {"updates", *METRICS}
@@ -249,13 +250,16 @@ def test_runs_split_over_devices():
 
 @pytest.mark.optimized
 def test_results_do_not_depend_on_chunk_boundaries():
-    """Chunks end where the host asks or where any run's log fills up, so a run's
-    randomness must not depend on them: one long chunk, many short ones and chunks
-    cut early by full evaluation slots (every episode evaluated) give the same run."""
+    """Chunks end where the host asks or where any run's log fills up, and snapshots
+    are played whenever a run's slots are full, so a run's randomness must not depend
+    on either: one long chunk, many short ones, chunks cut early by a full episode log
+    or a full evaluation record (every episode evaluated) and two snapshot slots give
+    the same run."""
     cfg = tiny(eval_every_episodes=1, episode_slots=32)
     tables = []
-    for chunk_steps in (300, 37, 1):
-        results = run_experiment(cfg.replace(chunk_steps=chunk_steps), progress=False)
+    for changes in (dict(chunk_steps=300), dict(chunk_steps=37), dict(chunk_steps=1), dict(episode_slots=4),
+                    dict(eval_slots=2), dict(eval_slots=2, episode_slots=512)):
+        results = run_experiment(cfg.replace(**changes), progress=False)
         tables.append((results.evaluations(), results.episodes()))
     for evaluations, episodes in tables[1:]:
         pd.testing.assert_frame_equal(evaluations, tables[0][0], check_exact=True)
@@ -270,8 +274,26 @@ def test_algorithms_actually_differ():
     assert not np.array_equal(kernels[0], kernels[2])
 
 
+def test_a_chunk_plays_its_snapshots_as_the_slots_fill_and_ends_at_chunk_steps():
+    """More evaluation points than snapshot slots within one chunk: the chunk plays
+    them on the way, so every run's chunk still ends at `chunk_steps` (on each device
+    alike) and records every point."""
+    cfg = tiny(eval_every_episodes=1, eval_slots=2, episode_slots=512, total_steps=400, chunk_steps=200)
+    exp = Experiment(cfg)
+    state = exp.init()
+    state, metrics = exp.run_chunk(state)
+    points = np.asarray(metrics.evaluations.count)
+    episodes = np.asarray(metrics.episodes.count)
+    np.testing.assert_array_equal(np.asarray(state.step), 200)
+    assert (points > cfg.eval_slots).all() and points.max() > 3 * cfg.eval_slots
+    np.testing.assert_array_equal(points, episodes + 1)  # the untrained policy and one per episode
+    steps = np.asarray(metrics.evaluations.env_step)
+    for run, n in enumerate(points):
+        assert (np.diff(steps[run, :n]) > 0).all()  # in the order they were taken
+
+
 def test_evaluation_schedule_never_drops_points():
-    # Four slots and an evaluation every 2 episodes: chunks must end early, not drop.
+    # Four slots and an evaluation every 2 episodes: the slots are played mid-chunk, never dropped.
     cfg = tiny(eval_every_episodes=2, total_steps=400, chunk_steps=400)
     results = run_experiment(cfg, progress=False)
     table = results.evaluations()

@@ -162,7 +162,9 @@ class Config:
     # Execution: what sets shapes and loop lengths of the compiled chunk.
     chunk_steps: int = 10_000
     eval_slots: int = 4
-    episode_slots: int = 256
+    # A run that ends more training episodes than this within one chunk ends the
+    # chunk early: 4096 covers a 25,000-step chunk of CartPole's shortest episodes.
+    episode_slots: int = 4096
     matmul_dtype: str = "float32"
     # LunarLander's step: native (C++ through XLA FFI, CPU), jax (the JAX port, any
     # device), or auto (native on CPU where it builds). A run directory's config.yaml
@@ -269,7 +271,7 @@ KEY_HELP: dict[str, str] = {
     "eval_final": "evaluate at the end of training",
     "eval_epsilon": "ε of the evaluation policy (0: greedy)",
     "chunk_steps": "env steps per compiled chunk (a checkpoint and a progress update after each)",
-    "eval_slots": "evaluation snapshots a run can hold within one chunk",
+    "eval_slots": "evaluation snapshots a run holds until they are played (a chunk records 16 times as many points)",
     "episode_slots": "training episodes a run can log within one chunk",
     "matmul_dtype": "matmul precision: float32 or bfloat16",
     "backend": f"the step of an env with a native one ({', '.join(s.name for s in envs.specs() if s.native)}): auto, "

@@ -6,10 +6,12 @@
   free `EvalSlots` slot (`snapshot`). Runs cross evaluation boundaries at different
   steps (each counts its own episodes), which is why evaluation goes through
   snapshots: nothing in the vmapped step waits for one run's evaluation.
-- **Rollout.** At the end of the chunk every used slot plays `eval_episodes`
-  episodes of its run's evaluation policy (`evaluate`: waves of `rollout.returns`).
-- **Record.** The chunk returns an `EvalRecord` (typed, leaves [run, slots, ...]);
-  on the host `results.Records` gathers its fields as columns, named by the fields.
+- **Rollout.** When some run's slots are full, and at the end of the chunk, every
+  used slot plays `eval_episodes` episodes of its run's evaluation policy
+  (`evaluate`: waves of `rollout.returns`) and the slots are free again.
+- **Record.** The points are appended to the chunk's `EvalRecord` (typed, leaves
+  [run, points, ...]), which the chunk returns; on the host `results.Records`
+  gathers its fields as columns, named by the fields.
 - **Table.** `table` makes the evaluations table: one row per (snapshot, schedule),
   with one column per record field, and `COLUMNS` names them.
 
@@ -153,8 +155,8 @@ def empty_slots(params: Any, slots: int) -> EvalSlots:
 def snapshot(slots: EvalSlots, params: Any, episode: jax.Array, env_step: jax.Array, flags: jax.Array) -> EvalSlots:
     """Takes a snapshot of `params` into the next free slot where `flags` is non-zero.
 
-    The trainer ends a chunk before the slots can overflow (`has_room`); were they
-    full, the last slot would be overwritten.
+    The trainer plays the snapshots before the slots can overflow (`has_room`); were
+    they full, the last slot would be overwritten.
     """
     take = flags != 0
     i = jnp.minimum(slots.count, slots.episode.shape[0] - 1)
@@ -234,24 +236,50 @@ def evaluate(slots: EvalSlots, eval_key: jax.Array, hp: HParams, *, q_values: ro
 # -- the record -------------------------------------------------------------------------
 
 
+# A chunk plays its snapshots whenever some run's slots are full and keeps the points
+# in its record, which holds this many times a run's snapshot slots: so the slots
+# never end a chunk, and every device's chunk ends at the same env step.
+RECORD_SLOTS_PER_SLOT = 16
+
+
 @struct.dataclass
 class EvalRecord:
-    """One chunk's evaluation points, leaves [run, slots, ...]: a run's first `count`
-    slots are its points of this chunk. Every field but `count` is a column of the
-    host records (`results.Records`) under its name."""
+    """One chunk's evaluation points, leaves [run, points, ...]: a run's first `count`
+    entries are its points of this chunk, in the order they were taken. Every field
+    but `count` is a column of the host records (`results.Records`) under its name."""
 
-    episode: jax.Array  # int32 [run, slots]: training episodes completed at the snapshot
-    env_step: jax.Array  # int32 [run, slots]: env steps done at the snapshot
-    flags: jax.Array  # int32 [run, slots]: schedule bits
-    returns: jax.Array  # f32 [run, slots, eval_episodes]
+    episode: jax.Array  # int32 [run, points]: training episodes completed at the snapshot
+    env_step: jax.Array  # int32 [run, points]: env steps done at the snapshot
+    flags: jax.Array  # int32 [run, points]: schedule bits
+    returns: jax.Array  # f32 [run, points, eval_episodes]
     count: jax.Array  # int32 [run]
 
 
-def record(slots: EvalSlots, returns: jax.Array) -> EvalRecord:
-    """The record of a chunk's snapshots (`slots`, leaves [run, slots, ...]) and their
-    returns (`evaluate`)."""
-    return EvalRecord(episode=slots.episode, env_step=slots.env_step, flags=slots.flags, returns=returns,
-                      count=slots.count)
+def empty_record(eval_slots: int, eval_episodes: int) -> EvalRecord:
+    """One run's empty record (no [run] axis): room for `RECORD_SLOTS_PER_SLOT` times
+    `eval_slots` points."""
+    n = RECORD_SLOTS_PER_SLOT * eval_slots
+    return EvalRecord(episode=jnp.zeros((n,), jnp.int32), env_step=jnp.zeros((n,), jnp.int32),
+                      flags=jnp.zeros((n,), jnp.int32), returns=jnp.zeros((n, eval_episodes), jnp.float32),
+                      count=jnp.int32(0))
+
+
+def record_has_room(record: EvalRecord, slots: EvalSlots) -> jax.Array:
+    """Whether one run's record can take every slot of `slots` (no [run] axis): bool []."""
+    return record.count + slots.episode.shape[0] <= record.episode.shape[0]
+
+
+def append(record: EvalRecord, slots: EvalSlots, returns: jax.Array) -> EvalRecord:
+    """One run's record with its used snapshots (`slots`, no [run] axis) and their
+    returns (f32 [slots, eval_episodes], from `evaluate`) added after its points.
+
+    Writes all the slots at `record.count` (the unused ones land past the new count
+    and are overwritten or ignored), so the record must have room (`record_has_room`).
+    """
+    at = lambda store, value: jax.lax.dynamic_update_slice_in_dim(store, value, record.count, 0)  # noqa: E731
+    return EvalRecord(episode=at(record.episode, slots.episode), env_step=at(record.env_step, slots.env_step),
+                      flags=at(record.flags, slots.flags), returns=at(record.returns, returns),
+                      count=record.count + slots.count)
 
 
 def record_columns(record_type: type) -> tuple[str, ...]:

@@ -107,9 +107,10 @@ class Experiment:
         return state if self.sharding is None else jax.device_put(state, self.sharding)
 
     def run_chunk(self, state: TrainState) -> tuple[TrainState, ChunkMetrics]:
-        """Advances every run by up to `chunk_steps` env steps, then evaluates.
+        """Advances every run by up to `chunk_steps` env steps, evaluating the
+        snapshots they take on the way.
 
-        A chunk ends early when a run's evaluation snapshots or episode log are full
+        A chunk ends early only when a run's episode log or evaluation record is full
         (on several devices, per device). The input state is donated (its memory is
         reused): do not use it again.
         """

@@ -8,8 +8,9 @@ Shape of the program:
          └► Budget (traced scalars every run shares: total_steps, learning_starts)
 
   run_chunk(state[run], hparams[run], budget, chunk_steps) = jit(
-      while_loop(step) until `chunk_steps` env steps, the budget, or a per-run log
-      is full;  then evaluate(the parameter snapshots))
+      do { while_loop(step) while some run has a free snapshot slot;
+           evaluate(the parameter snapshots) into the chunk's record }
+      until `chunk_steps` env steps, the budget, or a per-run log is full)
 
   step = vmap(act) → store → cond(learning started: vmap(update.learn))
          → cond(any run's target is due: copy) → cond(any snapshot due: snapshot)
@@ -297,7 +298,8 @@ class Program:
     def run_chunk(
         self, state: TrainState, hparams: HParams, budget: Budget, chunk_steps: jax.Array
     ) -> tuple[TrainState, ChunkMetrics]:
-        """Up to `chunk_steps` (traced int32) env steps of every run, then evaluation.
+        """Up to `chunk_steps` (traced int32) env steps of every run, with the
+        evaluation of every snapshot they take.
 
         Args:
           state: TrainState, leaves [run, ...].
@@ -314,20 +316,34 @@ class Program:
             episode_log=jax.vmap(lambda _: self.empty_log())(state.step),
             metric_sums=jax.tree.map(jnp.zeros_like, state.metric_sums),
         )
+        points = jax.vmap(lambda _: evaluation.empty_record(c.eval_slots, c.eval_episodes))(state.step)
 
-        def keep_going(s):
-            room = jnp.all(jax.vmap(evaluation.has_room)(s.eval_slots)) & jnp.all(s.episode_log.count < c.episode_slots)
+        # The chunk ends at `chunk_steps`, at the budget, or (rarely) when a run's
+        # episode log or evaluation record is full; never because snapshot slots are
+        # full (those are played and freed on the way). So on every device, each
+        # running its own loop, a chunk ends at the same env step in the common case,
+        # and no device waits idle for another.
+        def stepping(s):
             step = self.shared_step(s)
             going = jnp.any(self.training(s, budget)) if c.episode_budget else step < budget.total_steps
-            return (step - start < chunk_steps) & going & room
+            return (step - start < chunk_steps) & going & jnp.all(s.episode_log.count < c.episode_slots)
 
-        state = jax.lax.while_loop(keep_going, lambda s: self.step(s, hparams, budget), state)
+        def slots_free(s):
+            return jnp.all(jax.vmap(evaluation.has_room)(s.eval_slots))
 
-        slots = state.eval_slots
-        metrics = ChunkMetrics(evaluations=evaluation.record(slots, self.evaluate(slots, state.eval_key, hparams)),
-                               episodes=state.episode_log, updates=state.metric_sums)
-        state = state.replace(eval_slots=slots.replace(count=jnp.zeros_like(slots.count)))
-        return state, metrics
+        def train_then_evaluate(carry):
+            s, points, _ = carry
+            s = jax.lax.while_loop(lambda s: stepping(s) & slots_free(s), lambda s: self.step(s, hparams, budget), s)
+            slots = s.eval_slots
+            points = jax.vmap(evaluation.append)(points, slots, self.evaluate(slots, s.eval_key, hparams))
+            return s.replace(eval_slots=slots.replace(count=jnp.zeros_like(slots.count))), points, jnp.bool_(False)
+
+        def again(carry):  # a do-while: the first pass plays the snapshots the chunk starts with
+            s, points, first = carry
+            return first | (stepping(s) & jnp.all(jax.vmap(evaluation.record_has_room)(points, s.eval_slots)))
+
+        state, points, _ = jax.lax.while_loop(again, train_then_evaluate, (state, points, jnp.bool_(True)))
+        return state, ChunkMetrics(evaluations=points, episodes=state.episode_log, updates=state.metric_sums)
 
 
 compiled_init = jax.jit(Program.init, static_argnums=0, compiler_options=TRAINER_COMPILER_OPTIONS)
