@@ -9,6 +9,11 @@ config (on the same machine: XLA:CPU rounds per CPU kind). Each side runs in its
 process with its own source on PYTHONPATH; the ref is exported with `git archive`.
 Configs: any file under configs/ by stem, plus "lunar-tiny" (3 LunarLander runs, 3,000
 steps, the default backend). Exit code 1 when any table differs.
+
+The diagnostics table has one row per run and chunk, so a change of where chunks end
+changes it while the training stays the same: `--tables evaluations episodes` then
+compares what does not depend on chunking. The final policies (`policies.npz`) are
+always compared.
 """
 
 from __future__ import annotations
@@ -48,10 +53,16 @@ def train(source: Path, config: str, out: Path) -> None:
     subprocess.run(cmd, cwd=source, env=env, check=True, capture_output=True, text=True)
 
 
-def differences(a: Path, b: Path) -> list[str]:
-    """The (table, column) pairs whose cells differ, or whose shapes do."""
+def differences(a: Path, b: Path, tables=TABLES) -> list[str]:
+    """The (table, column) pairs whose cells differ, or whose shapes do, and the
+    final policies' arrays that differ."""
     out = []
-    for name in TABLES:
+    with np.load(a / "policies.npz") as x, np.load(b / "policies.npz") as y:
+        if sorted(x.files) != sorted(y.files):
+            out.append("policies: arrays")
+        else:
+            out += [f"policies.{k}" for k in x.files if not np.array_equal(x[k], y[k])]
+    for name in tables:
         x, y = pd.read_parquet(a / f"{name}.parquet"), pd.read_parquet(b / f"{name}.parquet")
         if list(x.columns) != list(y.columns) or len(x) != len(y):
             out.append(f"{name}: shape {x.shape} vs {y.shape}")
@@ -70,6 +81,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("ref", help="the git ref to compare the working tree with")
     p.add_argument("--configs", nargs="+", default=["smoke", "quickstart"])
+    p.add_argument("--tables", nargs="+", default=list(TABLES), choices=TABLES, help="the tables to compare")
     a = p.parse_args(argv)
     failed = False
     with tempfile.TemporaryDirectory(prefix="same-bits-") as tmp:
@@ -78,7 +90,7 @@ def main(argv=None) -> int:
         for config in a.configs:
             train(ref_source, config, tmp / f"ref-{config}")
             train(ROOT, config, tmp / f"tree-{config}")
-            diff = differences(tmp / f"ref-{config}", tmp / f"tree-{config}")
+            diff = differences(tmp / f"ref-{config}", tmp / f"tree-{config}", a.tables)
             failed |= bool(diff)
             print(f"{config}: " + ("IDENTICAL" if not diff else "DIFFERENT in " + ", ".join(diff)), flush=True)
     return 1 if failed else 0
