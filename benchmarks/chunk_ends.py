@@ -62,18 +62,20 @@ def measure(run_dir: Path, steps: int) -> dict:
     state, _ = experiment.chunk_fn(state, experiment.hparams, experiment.budget, jnp.int32(1))
     jax.block_until_ready(state.step)
     compile_s = time.perf_counter() - t
-    start = np.asarray(jax.device_get(state.step))[:runs].copy()
+    counters = experiment.counters(state)  # the host reads them once per chunk, as the runner does
+    start = counters.env_steps.copy()
 
     chunks, ends = 0, []
     t, c = time.perf_counter(), time.process_time()
-    while not experiment.done(state):
+    while not counters.done:
         state, metrics = experiment.run_chunk(state)
         jax.device_get(metrics)
+        counters = experiment.counters(state)
         chunks += 1
-        step = np.asarray(jax.device_get(state.step))[:runs]
+        step = counters.env_steps
         ends.append([int(step[d * per_device:(d + 1) * per_device].max()) for d in range(devices)])
     wall, cpu = time.perf_counter() - t, time.process_time() - c
-    done = int((np.asarray(jax.device_get(state.step))[:runs] - start).sum())
+    done = int((counters.env_steps - start).sum())
     return dict(cpu=cpu_kind(), cores=os.cpu_count(), load=list(os.getloadavg()), run_dir=str(run_dir), runs=runs,
                 devices=devices, at_env_step=at, steps=steps, chunk_steps=config.chunk_steps,
                 episode_slots=config.episode_slots, eval_slots=config.eval_slots, compile_s=compile_s, wall_s=wall,

@@ -228,7 +228,7 @@ def diagnostics(ctx: Context) -> list[tuple[str, str]]:
     ax2.grid(alpha=0.3)
     name = _finish(fig, ctx.out / FIGURES / "diagnostics.png")
     return [(name, "One point per compiled chunk (at most "
-                   f"{ctx.c.chunk_steps:,} env steps; a chunk ends early only when a run's episode log is full), "
+                   f"{ctx.c.chunk_steps:,} env steps; a chunk ends early only when a run's episode log or evaluation record is full), "
                    "averaged over the chunk's updates and placed at the chunk's mean env step over the "
                    f"seeds; {band_text(ctx.ci)}.")]
 
