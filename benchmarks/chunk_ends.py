@@ -23,9 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -83,19 +81,11 @@ def measure(run_dir: Path, steps: int) -> dict:
 
 
 def compare(args) -> dict:
-    from update_speed import source
+    from update_speed import alternating_refs
 
     refs = args.refs.split(",")
-    reports = []
-    for r in range(args.rounds):
-        for ref in refs if r % 2 == 0 else refs[::-1]:
-            with tempfile.TemporaryDirectory() as d:
-                out = Path(d) / "report.json"
-                env = {**os.environ, "PYTHONPATH": f"{source(ref)}{os.pathsep}{HERE}", "PYTHONWARNINGS": "ignore"}
-                print(f"[chunk_ends] round {r}, {ref}", flush=True)
-                subprocess.run([sys.executable, __file__, str(args.run_dir), "--steps", str(args.steps), "--out", str(out)],
-                               check=True, env=env)
-                reports.append({"ref": ref, "round": r, **json.loads(out.read_text())})
+    reports = alternating_refs(__file__, refs, args.rounds, lambda r: [str(args.run_dir), "--steps", str(args.steps)],
+                               "chunk_ends")
     speed = {(x["ref"], x["round"]): x["env_steps_per_s"] for x in reports}
     ratios = [speed[refs[-1], r] / speed[refs[0], r] for r in range(args.rounds)]
     print(f"loop speed {refs[-1]} / {refs[0]}: {', '.join(f'{x:.3f}' for x in ratios)}")

@@ -88,26 +88,14 @@ def timed(name: str, fn, repeats: int) -> tuple[float, list[float]]:
 def compare_refs(args) -> int:
     """Runs this script once per ref and round (a fresh process on that ref's code) and
     writes their reports with the ratio of each part's median time, B over A."""
-    import json
-    import subprocess
-    import tempfile
-
-    from update_speed import source
+    from update_speed import alternating_refs
 
     refs = args.refs.split(",")
     passed = [str(args.run_dir), "--steps", str(args.steps), "--repeats", str(args.repeats), "--runs",
               str(args.runs), "--devices", str(args.devices)]
-    reports = []
-    for r in range(args.rounds):
-        parts = args.parts if r == 0 else args.ab_parts
-        for ref in refs if r % 2 == 0 else refs[::-1]:
-            with tempfile.TemporaryDirectory() as d:
-                out = Path(d) / "report.json"
-                env = {**os.environ, "PYTHONPATH": f"{source(ref)}{os.pathsep}{Path(__file__).parent}"}
-                print(f"[lunar_late_profile] round {r}, {ref}: {', '.join(parts)}", flush=True)
-                subprocess.run([sys.executable, __file__, *passed, "--parts", *parts, "--out", str(out)],
-                               check=True, env=env)
-                reports.append({"ref": ref, "round": r, **json.loads(out.read_text())})
+    reports = alternating_refs(__file__, refs, args.rounds,
+                               lambda r: [*passed, "--parts", *(args.parts if r == 0 else args.ab_parts)],
+                               "lunar_late_profile")
     ratios = {}
     for part in PARTS:
         pairs = [(a["median_s"][part], b["median_s"][part]) for r in range(args.rounds)

@@ -125,6 +125,28 @@ def source(ref: str) -> Path:
     return source_at(ref)
 
 
+def alternating_refs(script: str, refs: list[str], rounds: int, argv, tag: str) -> list[dict]:
+    """Runs `script` once per ref and round, each in a fresh process on that ref's code,
+    the refs' order reversed every other round so that neither always goes first.
+
+    argv(round) gives the script's arguments; the script must write its report as JSON
+    to the path that follows them as `--out`. Returns the reports, each with its
+    "ref" and "round".
+    """
+    import tempfile
+
+    reports = []
+    for r in range(rounds):
+        for ref in refs if r % 2 == 0 else refs[::-1]:
+            with tempfile.TemporaryDirectory() as d:
+                out = Path(d) / "report.json"
+                env = {**os.environ, "PYTHONPATH": f"{source(ref)}{os.pathsep}{HERE}", "PYTHONWARNINGS": "ignore"}
+                print(f"[{tag}] round {r}, {ref}", flush=True)
+                subprocess.run([sys.executable, script, *argv(r), "--out", str(out)], check=True, env=env)
+                reports.append({"ref": ref, "round": r, **json.loads(out.read_text())})
+    return reports
+
+
 class Worker:
     """One ref's training step of one shape, compiled and warm, timing a chunk per `turn()`."""
 

@@ -224,6 +224,11 @@ def test_keys_lists_every_config_key_with_a_meaning(capsys):
     assert main(["--keys"]) == 0
     out = capsys.readouterr().out.splitlines()
     assert [ln.split()[0] for ln in out[2:]] == list(FIELDS)
+    # config cannot import evaluation (evaluation imports runs, which imports config),
+    # so the record's size is spelled out in the help text: it must stay the constant's.
+    from vbdsqn_jax.evaluation import RECORD_SLOTS_PER_SLOT
+
+    assert f"{RECORD_SLOTS_PER_SLOT} times as many points" in KEY_HELP["eval_slots"]
 
 
 def test_dry_run_trains_nothing(tmp_path, capsys):
