@@ -11,6 +11,9 @@
 # speed. `python -m vbdsqn_jax.report.sensitivity RUN_DIR --key lr`.
 # Cost: 120 runs × 500k = 60M env steps: 2.7 h of wall time on a 2-core AVX2 EPYC (about 0.5 h of it paused for benchmarks), with the paper's
 # evaluation (`--dry-run` times the training on your machine). Result: docs/results/cartpole-lr/.
+# That run predates chunks that end together on both devices: replaying its own chunk
+# ends, it spent 1.39x the time its steps needed, and the sweep's loop from its 60k-step
+# state now runs 1.13-1.26x faster (benchmarks/README.md, "Chunk ends on two devices").
 name: cartpole-lr
 env: CartPole-v1
 algorithms: [dqn, dsn, vbdsqn]

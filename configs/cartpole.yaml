@@ -6,7 +6,9 @@
 # Budget: 500,000 env steps per run, about 1,000–1,500 training episodes once the
 # pole is balanced for most of the 1000-step cap (the paper's curves run to ~1,000).
 # Cost: 80 runs x 500k = 40M env steps: 37.5 minutes measured on 2 CPU cores
-# (17.8k env-steps/s with evaluation). The progress bar shows the ETA.
+# (17.8k env-steps/s with evaluation), before chunks ended together on both devices:
+# replaying that run's chunk ends, they cost it 1.10x the time its steps needed
+# (benchmarks/README.md, "Chunk ends on two devices"). The progress bar shows the ETA.
 name: cartpole
 env: CartPole-v1
 algorithms: [dqn, dsn, vbdsqn]
