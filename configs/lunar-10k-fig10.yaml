@@ -4,9 +4,12 @@
 # that config's VBDSQN (the same protocol), so the two directories pool into one
 # tau test:
 #   python -m vbdsqn_jax.report.tau docs/results/readings/lunar-10k-episodes RUN_DIR
-# Cost: 20 runs x ~3M env steps (10,000 episodes took 2.5-3.5M steps in the
-# 10,000-episode arm), about 2 h on 2 CPU cores as two shards of five seeds (that arm's
-# shards of 9 and 12 runs took 3,399 s and 5,116 s):
+# Cost, measured: 20 runs to 10,000 episodes took 2.66M-3.88M env steps each, and the
+# one 20-run sweep 12,897 s (3.6 h) on a 2-core AVX2 EPYC, about an hour of it beside
+# tests (docs/results/readings/lunar-10k-fig10/README.md); most chunks of 50,000 steps
+# took 100-130 s while the runs trained. Every run is computed until the slowest ends.
+# Run it as one sweep (`python -m vbdsqn_jax.sweep configs/lunar-10k-fig10.yaml`), or as
+# two shards of five seeds joined with merge:
 #   python -m vbdsqn_jax.sweep configs/lunar-10k-fig10.yaml --set first_seed=0 seeds=5 --out runs/lunar-10k-fig10-s0
 #   python -m vbdsqn_jax.sweep configs/lunar-10k-fig10.yaml --set first_seed=5 seeds=5 --out runs/lunar-10k-fig10-s5
 #   python -m vbdsqn_jax.merge runs/lunar-10k-fig10 runs/lunar-10k-fig10-s0 runs/lunar-10k-fig10-s5
