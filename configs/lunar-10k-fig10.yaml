@@ -5,7 +5,7 @@
 # tau test:
 #   python -m vbdsqn_jax.report.tau docs/results/readings/lunar-10k-episodes RUN_DIR
 # Cost, measured: 20 runs to 10,000 episodes took 2.66M-3.88M env steps each, and the
-# one 20-run sweep 12,897 s (3.6 h) on a 2-core AVX2 EPYC, about an hour of it beside
+# one 20-run sweep 12,897 s (3.6 h) on a 2-core AVX2 EPYC, over an hour of it beside
 # tests (docs/results/readings/lunar-10k-fig10/README.md); most chunks of 50,000 steps
 # took 100-130 s while the runs trained. Every run is computed until the slowest ends.
 # Run it as one sweep (`python -m vbdsqn_jax.sweep configs/lunar-10k-fig10.yaml`), or as
