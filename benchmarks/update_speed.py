@@ -31,6 +31,7 @@ import json
 import os
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -125,6 +126,11 @@ def source(ref: str) -> Path:
     return source_at(ref)
 
 
+def ref_env(ref: str) -> dict:
+    """The environment of a process that runs git `ref`'s code (and imports benchmarks/)."""
+    return {**os.environ, "PYTHONPATH": f"{source(ref)}{os.pathsep}{HERE}", "PYTHONWARNINGS": "ignore"}
+
+
 def alternating_refs(script: str, refs: list[str], rounds: int, argv, tag: str) -> list[dict]:
     """Runs `script` once per ref and round, each in a fresh process on that ref's code,
     the refs' order reversed every other round so that neither always goes first.
@@ -133,14 +139,12 @@ def alternating_refs(script: str, refs: list[str], rounds: int, argv, tag: str) 
     to the path that follows them as `--out`. Returns the reports, each with its
     "ref" and "round".
     """
-    import tempfile
-
     reports = []
     for r in range(rounds):
         for ref in refs if r % 2 == 0 else refs[::-1]:
             with tempfile.TemporaryDirectory() as d:
                 out = Path(d) / "report.json"
-                env = {**os.environ, "PYTHONPATH": f"{source(ref)}{os.pathsep}{HERE}", "PYTHONWARNINGS": "ignore"}
+                env = ref_env(ref)
                 print(f"[{tag}] round {r}, {ref}", flush=True)
                 subprocess.run([sys.executable, script, *argv(r), "--out", str(out)], check=True, env=env)
                 reports.append({"ref": ref, "round": r, **json.loads(out.read_text())})
@@ -153,7 +157,7 @@ class Worker:
     def __init__(self, ref: str, shape: str, runs: int, a):
         args = {"ref": ref, "shape": shape, "runs": runs, "steps": a.steps, "rounds": a.rounds, "devices": a.devices,
                 "backend": a.backend}
-        env = {**os.environ, "PYTHONPATH": f"{source(ref)}{os.pathsep}{HERE}", "PYTHONWARNINGS": "ignore"}
+        env = ref_env(ref)
         self.name = f"{ref} {shape}:{runs}"
         self.proc = subprocess.Popen([sys.executable, __file__, "--worker", json.dumps(args)], stdin=subprocess.PIPE,
                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
