@@ -59,6 +59,8 @@ def _local(x) -> np.ndarray:
     """This process's part of a state leaf: all of it in a single process; with
     `jax.distributed`, the runs on this process's devices, in run order."""
     x = jax.random.key_data(x) if _is_key(x) else x
+    if isinstance(x, np.ndarray):  # a state the host holds (`Runner.state` of a narrowed run)
+        return x
     if x.is_fully_addressable:
         return np.asarray(jax.device_get(x))
     shards = sorted(x.addressable_shards, key=lambda sh: sh.index[0].start or 0)

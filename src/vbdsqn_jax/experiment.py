@@ -27,6 +27,14 @@ from vbdsqn_jax.train import Program, Static, compiled_init, compiled_run_chunk
 MIN_RUNS_PER_DEVICE = 2
 
 
+def device_rows(runs: int, devices: int) -> tuple[int, int]:
+    """(devices used, rows of the [run] axis) for `runs` runs on at most `devices`
+    devices: never more devices than runs, the same rows on each device and at least
+    `MIN_RUNS_PER_DEVICE` of them (the extra rows are padding)."""
+    used = min(devices, runs)
+    return used, max(-(-runs // used), MIN_RUNS_PER_DEVICE) * used
+
+
 def _padded(hparams: HParams, runs: int) -> HParams:
     """`hparams` with copies of its last run appended up to `runs` runs."""
     def pad(x):
@@ -34,6 +42,16 @@ def _padded(hparams: HParams, runs: int) -> HParams:
         return x if extra == 0 else jnp.concatenate([x, jnp.repeat(x[-1:], extra, axis=0)])
 
     return jax.tree.map(pad, hparams)
+
+
+def placed_program(program: Program, devices: int):
+    """(init_fn, chunk_fn, sharding) of `program` on the first `devices` devices: the
+    compiled `Program.init(hparams)` and `Program.run_chunk(state, hparams, budget,
+    chunk_steps)`, with the runs axis split over the devices (`devices.split_runs`),
+    or on the default device with sharding None for one device."""
+    if devices > 1:
+        return split_runs(program, tuple(jax.devices()[:devices]))
+    return functools.partial(compiled_init, program), functools.partial(compiled_run_chunk, program), None
 
 
 class Counters(NamedTuple):
@@ -70,18 +88,10 @@ class Experiment:
         self.config = config
         self.program = Program(Static.from_config(config))
         self.runs, hparams, self.budget = runs_axis(config)
-        self.num_devices = min(resolve_devices(config.devices), len(self.runs))
-        padded = max(-(-len(self.runs) // self.num_devices), MIN_RUNS_PER_DEVICE) * self.num_devices
+        self.num_devices, padded = device_rows(len(self.runs), resolve_devices(config.devices))
         hparams = _padded(hparams, padded)
-        if self.num_devices > 1:
-            devices = tuple(jax.devices()[: self.num_devices])
-            self.init_fn, self.chunk_fn, self.sharding = split_runs(self.program, devices)
-            hparams = jax.device_put(hparams, self.sharding)
-        else:
-            self.init_fn = functools.partial(compiled_init, self.program)
-            self.chunk_fn = functools.partial(compiled_run_chunk, self.program)
-            self.sharding = None
-        self.hparams = hparams
+        self.init_fn, self.chunk_fn, self.sharding = placed_program(self.program, self.num_devices)
+        self.hparams = hparams if self.sharding is None else jax.device_put(hparams, self.sharding)
 
     @property
     def num_runs(self) -> int:
@@ -116,10 +126,11 @@ class Experiment:
         """
         return self.chunk_fn(state, self.hparams, self.budget, jnp.int32(self.config.chunk_steps))
 
-    def lower(self, state: TrainState):
-        """`run_chunk` lowered for `state`; `.compile()` it to time compilation. The
-        compiled function takes `(state, hparams, budget, chunk_steps)`."""
-        args = (state, self.hparams, self.budget, jnp.int32(self.config.chunk_steps))
+    def lower(self, state: TrainState, hparams: HParams | None = None):
+        """`run_chunk` lowered for `state` (and `hparams`, by default the experiment's:
+        another run count gives another program); `.compile()` it to time compilation.
+        The compiled function takes `(state, hparams, budget, chunk_steps)`."""
+        args = (state, self.hparams if hparams is None else hparams, self.budget, jnp.int32(self.config.chunk_steps))
         if self.sharding is None:
             return compiled_run_chunk.lower(self.program, *args)
         return self.chunk_fn.lower(*args)
@@ -131,9 +142,12 @@ class Experiment:
         all of them, so every process must call it together."""
         steps, episodes = to_host((state.step, state.episodes))
         steps, episodes = np.asarray(steps)[: self.num_runs], np.asarray(episodes)[: self.num_runs]
-        # The device's own rule (`schedule.training`), on the host's copy of the counters.
-        training = schedule.training(self.budget, steps, episodes, self.config.episode_budget)
-        return Counters(steps, episodes, not bool(np.any(training)))
+        return Counters(steps, episodes, not bool(np.any(self.training(steps, episodes))))
+
+    def training(self, steps: np.ndarray, episodes: np.ndarray) -> np.ndarray:
+        """bool [run]: the runs still training, from the host's copy of their counters
+        ([run] each): the device's own rule (`schedule.training`)."""
+        return np.asarray(schedule.training(self.budget, steps, episodes, self.config.episode_budget))
 
     def env_steps(self, state: TrainState) -> np.ndarray:
         """[run] env steps done by each (real) run."""

@@ -47,11 +47,13 @@ def estimate_memory(experiment: Experiment) -> int:
     The training state (replay buffers, parameters, optimizer and target networks,
     evaluation snapshots, logs) plus the evaluation's lanes (environment state and
     observation of every (run, slot, episode), three copies: the loop carry, its next
-    value and the sub-batch being stepped). XLA's temporaries come on top; they are
-    small next to the buffers.
+    value and the sub-batch being stepped). Under an episode budget the state counts
+    twice: once runs finish, the host holds the whole state beside the narrower
+    program that steps the live runs (`narrowing`). XLA's temporaries come on top;
+    they are small next to the buffers.
     """
     c = experiment.config
-    state = _nbytes(experiment.state_shapes())
+    state = _nbytes(experiment.state_shapes()) * (2 if c.episode_budget else 1)
     lane = _nbytes(jax.eval_shape(lambda k: experiment.program.env.reset(k, experiment.program.env_params), jax.random.key(0)))
     lanes = experiment.num_runs * c.eval_slots * c.eval_episodes
     return state + 3 * lanes * lane

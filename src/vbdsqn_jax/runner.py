@@ -18,11 +18,16 @@ import jax
 import numpy as np
 from tqdm.auto import tqdm
 
+from vbdsqn_jax import narrowing
 from vbdsqn_jax.config import ALGORITHMS, Config
 from vbdsqn_jax.results import Records, Results
 from vbdsqn_jax.devices import to_host
 from vbdsqn_jax.experiment import Experiment
 from vbdsqn_jax.state import ChunkMetrics, TrainState
+
+
+# How a Runner treats finished runs under an episode budget (`Runner(narrow=...)`).
+NARROW_MODES = ("auto", "always", "never")
 
 
 class Runner:
@@ -32,27 +37,99 @@ class Runner:
     adds only what changes as the runs train.
     """
 
-    def __init__(self, experiment: Experiment, state: TrainState | None = None, records: Records | None = None):
+    def __init__(self, experiment: Experiment, state: TrainState | None = None, records: Records | None = None,
+                 *, narrow: str = "auto"):
+        """Args:
+          experiment: the Experiment to run.
+          state, records: where to continue from (a restore); a new start by default.
+          narrow: under an episode budget, whether to step only the runs still
+            training once enough have finished (`vbdsqn_jax.narrowing`; the same
+            bits either way): "auto" where it likely saves more than its compile
+            costs, "always" wherever it drops rows, "never". One process only.
+        """
+        if narrow not in NARROW_MODES:
+            raise ValueError(f"narrow is {narrow!r}; it must be one of {', '.join(NARROW_MODES)}")
         self.experiment = experiment
-        self.state = experiment.init() if state is None else state
         self.records = Records() if records is None else records
         self.compile_seconds: float | None = None
         self.chunk_seconds: float | None = None  # wall time of the last chunk
-        self._count_steps()
+        self.narrow = narrow if experiment.config.episode_budget and jax.process_count() == 1 else "never"
+        # One entry per narrowing in this sitting: the env step, the new width, the
+        # live runs and the seconds its compile took.
+        self.narrowings: list[dict] = []
+        self.state = experiment.init() if state is None else state
 
     @property
     def config(self) -> Config:
         return self.experiment.config
 
+    @property
+    def state(self) -> TrainState:
+        """The TrainState of every run, leaves [run, ...] (the experiment's layout,
+        padding runs included). While a narrower program steps the live runs, reading
+        it writes them back into the full layout, which the host holds: the leaves are
+        then read-only numpy arrays (PRNG keys stay jax key arrays)."""
+        if self._narrowed is None:
+            return self._state
+        self._narrowed.write_back(self._full)
+        return self._full.view()
+
+    @state.setter
+    def state(self, state: TrainState) -> None:
+        self._state, self._narrowed, self._full, self._before = state, None, None, None
+        self._count_steps()
+
+    @property
+    def live_runs(self) -> int:
+        """How many runs still train (all of them under a step budget, until the end)."""
+        return int(np.count_nonzero(self.experiment.training(self.env_steps, self.episodes)))
+
+    @property
+    def width(self) -> int:
+        """Rows of the program that steps the runs now: the experiment's (padded) run
+        count, or fewer once it steps only the live runs."""
+        if self._narrowed is not None:
+            return int(self._narrowed.rows.size)
+        return int(jax.tree.leaves(self.experiment.hparams)[0].shape[0])
+
+    def _narrow(self) -> None:
+        """Moves the runs still training into a narrower program where
+        `narrowing.plan` finds one (and, under "auto", `narrowing.pays` says it saves
+        more than it costs); the finished runs' state stays on the host."""
+        training = self.experiment.training(self.env_steps, self.episodes)
+        planned = narrowing.plan(self.env_steps, training, self.experiment.num_devices, self.width)
+        if planned is None:
+            return
+        if self.narrow == "auto":
+            if self._before is None:  # no chunk yet in this sitting to judge by
+                return
+            steps_before, episodes_before = self._before
+            c = self.config
+            left = narrowing.steps_left(training, self.env_steps, self.episodes, steps_before, episodes_before,
+                                        c.total_episodes, c.total_steps)
+            stepping = self.chunk_seconds - self._compiled_in_chunk  # the last narrowing's compile left out
+            step_seconds = stepping / max(int((self.env_steps - steps_before).max()), 1)
+            compile_seconds = self._narrowed.compile_seconds if self._narrowed is not None else self.compile_seconds
+            if not narrowing.pays(planned.size, self.width, step_seconds, left, compile_seconds):
+                return
+        if self._narrowed is None:
+            self._full = narrowing.HostTree(self._state)
+            self._state = None  # its device memory is freed
+        else:
+            self._narrowed.write_back(self._full)
+        self._narrowed = narrowing.Narrowed(self.experiment, planned, self._full)
+        self.narrowings.append({"env_step": int(self.env_steps.max()), "width": int(planned.size),
+                                "live": int(training.sum()), "compile_s": round(self._narrowed.compile_seconds, 3)})
+
     @classmethod
-    def restore(cls, path, config: Config) -> "Runner":
+    def restore(cls, path, config: Config, *, narrow: str = "auto") -> "Runner":
         """The Runner of `config` continuing from the checkpoint file at `path`
         (`checkpoint.restore`; a run directory's is `RunDir.checkpoint_file`)."""
         from vbdsqn_jax import checkpoint
 
         experiment = Experiment(config)
         state, records = checkpoint.restore(path, experiment)
-        return cls(experiment, state, records)
+        return cls(experiment, state, records, narrow=narrow)
 
     def _count_steps(self) -> None:
         """Reads the runs' counters, once per chunk (with several processes this
@@ -63,7 +140,11 @@ class Runner:
         (the env steps of the run furthest behind) and done (every run has its
         budget: `Experiment.counters`).
         """
-        self.env_steps, self.episodes, self.done = self.experiment.counters(self.state)
+        if self._narrowed is None:
+            self.env_steps, self.episodes, self.done = self.experiment.counters(self._state)
+        else:
+            self.env_steps, self.episodes = self._narrowed.counters(self.env_steps, self.episodes)
+            self.done = not self.experiment.training(self.env_steps, self.episodes).any()
         self.env_step = int(self.env_steps.min())
 
     def progress(self, chunks: int, elapsed_s: float, complete: bool) -> dict:
@@ -82,9 +163,17 @@ class Runner:
         """Runs one compiled chunk and records its metrics."""
         first = self.compile_seconds is None
         start = time.perf_counter()
-        self.state, metrics = self.experiment.run_chunk(self.state)
-        n = self.experiment.num_runs  # drop the padding runs, if any
-        metrics = jax.tree.map(lambda x: np.asarray(x)[:n], to_host(metrics))
+        n = self.experiment.num_runs
+        narrowings = len(self.narrowings)
+        if self.narrow != "never":
+            self._narrow()
+        self._compiled_in_chunk = self._narrowed.compile_seconds if len(self.narrowings) > narrowings else 0.0
+        self._before = (self.env_steps, self.episodes)
+        if self._narrowed is None:
+            self._state, metrics = self.experiment.run_chunk(self._state)
+            metrics = jax.tree.map(lambda x: np.asarray(x)[:n], to_host(metrics))  # drop the padding runs, if any
+        else:
+            metrics = self._narrowed.widen(self._narrowed.run_chunk(), n)
         self._count_steps()
         self.chunk_seconds = time.perf_counter() - start
         if first:
@@ -154,7 +243,9 @@ class Progress:
         scores = self.runner.latest_scores()
         # How long a chunk takes: what a scheduler's signal lead time must cover.
         chunk = f"chunk {self.runner.chunk_seconds:.0f}s " if self.runner.chunk_seconds is not None else ""
-        self.bar.set_postfix_str(chunk + " ".join(f"{k} {v:.1f}" for k, v in scores.items()), refresh=True)
+        # Under an episode budget runs finish one by one (and are then no longer stepped).
+        live = f"{self.runner.live_runs} training " if self.by_episodes else ""
+        self.bar.set_postfix_str(chunk + live + " ".join(f"{k} {v:.1f}" for k, v in scores.items()), refresh=True)
 
     def close(self) -> None:
         self.bar.close()

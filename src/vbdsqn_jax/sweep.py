@@ -220,11 +220,17 @@ def run(args) -> int:
     # a failed write ends with.
     saved = {"at": runner.env_step if start_from.runner is not None else None}
 
+    narrowings = 0  # of this sitting, reported as they happen
+
     def on_chunk(runner: Runner) -> None:
-        nonlocal chunks
+        nonlocal chunks, narrowings
         chunks += 1
         run_dir.save_checkpoint(runner.state, runner.records, runner.config, runner.env_steps)
         saved["at"] = runner.env_step
+        for n in runner.narrowings[narrowings:]:
+            print(f"\n{n['live']} of {exp.num_runs} runs still train: from env step {n['env_step']:,} they step in a "
+                  f"program of {n['width']} runs (compiled in {n['compile_s']:.0f} s)", file=sys.stderr)
+        narrowings = len(runner.narrowings)
         if layout.writes_results:
             for row in divergence.diverged(runner.results().diagnostics(), config).itertuples():
                 if row.run not in warned:
