@@ -10,7 +10,8 @@
 # total_steps is a cap only (10,000 episodes take ~3-6M steps at the 1M-step run's
 # episode lengths). Cost: about 30 runs x 5M = 150M env steps, ~8 h on 2 cores;
 # `--dry-run` prints the cap's estimate. Runs that have their episodes stop while the
-# others go on. Too long for one sitting, it can be trained as seed shards that each
+# others go on, and leave the program once enough have (docs/sweep.md; replayed on the
+# committed run's finishing steps, 1.17x less stepping: benchmarks/README.md). Too long for one sitting, it can be trained as seed shards that each
 # finish on their own and are then joined (python -m vbdsqn_jax.merge):
 #   python -m vbdsqn_jax.sweep configs/lunar-10k-episodes.yaml --set first_seed=0 seeds=1 --out runs/lunar-10k-s0
 #   ... first_seed=1 ... first_seed=9 ...

@@ -7,7 +7,10 @@
 # Cost, measured: 20 runs to 10,000 episodes took 2.66M-3.88M env steps each, and the
 # one 20-run sweep 12,897 s (3.6 h) on a 2-core AVX2 EPYC, over an hour of it beside
 # tests (docs/results/readings/lunar-10k-fig10/README.md); most chunks of 50,000 steps
-# took 100-130 s while the runs trained. Every run is computed until the slowest ends.
+# took 100-130 s while the runs trained. That sweep computed every run until the
+# slowest ended; finished runs now leave the program (docs/sweep.md), which, replayed
+# on its own runs' finishing steps and the measured cost of a step at each width, cuts
+# its stepping 1.20x (benchmarks/README.md).
 # Run it as one sweep (`python -m vbdsqn_jax.sweep configs/lunar-10k-fig10.yaml`), or as
 # two shards of five seeds joined with merge:
 #   python -m vbdsqn_jax.sweep configs/lunar-10k-fig10.yaml --set first_seed=0 seeds=5 --out runs/lunar-10k-fig10-s0
