@@ -35,10 +35,10 @@ from vbdsqn_jax.experiment import MIN_RUNS_PER_DEVICE, Experiment
 from vbdsqn_jax.state import ChunkMetrics, TrainState
 
 # Narrow when the runs still training need at most this fraction of the program's
-# rows. Every narrowing compiles the chunk again (~20 s for LunarLander, against
-# 60-130 s chunks), so a small shrink is not worth one; replayed on the committed
-# 10,000-episode sweeps' finishing steps, 0.75 gets within 3-4 % of stepping exactly
-# the live runs, with 5-6 compiles (docs/performance.md).
+# rows. Every narrowing compiles the chunk again (7-9 s for LunarLander on a 2-core
+# EPYC), so a small shrink is not worth one; replayed on the committed
+# 10,000-episode sweeps' finishing steps, 0.75 steps 1.03-1.04x the run-steps their
+# runs need, with 4 compiles each (benchmarks/README.md).
 NARROW_AT = 0.75
 
 
@@ -54,9 +54,10 @@ def plan(steps: np.ndarray, training: np.ndarray, devices: int, rows: int) -> np
 
     Returns:
       int [width]: the experiment's row that each row of the narrower program holds,
-      the live runs in order and then copies of the last as padding; or None: no run trains, the live runs are not all at the same env step
-      (the runs of one program share their buffers' write position, so only runs at
-      the same step can share one), or they need more than `NARROW_AT` of `rows`.
+      the live runs in order and then copies of the last as padding; or None: no
+      run trains, the live runs are not all at the same env step (the runs of one
+      program share their buffers' write position, so only runs at the same step
+      can share one), or they need more than `NARROW_AT` of `rows`.
     """
     live = np.flatnonzero(training)
     if live.size == 0 or np.unique(steps[live]).size > 1:
@@ -85,10 +86,11 @@ def pays(width: int, rows: int, step_seconds: float, steps_left: int, compile_se
     costs: the rows it drops, at the last chunk's cost of an env step (`step_seconds`)
     taken as proportional to the rows, over `steps_left`, against a compile.
 
-    The proportional cost overstates the saving at a few rows per device, where a
-    step's fixed costs dominate; the margin of two covers that and a compile
-    estimate that may be low. So a short sweep, whose last runs finish within a
-    few chunks, keeps its program (a compile would cost it more than it saves)."""
+    A LunarLander step costs in proportion to its rows down to 2 per device
+    (benchmarks/README.md); the margin of two covers an estimate of the steps left
+    that may be high and a compile estimate that may be low. So a short sweep,
+    whose last runs finish within a few chunks, keeps its program (a compile would
+    cost it more than it saves)."""
     return (1 - width / rows) * step_seconds * steps_left > 2 * compile_seconds
 
 
