@@ -353,7 +353,8 @@ def plot(res: dict, path: Path) -> None:
     if roof:
         ru = roofline.roofline_updates_per_s(roof["roofline_f32_gflops"], b, "dqn")
         ax.axvline(ru, color="k", ls="--", lw=1)
-        ax.text(ru, len(vals) - 0.5, f"f32 roofline\n{ru:,.0f} DQN upd/s", fontsize=7, ha="right", va="bottom")
+        # At the top, beside the first bars: the fastest bars come last and reach toward the line.
+        ax.text(ru, -0.45, f"f32 roofline \n{ru:,.0f} DQN upd/s ", fontsize=7, ha="right", va="top")
     ax.set_title(f"CartPole-v1, 2×100 ReLU, batch {b} — {res['started']}", fontsize=9)
     if scaling:
         ax = axes[0, 1]
