@@ -8,8 +8,10 @@ docs/results/readings/lunar-10k-*): each run's last training episode gives the e
 step at which it finished. It replays the runner's chunk loop over those steps, with
 the run directory's `chunk_steps` and devices, and counts the rows the program steps
 with and without narrowing (`narrowing.plan`, the runner's own rule), against the
-run-steps the runs needed. It is a model: it assumes a step costs the same per row at
-every width and leaves out compiles and evaluation.
+run-steps the runs needed. It is a model: it leaves out evaluation, and without
+`--speeds` it takes a step to cost the same per row at every width and leaves out the
+compiles too (with it, each chunk is timed by the measured step at its width, and
+each narrowing costs `--compile-seconds`).
 
 `measure` trains CONFIG (with the overrides) to its end twice per round, once as the
 sweep does (`Runner(narrow="auto")`) and once never narrowing (`--modes` picks two
@@ -60,14 +62,15 @@ def replay(run_dir: Path, curve: tuple[np.ndarray, np.ndarray] | None = None, co
     import pandas as pd
 
     from vbdsqn_jax.config import load
-    from vbdsqn_jax.experiment import device_rows
+    from vbdsqn_jax.experiment import padded_rows
     from vbdsqn_jax.narrowing import pays, plan
 
     config = load(run_dir / "config.yaml")
     if not config.episode_budget:
         raise SystemExit(f"narrowing: {run_dir} trained to a step budget; replay takes episode-budget runs")
     finish = pd.read_parquet(run_dir / "episodes.parquet").groupby("run").end_step.max().sort_index().to_numpy()
-    devices, full = device_rows(len(finish), config.devices or 2)
+    devices = min(config.devices or 2, len(finish))
+    full = padded_rows(len(finish), devices)
 
     def stepped(narrow: str) -> tuple[int, float, list[int]]:
         """(rows × env steps, seconds by `curve`, the widths narrowed to)."""

@@ -27,12 +27,11 @@ from vbdsqn_jax.train import Program, Static, compiled_init, compiled_run_chunk
 MIN_RUNS_PER_DEVICE = 2
 
 
-def device_rows(runs: int, devices: int) -> tuple[int, int]:
-    """(devices used, rows of the [run] axis) for `runs` runs on at most `devices`
-    devices: never more devices than runs, the same rows on each device and at least
-    `MIN_RUNS_PER_DEVICE` of them (the extra rows are padding)."""
-    used = min(devices, runs)
-    return used, max(-(-runs // used), MIN_RUNS_PER_DEVICE) * used
+def padded_rows(runs: int, devices: int) -> int:
+    """Rows of the [run] axis for `runs` runs split over `devices` devices: the same
+    rows on each device and at least `MIN_RUNS_PER_DEVICE` of them (the extra rows
+    are padding)."""
+    return max(-(-runs // devices), MIN_RUNS_PER_DEVICE) * devices
 
 
 def _padded(hparams: HParams, runs: int) -> HParams:
@@ -42,16 +41,6 @@ def _padded(hparams: HParams, runs: int) -> HParams:
         return x if extra == 0 else jnp.concatenate([x, jnp.repeat(x[-1:], extra, axis=0)])
 
     return jax.tree.map(pad, hparams)
-
-
-def placed_program(program: Program, devices: int):
-    """(init_fn, chunk_fn, sharding) of `program` on the first `devices` devices: the
-    compiled `Program.init(hparams)` and `Program.run_chunk(state, hparams, budget,
-    chunk_steps)`, with the runs axis split over the devices (`devices.split_runs`),
-    or on the default device with sharding None for one device."""
-    if devices > 1:
-        return split_runs(program, tuple(jax.devices()[:devices]))
-    return functools.partial(compiled_init, program), functools.partial(compiled_run_chunk, program), None
 
 
 class Counters(NamedTuple):
@@ -88,10 +77,17 @@ class Experiment:
         self.config = config
         self.program = Program(Static.from_config(config))
         self.runs, hparams, self.budget = runs_axis(config)
-        self.num_devices, padded = device_rows(len(self.runs), resolve_devices(config.devices))
-        hparams = _padded(hparams, padded)
-        self.init_fn, self.chunk_fn, self.sharding = placed_program(self.program, self.num_devices)
-        self.hparams = hparams if self.sharding is None else jax.device_put(hparams, self.sharding)
+        self.num_devices = min(resolve_devices(config.devices), len(self.runs))
+        hparams = _padded(hparams, padded_rows(len(self.runs), self.num_devices))
+        if self.num_devices > 1:
+            devices = tuple(jax.devices()[: self.num_devices])
+            self.init_fn, self.chunk_fn, self.sharding = split_runs(self.program, devices)
+            hparams = jax.device_put(hparams, self.sharding)
+        else:
+            self.init_fn = functools.partial(compiled_init, self.program)
+            self.chunk_fn = functools.partial(compiled_run_chunk, self.program)
+            self.sharding = None
+        self.hparams = hparams
 
     @property
     def num_runs(self) -> int:

@@ -31,7 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from vbdsqn_jax.experiment import MIN_RUNS_PER_DEVICE, Experiment
+from vbdsqn_jax.experiment import Experiment, padded_rows
 from vbdsqn_jax.state import ChunkMetrics, TrainState
 
 # Narrow when the runs still training need at most this fraction of the program's
@@ -64,7 +64,7 @@ def plan(steps: np.ndarray, training: np.ndarray, devices: int, rows: int) -> np
         return None
     # Always on all of the experiment's devices: XLA:CPU compiles a program for one
     # device differently from one split over several, and rounds differently.
-    width = max(-(-live.size // devices), MIN_RUNS_PER_DEVICE) * devices
+    width = padded_rows(live.size, devices)
     if width > NARROW_AT * rows:
         return None
     return np.concatenate([live, np.repeat(live[-1:], width - live.size)])
