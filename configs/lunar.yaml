@@ -9,8 +9,11 @@
 # Cost: 100 runs x 1M = 100M env steps plus the greedy evaluation. On a 2-core AMD EPYC
 # Zen 4 (AVX-512), timed from a late state (benchmarks/README.md): 11.7-12.4k env-steps/s
 # training, of which learning ~80 % and acting ~20 %; the evaluation adds ~11 %; compile
-# ~20 s: about 2.6 h in all. A 2-core AVX2 EPYC took ~5.5 h for its chunks
-# (docs/results/lunar-paper/README.md).
+# ~20 s: about 2.6 h in all. On a 2-core AVX2 EPYC (Zen 3), from the late state of a
+# LunarLander run at 2.7M env steps (2026-12-22): 9.5k env-steps/s training (learning
+# 85 %, acting 15 %), the evaluation adding ~9 %: about 3.2 h at most, since early chunks
+# are faster. The committed run's chunks took ~5.5 h on that kind of machine, with the
+# code of its time (docs/results/lunar-paper/README.md).
 # `python -m vbdsqn_jax.sweep configs/lunar.yaml --dry-run` times the training step on your machine.
 # --resume continues after an interruption. For a first look (12 runs x 200k):
 #   python -m vbdsqn_jax.sweep configs/lunar.yaml --set seeds=4 total_steps=200000 "tau_sweep=[]"
