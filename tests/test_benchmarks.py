@@ -1,0 +1,43 @@
+"""The prepared accelerator check (benchmarks/accelerator.py) runs end to end.
+
+It is run where an accelerator is at hand, which is rarely this suite's machine, so it
+is kept working here: on the CPU, at a tiny shape, in its own process (it sets the
+PRNG lowering process-wide). Speed is not asserted; only that every measurement ran
+and was written.
+"""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def test_accelerator_script_measures_and_writes_every_shape(tmp_path):
+    out = tmp_path / "accelerator.json"
+    env = {**os.environ, "PYTHONPATH": str(ROOT / "src")}
+    done = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "accelerator.py"), "--shapes", "cartpole:2,cartpole:3",
+         "--steps", "20", "--matmul", "128", "--out", str(out)],
+        capture_output=True, text=True, env=env, timeout=600,
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    report = json.loads(out.read_text())
+    assert report["platform"] == "cpu"
+    steps = [m for m in report["measurements"] if m["what"] == "training step"]
+    assert [m["runs"] for m in steps] == [2, 3]
+    for m in steps:
+        assert "error" not in m and "skipped" not in m, m
+        assert m["env_steps_per_s"] > 0 and 0 < m["fraction_of_f32"]
+
+
+def test_accelerator_script_refuses_a_malformed_shape_in_one_sentence(tmp_path):
+    done = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "accelerator.py"), "--shapes", "pong:10", "--out", str(tmp_path / "x.json")],
+        capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(ROOT / "src")}, timeout=120,
+    )
+    assert done.returncode == 2
+    assert "pong:10" in done.stderr and "Traceback" not in done.stderr
+    assert not (tmp_path / "x.json").exists()
