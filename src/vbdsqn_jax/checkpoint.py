@@ -25,7 +25,7 @@ import numpy as np
 from vbdsqn_jax.config import Config
 from vbdsqn_jax.files import atomic_savez
 from vbdsqn_jax.results import Records
-from vbdsqn_jax.state import TrainState
+from vbdsqn_jax.state import TrainState, is_key
 
 if TYPE_CHECKING:  # restoring takes the experiment's template; this module builds none
     from vbdsqn_jax.experiment import Experiment
@@ -51,14 +51,10 @@ def previous(path: str | Path) -> Path:
     return path.with_name(f"{path.stem}.prev{path.suffix}")
 
 
-def _is_key(x) -> bool:
-    return hasattr(x, "dtype") and jnp.issubdtype(x.dtype, jax.dtypes.prng_key)
-
-
 def _local(x) -> np.ndarray:
     """This process's part of a state leaf: all of it in a single process; with
     `jax.distributed`, the runs on this process's devices, in run order."""
-    x = jax.random.key_data(x) if _is_key(x) else x
+    x = jax.random.key_data(x) if is_key(x) else x
     if isinstance(x, np.ndarray):  # a state the host holds (`Runner.state` of a narrowed run)
         return x
     if x.is_fully_addressable:
@@ -177,7 +173,7 @@ def restore(path: str | Path, experiment: "Experiment") -> tuple[TrainState, Rec
     for name, spec in zip(stored, template_leaves):
         value = arrays[name]
         want = (spec.shape[0] // processes, *spec.shape[1:])  # this process's runs
-        if _is_key(spec):
+        if is_key(spec):
             ok = value.shape[: len(want)] == want
         else:
             ok = value.shape == want and value.dtype == spec.dtype
@@ -187,7 +183,7 @@ def restore(path: str | Path, experiment: "Experiment") -> tuple[TrainState, Rec
             leaf = jax.make_array_from_process_local_data(experiment.sharding, value, (spec.shape[0], *value.shape[1:]))
         else:
             leaf = jnp.asarray(value)
-        leaves.append(jax.random.wrap_key_data(leaf) if _is_key(spec) else leaf)
+        leaves.append(jax.random.wrap_key_data(leaf) if is_key(spec) else leaf)
     state = experiment.place(jax.tree.unflatten(treedef, leaves))
     records = Records.from_dict({k.split("/", 1)[1]: v for k, v in arrays.items() if k.startswith("records/")})
     return state, records

@@ -32,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from vbdsqn_jax.experiment import Experiment, padded_rows
-from vbdsqn_jax.state import ChunkMetrics, TrainState
+from vbdsqn_jax.state import ChunkMetrics, TrainState, is_key
 
 # Narrow when the runs still training need at most this fraction of the program's
 # rows. Every narrowing compiles the chunk again (7-9 s for LunarLander on a 2-core
@@ -94,10 +94,6 @@ def pays(width: int, rows: int, step_seconds: float, steps_left: int, compile_se
     return (1 - width / rows) * step_seconds * steps_left > 2 * compile_seconds
 
 
-def _is_key(x) -> bool:
-    return jnp.issubdtype(x.dtype, jax.dtypes.prng_key)
-
-
 class HostTree:
     """A pytree of arrays held on the host as numpy (PRNG keys as their key data), to
     read rows from and write rows into.
@@ -108,16 +104,15 @@ class HostTree:
 
     def __init__(self, tree: Any):
         leaves, self.treedef = jax.tree.flatten(tree)
-        self.keys = [_is_key(x) for x in leaves]
+        self.keys = [is_key(x) for x in leaves]
         self.leaves = [_host(x) for x in leaves]
 
     def take(self, rows: np.ndarray, sharding=None) -> Any:
         """The pytree of `rows` (int [width]) as jax arrays, placed by `sharding`
         (None: the default device)."""
-        leaves = [jnp.asarray(x[rows]) for x in self.leaves]
+        leaves = [jax.device_put(x[rows], sharding) for x in self.leaves]  # one transfer each
         leaves = [jax.random.wrap_key_data(x) if key else x for x, key in zip(leaves, self.keys)]
-        tree = jax.tree.unflatten(self.treedef, leaves)
-        return tree if sharding is None else jax.device_put(tree, sharding)
+        return jax.tree.unflatten(self.treedef, leaves)
 
     def put(self, rows: np.ndarray, tree: Any) -> None:
         """Writes the leading rows of `tree` (jax arrays, leaves [>= len(rows), ...]) to
@@ -140,7 +135,7 @@ class HostTree:
 
 
 def _host(x) -> np.ndarray:
-    return np.array(jax.device_get(jax.random.key_data(x) if _is_key(x) else x))
+    return np.array(jax.device_get(jax.random.key_data(x) if is_key(x) else x))
 
 
 class Narrowed:

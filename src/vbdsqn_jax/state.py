@@ -12,10 +12,17 @@ from __future__ import annotations
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 from flax import struct
 
 from vbdsqn_jax import buffer as replay
 from vbdsqn_jax.evaluation import EvalRecord, EvalSlots
+
+
+def is_key(x) -> bool:
+    """Whether a pytree leaf (an array, or a shape-and-dtype) holds PRNG keys, which
+    numpy cannot hold: a checkpoint and the host keep their key data instead."""
+    return hasattr(x, "dtype") and jnp.issubdtype(x.dtype, jax.dtypes.prng_key)
 
 
 @struct.dataclass
