@@ -51,12 +51,10 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-import roofline  # noqa: E402
-from vbdsqn_jax.config import Config, load  # noqa: E402
+from roofline import matmul_gflops  # noqa: E402
+from update_speed import SHAPES, paper_step  # noqa: E402
+from vbdsqn_jax.config import load  # noqa: E402
 from vbdsqn_jax.experiment import Experiment  # noqa: E402
-
-ENVS = {"cartpole": ("CartPole-v1", 4, 2), "lunar": ("LunarLander-v2", 8, 4)}
-LEARNING_STARTS = 1000
 
 
 def _timed(fn) -> tuple[float, object]:
@@ -65,48 +63,18 @@ def _timed(fn) -> tuple[float, object]:
     return time.perf_counter() - t0, out
 
 
-def matmul_rates(n: int) -> dict:
-    """GFLOP/s of an n² matmul on the default device: float32, and bfloat16 inputs
-    accumulating in float32. Median of 5 after a compiling call."""
-    a = jax.random.normal(jax.random.key(0), (n, n), jnp.float32)
-    out = {}
-    for name, dtype in (("float32", jnp.float32), ("bfloat16", jnp.bfloat16)):
-        x = a.astype(dtype)
-        f = jax.jit(lambda x: jnp.dot(x, x, preferred_element_type=jnp.float32))
-        jax.block_until_ready(f(x))
-        times = [_timed(lambda: f(x))[0] for _ in range(5)]
-        out[name] = 2 * n**3 / float(np.median(times)) / 1e9
-    return out
-
-
-def _chunk(exp: Experiment, compiled, state, steps: int):
-    return compiled(state, exp.hparams, exp.budget, jnp.int32(steps))
-
-
-def training_step(env_key: str, runs: int, steps: int, f32_gflops: float) -> dict:
-    """The paper-shaped training step of `runs` VBDSQN runs on one device, evaluation off."""
-    env, obs_dim, n_actions = ENVS[env_key]
-    warmup = -(-LEARNING_STARTS // steps)
-    config = Config(
-        env=env, algorithms=("vbdsqn",), seeds=runs, total_steps=steps * (warmup + 3), chunk_steps=steps,
-        eval_every_episodes=0, eval_final=False, episode_slots=steps // 8 + 2, devices=1,
-        learning_starts=LEARNING_STARTS, backend="jax",
-    )
-    exp = Experiment(config)
-    state = exp.init()
-    compile_s, compiled = _timed(lambda: exp.lower(state).compile())
-    for _ in range(warmup):  # every timed step then updates
-        state, m = _chunk(exp, compiled, state, steps)
-        jax.block_until_ready(m)
+def training_step(shape: str, runs: int, steps: int, f32_gflops: float) -> dict:
+    """The paper-shaped training step of `runs` VBDSQN runs on one device, evaluation
+    off (`update_speed.paper_step`, on the JAX port): two timed chunks after the warm-up."""
+    compiled, state, extra, compile_s, flops = paper_step(shape, runs, steps, 2, 1, backend="jax")
     seconds = []
     for _ in range(2):
         before = int(np.asarray(state.step).sum())
-        t, (state, m) = _timed(lambda: _chunk(exp, compiled, state, steps))
+        t, (state, m) = _timed(lambda: compiled(state, *extra))
         assert int(np.asarray(state.step).sum()) - before == np.asarray(state.step).size * steps  # whole chunk
         seconds.append(t)
     rate = runs * steps / min(seconds)
-    flops = roofline.update_flops(obs_dim, n_actions, (100, 100), 32).vbdsqn_per_update
-    return {"env": env, "runs": runs, "steps": steps, "compile_s": compile_s, "chunk_s": seconds,
+    return {"env": SHAPES[shape][0], "runs": runs, "steps": steps, "compile_s": compile_s, "chunk_s": seconds,
             "env_steps_per_s": rate, "updates_per_s_per_run": rate / runs, "gflops": rate * flops / 1e9,
             "fraction_of_f32": rate * flops / 1e9 / f32_gflops}
 
@@ -118,7 +86,7 @@ def lunar_config(steps: int) -> dict:
     exp = Experiment(config)
     state = exp.init()
     compile_s, compiled = _timed(lambda: exp.lower(state).compile())
-    seconds, (state, m) = _timed(lambda: _chunk(exp, compiled, state, steps))
+    seconds, (state, m) = _timed(lambda: compiled(state, exp.hparams, exp.budget, jnp.int32(steps)))
     counters = exp.counters(state)
     return {"runs": exp.num_runs, "steps": steps, "compile_s": compile_s, "chunk_s": seconds,
             "env_steps_per_s": float(counters.env_steps.sum()) / seconds,
@@ -128,7 +96,7 @@ def lunar_config(steps: int) -> dict:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--shapes", default="cartpole:100,cartpole:1000,cartpole:10000,lunar.yaml,lunar:10000",
-                   help=f"what to measure, in order: ENV:RUNS (ENV one of {', '.join(ENVS)}) or lunar.yaml")
+                   help=f"what to measure, in order: ENV:RUNS (ENV one of {', '.join(SHAPES)}) or lunar.yaml")
     p.add_argument("--steps", type=int, default=500, help="env steps per run in a timed chunk")
     p.add_argument("--lunar-steps", type=int, default=5000, help="env steps per run of the lunar.yaml chunk")
     p.add_argument("--budget-s", type=float, default=420.0, help="skip what is left once this many seconds have passed")
@@ -138,8 +106,8 @@ def main(argv=None) -> int:
     shapes = a.shapes.split(",")
     for shape in shapes:
         env_key, _, runs = shape.partition(":")
-        if shape != "lunar.yaml" and (env_key not in ENVS or not runs.isdigit() or int(runs) < 1):
-            print(f"error: --shapes has {shape!r}; each must be ENV:RUNS with ENV one of {', '.join(ENVS)} "
+        if shape != "lunar.yaml" and (env_key not in SHAPES or not runs.isdigit() or int(runs) < 1):
+            print(f"error: --shapes has {shape!r}; each must be ENV:RUNS with ENV one of {', '.join(SHAPES)} "
                   "and RUNS a positive number, or lunar.yaml", file=sys.stderr)
             return 2
     start = time.perf_counter()
@@ -168,7 +136,9 @@ def main(argv=None) -> int:
                                                  for k, v in result.items() if k != "chunk_s"), flush=True)
         return result
 
-    rates = measure("matmul", lambda: matmul_rates(a.matmul), n=a.matmul) or {"float32": float("nan")}
+    rates = measure("matmul", lambda: {"float32": matmul_gflops(a.matmul, "float32", False),
+                                       "bfloat16": matmul_gflops(a.matmul, "bfloat16", True)},
+                    n=a.matmul) or {"float32": float("nan")}
     for shape in shapes:
         if shape == "lunar.yaml":
             measure("configs/lunar.yaml", lambda: lunar_config(a.lunar_steps))

@@ -43,6 +43,46 @@ sys.path.insert(0, str(HERE))
 SHAPES = {"cartpole": ("CartPole-v1", 4, 2), "lunar": ("LunarLander-v2", 8, 4)}
 
 
+# ----------------------------------------------------------------------------- the step
+
+LEARNING_STARTS = 1000
+
+
+def paper_step(shape: str, runs: int, steps: int, timed_chunks: int, devices: int, backend: str = "auto"):
+    """The training step at the paper's shape, compiled and warm: `runs` VBDSQN runs of
+    `shape` (a key of `SHAPES`) over `devices` devices, MLP 2 × 100, batch 32, buffer
+    10,000, evaluation off, chunks of `steps` env steps, after the chunks that fill the
+    buffer past learning starts (so every timed step updates), with a budget for
+    `timed_chunks` more.
+
+    Returns (compiled, state, extra, compile_s, flops): a chunk is `compiled(state,
+    *extra)`; `flops` is one update's (`roofline.update_flops`)."""
+    import jax
+    import jax.numpy as jnp
+
+    import roofline
+    from vbdsqn_jax.config import Config
+    from vbdsqn_jax.experiment import Experiment
+
+    env, obs_dim, n_actions = SHAPES[shape]
+    warmup = -(-LEARNING_STARTS // steps)
+    config = Config(
+        env=env, algorithms=("vbdsqn",), seeds=runs, total_steps=steps * (timed_chunks + warmup), chunk_steps=steps,
+        eval_every_episodes=0, eval_final=False, episode_slots=steps // 8 + 2, devices=devices,
+        learning_starts=LEARNING_STARTS, backend=backend,
+    )
+    exp = Experiment(config)
+    state = exp.init()
+    t0 = time.perf_counter()
+    compiled = exp.lower(state).compile()
+    compile_s = time.perf_counter() - t0
+    extra = (exp.hparams, exp.budget, jnp.int32(steps))
+    for _ in range(warmup):
+        state, m = compiled(state, *extra)
+        jax.block_until_ready(m)
+    return compiled, state, extra, compile_s, roofline.update_flops(obs_dim, n_actions, (100, 100), 32).vbdsqn_per_update
+
+
 # ----------------------------------------------------------------------------- the worker
 
 
@@ -54,14 +94,8 @@ def worker(args: dict) -> None:
     devices = use_cpu_cores(args["devices"] or None)
     use_unrolled_threefry()
     import jax
-    import jax.numpy as jnp
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-    import roofline
-    from vbdsqn_jax.config import Config
-    from vbdsqn_jax.experiment import Experiment
-
-    env, obs_dim, n_actions = SHAPES[args["shape"]]
     runs, steps = args["runs"], args["steps"]
 
     mesh = Mesh(np.array(jax.devices()[:devices]), ("d",))
@@ -79,23 +113,8 @@ def worker(args: dict) -> None:
             times.append(time.perf_counter() - t0)
         return devices * 2 * n**3 / float(np.median(times)) / 1e9
 
-    learning_starts = 1000
-    warmup = -(-learning_starts // steps)
-    config = Config(
-        env=env, algorithms=("vbdsqn",), seeds=runs, total_steps=steps * (args["rounds"] + warmup + 1), chunk_steps=steps,
-        eval_every_episodes=0, eval_final=False, episode_slots=steps // 8 + 2, devices=devices,
-        learning_starts=learning_starts, backend=args.get("backend", "auto"),
-    )
-    exp = Experiment(config)
-    state = exp.init()
-    t0 = time.perf_counter()
-    compiled = exp.lower(state).compile()
-    compile_s = time.perf_counter() - t0
-    extra = (exp.hparams, exp.budget, jnp.int32(steps))
-    for _ in range(warmup):  # fills the buffer past learning starts: every timed step updates
-        state, m = compiled(state, *extra)
-        jax.block_until_ready(m)
-    flops = roofline.update_flops(obs_dim, n_actions, (100, 100), 32).vbdsqn_per_update
+    compiled, state, extra, compile_s, flops = paper_step(args["shape"], runs, steps, args["rounds"] + 1, devices,
+                                                          args.get("backend", "auto"))
     print("@@READY " + json.dumps({"compile_s": compile_s}), flush=True)
     for line in sys.stdin:  # one line per turn; EOF ends the worker
         del line
