@@ -8,6 +8,8 @@ XLA keys its entries by the program, the flags and the jaxlib version, so a stal
 entry is never used."""
 
 import os
+import shutil
+import tempfile
 from pathlib import Path
 
 _DEFAULT = Path(__file__).resolve().parent.parent / ".pytest_cache" / "xla"
@@ -48,6 +50,15 @@ def stopped(tmp_path_factory) -> Path:
     from smoke_runs import train_stopped
 
     return train_stopped(tmp_path_factory.mktemp("stopped") / "run")
+
+
+@pytest.fixture
+def public_tmp():
+    """A directory below /tmp that another user can reach (pytest's own is private)."""
+    d = Path(tempfile.mkdtemp(prefix="vbdsqn-planted-"))
+    d.chmod(0o755)
+    yield d
+    shutil.rmtree(d, ignore_errors=True)
 
 
 # The optimisation level. Most tests check logic on tiny programs that run a few hundred

@@ -7,7 +7,6 @@ and was written.
 """
 
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -17,11 +16,10 @@ ROOT = Path(__file__).resolve().parent.parent
 
 def test_accelerator_script_measures_and_writes_every_shape(tmp_path):
     out = tmp_path / "accelerator.json"
-    env = {**os.environ, "PYTHONPATH": str(ROOT / "src")}
     done = subprocess.run(
         [sys.executable, str(ROOT / "benchmarks" / "accelerator.py"), "--shapes", "cartpole:2,cartpole:3",
          "--steps", "20", "--matmul", "128", "--out", str(out)],
-        capture_output=True, text=True, env=env, timeout=600,
+        capture_output=True, text=True, timeout=600,
     )
     assert done.returncode == 0, done.stderr[-2000:]
     report = json.loads(out.read_text())
@@ -36,7 +34,7 @@ def test_accelerator_script_measures_and_writes_every_shape(tmp_path):
 def test_accelerator_script_refuses_a_malformed_shape_in_one_sentence(tmp_path):
     done = subprocess.run(
         [sys.executable, str(ROOT / "benchmarks" / "accelerator.py"), "--shapes", "pong:10", "--out", str(tmp_path / "x.json")],
-        capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(ROOT / "src")}, timeout=120,
+        capture_output=True, text=True, timeout=120,
     )
     assert done.returncode == 2
     assert "pong:10" in done.stderr and "Traceback" not in done.stderr

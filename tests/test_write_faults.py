@@ -181,8 +181,7 @@ def _as_reader(args: list, run_dir: Path, cwd: Path) -> subprocess.CompletedProc
         if shutil.which("unshare") is None:
             pytest.skip("root without util-linux's unshare: no read-only mount to test with")
         cmd = ["unshare", "--mount", "sh", "-c", 'mount --bind -o ro "$0" "$0" && exec "$@"', str(run_dir), *cmd]
-    p = subprocess.run(cmd, capture_output=True, text=True, cwd=cwd, timeout=600,
-                       env={**os.environ, "PYTHONPATH": str(ROOT / "src")})
+    p = subprocess.run(cmd, capture_output=True, text=True, cwd=cwd, timeout=600)
     if p.returncode and p.stderr.startswith(("unshare:", "mount:")):
         pytest.skip(f"no read-only mount to test with: {p.stderr.strip()}")
     return p
@@ -265,20 +264,37 @@ def test_dry_run_gives_the_run_directorys_size(capsys):
     assert "disk: about " in out and "per 1,000 training episodes per run" in out and "free)" in out
 
 
-# -- the native LunarLander build cache ----------------------------------------------
+# -- the native LunarLander library's first-use build -----------------------------------
+
+from test_package import source_copy  # noqa: E402
 
 
-def test_a_build_cache_that_cannot_be_written_is_one_sentence(tmp_path, monkeypatch):
-    from vbdsqn_jax.envs.lunar_lander import native
-
-    if native.find_compiler() is None:
-        pytest.skip("no C++ compiler: the build never starts")
-    blocker = tmp_path / "a_file"
-    blocker.write_text("")  # a cache root below a file cannot be created, even by root
-    monkeypatch.setenv("VBDSQN_JAX_CACHE", str(blocker / "cache"))
-    with pytest.raises(native.NativeUnavailable, match=r"cannot write the build cache .*VBDSQN_JAX_CACHE"):
-        native.build()
-    assert list(tmp_path.iterdir()) == [blocker]
+def test_a_source_checkout_that_cannot_be_written_is_one_sentence(tmp_path):
+    """A source checkout without its library whose package directory refuses writes (a
+    read-only mount; for a user other than root, no write permission): the library
+    cannot be built in place, which is one sentence, and nothing is written."""
+    src = source_copy(tmp_path, with_library=False)
+    lunar = src / "vbdsqn_jax" / "envs" / "lunar_lander"
+    before = sorted(lunar.iterdir())
+    cmd = [sys.executable, "-c", "from vbdsqn_jax.envs.lunar_lander import native; print(native.unavailable_reason())"]
+    if os.geteuid() == 0:
+        if shutil.which("unshare") is None:
+            pytest.skip("root without util-linux's unshare: no read-only mount to test with")
+        cmd = ["unshare", "--mount", "sh", "-c", 'mount --bind -o ro "$0" "$0" && exec "$@"', str(lunar), *cmd]
+        reason = "Read-only file system"
+    else:
+        lunar.chmod(0o555)
+        reason = "Permission denied"
+    p = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp_path, timeout=300,
+                       env={**os.environ, "PYTHONPATH": str(src), "PYTHONDONTWRITEBYTECODE": "1"})
+    if p.returncode and p.stderr.startswith(("unshare:", "mount:")):
+        pytest.skip(f"no read-only mount to test with: {p.stderr.strip()}")
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.strip() == (f"the native library must be rebuilt from the sources beside it, but {lunar} cannot be "
+                                f"written ({reason}); make it writable, or install the package (pip install .), "
+                                "which builds the library")
+    lunar.chmod(0o755)
+    assert sorted(lunar.iterdir()) == before
 
 
 def test_compare_s_out_refused_is_one_sentence_after_the_tables(reference, tmp_path, capsys):

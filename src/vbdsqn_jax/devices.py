@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import functools
 import os
+import sys
 from typing import Callable
 
 import jax
@@ -131,14 +132,29 @@ def barrier(name: str) -> None:
 def enable_compilation_cache() -> None:
     """Keeps compiled programs on disk, so a resumed or repeated run skips compiling.
 
-    JAX's own JAX_COMPILATION_CACHE_DIR wins; otherwise ~/.cache/vbdsqn_jax/xla.
+    JAX's own JAX_COMPILATION_CACHE_DIR wins; otherwise ~/.cache/vbdsqn_jax/xla
+    ($XDG_CACHE_HOME/vbdsqn_jax/xla), made private to this user. A cached program is
+    machine code that XLA loads and runs, so the cache stays off where it cannot be
+    made (a read-only home) or where another user could write it (said in one line).
     """
     if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
         return
     from pathlib import Path
 
+    from vbdsqn_jax.files import trust_problem
+
     root = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
-    jax.config.update("jax_compilation_cache_dir", str(root / "vbdsqn_jax" / "xla"))
+    cache = root / "vbdsqn_jax" / "xla"
+    try:
+        cache.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
+        cache.mkdir(mode=0o700, exist_ok=True)
+    except OSError:
+        return
+    problem = trust_problem(cache)
+    if problem:
+        print(f"note: XLA's compilation cache is off: {problem}", file=sys.stderr)
+        return
+    jax.config.update("jax_compilation_cache_dir", str(cache))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 

@@ -13,6 +13,7 @@ import errno
 import os
 import secrets
 import shutil
+import stat
 from pathlib import Path
 from typing import Callable
 
@@ -152,3 +153,24 @@ def _fsync_dir(directory: Path) -> None:
         pass
     finally:
         os.close(fd)
+
+
+def trust_problem(path: str | Path) -> str:
+    """Why code at `path` (a library, a cache of compiled programs) must not be loaded,
+    or "" when it may: the path (if it exists) and its directory must belong to this
+    user or root and be writable by their owner only, and no directory above may be
+    writable by everyone without the sticky bit (as /tmp has). Another user who could
+    write any of them could swap in code that this process would run."""
+    path = Path(os.path.realpath(path))
+    uid = os.geteuid()
+    for p in ((path,) if path.exists() else ()) + (path.parent,):
+        st = os.stat(p)
+        if st.st_uid not in (uid, 0):
+            return f"{p} belongs to another user (uid {st.st_uid})"
+        if st.st_mode & (stat.S_IWGRP | stat.S_IWOTH):
+            return f"{p} can be written by other users (mode {stat.S_IMODE(st.st_mode):o})"
+    for p in path.parent.parents:
+        st = os.stat(p)
+        if st.st_mode & stat.S_IWOTH and not st.st_mode & stat.S_ISVTX:
+            return f"{p} can be written by everyone"
+    return ""

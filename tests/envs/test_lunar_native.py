@@ -32,17 +32,11 @@ def _python(code: str, **env) -> subprocess.CompletedProcess:
 
 
 def test_constants_header_is_the_jax_ports_constants():
-    """cpp/constants.h is generated from constants.py; a stale header fails here."""
-    assert native_constants.HEADER.read_text() == native_constants.constants_header()
-
-
-def test_library_builds_warnings_clean():
-    """The build uses -Wall -Wextra -Werror (a warning fails it) and never fast-math."""
-    assert {"-Wall", "-Wextra", "-Werror", "-ffp-contract=off"} <= set(native.CXXFLAGS)
-    assert not any("fast-math" in f and not f.startswith("-fno-") for f in native.CXXFLAGS)
-    if native.find_compiler() is None:
-        pytest.skip("no C++ compiler on this machine")
-    assert native.unavailable_reason() == ""
+    """cpp/constants.h is generated from constants.py; a stale header fails here. (The
+    checkout's header: an installed copy has the library, not its sources. The build
+    itself, warnings-clean, is tested in test_package.py.)"""
+    header = ROOT / "src" / "vbdsqn_jax" / "envs" / "lunar_lander" / "cpp" / native_constants.HEADER.name
+    assert header.read_text() == native_constants.constants_header()
 
 
 def test_state_leaves_cover_the_env_state():
@@ -68,19 +62,24 @@ def test_unknown_backend_is_one_sentence():
     assert envs.resolve_backend("CartPole-v1", "auto") == "jax"
 
 
-def test_auto_falls_back_to_jax_without_a_compiler(tmp_path):
-    """No compiler: `auto` runs the JAX port after one warning line; `native` is one
-    sentence; the sweep says it and exits 2."""
-    no_cxx = dict(CXX=str(tmp_path / "no-such-compiler"), VBDSQN_JAX_CACHE=str(tmp_path / "cache"))
-    res = _python("from vbdsqn_jax.envs.lunar_lander import make_lunar_lander; "
-                  "print(make_lunar_lander().backend, make_lunar_lander('auto').backend)", **no_cxx)
+def test_auto_falls_back_to_jax_where_the_library_cannot_be_built(tmp_path):
+    """A source checkout with no library and no compiler: `auto` runs the JAX port after
+    one warning line; `native` is one sentence; the sweep says it and exits 2. (An
+    installed copy carries its library and needs no compiler: test_package.py.)"""
+    from test_package import source_copy
+
+    env = {**os.environ, "CXX": str(tmp_path / "no-such-compiler"),
+           "PYTHONPATH": str(source_copy(tmp_path, with_library=False))}
+    res = subprocess.run([sys.executable, "-c", "from vbdsqn_jax.envs.lunar_lander import make_lunar_lander; "
+                          "print(make_lunar_lander().backend, make_lunar_lander('auto').backend)"],
+                         capture_output=True, text=True, cwd=ROOT, env=env, timeout=600)
     assert res.returncode == 0, res.stderr
     assert res.stdout.split() == ["jax", "jax"]
     warning = [ln for ln in res.stderr.splitlines() if "native" in ln]
     assert len(warning) == 1 and "no C++ compiler found" in warning[0] and "using the JAX port" in warning[0]
     res = subprocess.run([sys.executable, "-m", "vbdsqn_jax.sweep", "configs/smoke.yaml", "--set", "env=LunarLander-v3",
                           "backend=native", "--out", str(tmp_path / "run")], capture_output=True, text=True, cwd=ROOT,
-                         env={**os.environ, **no_cxx}, timeout=600)
+                         env=env, timeout=600)
     assert res.returncode == 2
     assert res.stderr.strip().splitlines() == [
         "error: `backend` is native, but the native LunarLander step is not available here: "

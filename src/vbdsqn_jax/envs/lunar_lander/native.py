@@ -7,44 +7,33 @@ result never depends on the batch around it. It is one custom call per batched s
 inside the compiled program: state in, state out, as the same `EnvState` pytree; all
 randomness stays in JAX.
 
-**Build.** The library is compiled on first use with the machine's C++ compiler
-(`$CXX`, else `c++`, `g++` or `clang++`) against the XLA FFI headers of the installed
-jaxlib (`jax.ffi.include_dir()`), into a cache keyed by the hash of the sources, the
-compiler, the flags and the jaxlib version (`$VBDSQN_JAX_CACHE`, else
-`$XDG_CACHE_HOME/vbdsqn_jax`, else `~/.cache/vbdsqn_jax`). Compiling at first use
-rather than at `pip install` keeps the package pure Python: an editable install
-works, the headers are always those of the jaxlib that will load the library, and a
-machine without a compiler still installs (`backend="auto"` then falls back to the
-JAX port). The first build takes ~10 s; later processes load the cached library.
+**Build.** The library (`_lunar_lander.so`, beside this file) is compiled when the
+package is built: a wheel carries it, so an install needs no compiler and writes
+nothing at run time. A source checkout (the `cpp/` sources beside this file) rebuilds
+it in place on first use when it is missing or was built from other sources
+(`native_build.py` has the flags and the command; `cpp/third_party/` the XLA FFI
+headers of the oldest supported jaxlib). It is never loaded from anywhere else, and not
+at all when it or its directory could be written by another user.
 """
 
 from __future__ import annotations
 
-import contextlib
 import ctypes
-import errno
 import fcntl
 import functools
-import hashlib
-import os
 import pathlib
-import shutil
-import subprocess
-import sys
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from vbdsqn_jax.envs.lunar_lander import constants as C
+from vbdsqn_jax.envs.lunar_lander import constants as C, native_build
 from vbdsqn_jax.envs.lunar_lander.env import EnvParams, EnvState, LunarLanderBase, draw_dispersion, step_draws
+from vbdsqn_jax.files import trust_problem
 
-SOURCE_DIR = pathlib.Path(__file__).with_name("cpp")
-# -ffp-contract=off: no fused multiply-adds, so every product is rounded as in the
-# JAX port and in Box2D. No -march: the library runs on any x86-64 (or aarch64) CPU a
-# shared cache may be read from, with the same bits.
-CXXFLAGS = ("-std=c++17", "-O2", "-fPIC", "-shared", "-Wall", "-Wextra", "-Werror",
-            "-ffp-contract=off", "-fno-fast-math")
+LIBRARY = native_build.HERE / native_build.LIBRARY_NAME
+CXXFLAGS = native_build.CXXFLAGS
+find_compiler = native_build.find_compiler
 _TARGETS = {
     "step": "LunarLanderStep",
     "step_autoreset": "LunarLanderStepAutoReset",
@@ -93,102 +82,77 @@ class NativeUnavailable(RuntimeError):
     """The native library could not be built or loaded here (the message says why)."""
 
 
-def cache_root() -> pathlib.Path:
-    if os.environ.get("VBDSQN_JAX_CACHE"):
-        return pathlib.Path(os.environ["VBDSQN_JAX_CACHE"])
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return pathlib.Path(base) / "vbdsqn_jax"
+def is_source_checkout() -> bool:
+    """Whether the C++ sources sit beside this module (a clone, an sdist, an editable
+    install): then the library is rebuilt in place when it is stale."""
+    return native_build.SOURCE_DIR.is_dir()
 
 
-def find_compiler() -> str | None:
-    """The C++ compiler to build with: $CXX if set (even when it does not exist, so a
-    user can turn the build off), else the first of c++, g++, clang++ on PATH."""
-    if "CXX" in os.environ:
-        return shutil.which(os.environ["CXX"])
-    for name in ("c++", "g++", "clang++"):
-        path = shutil.which(name)
-        if path:
-            return path
-    return None
+def _refuse_untrusted(path: pathlib.Path) -> None:
+    problem = trust_problem(path)
+    if problem:
+        raise NativeUnavailable(f"the native library is not loaded from {path.parent}: {problem} "
+                                "(it must be writable by its owner only)")
 
 
-def sources() -> list[pathlib.Path]:
-    return sorted(p for p in SOURCE_DIR.iterdir() if p.suffix in (".h", ".cc"))
+def _stale(lib: pathlib.Path) -> bool:
+    return not lib.exists() or native_build.built_hash(lib) != native_build.source_hash()
 
 
-def _build_key(compiler: str) -> str:
-    h = hashlib.sha256()
-    for p in sources():
-        h.update(p.name.encode() + b"\0" + p.read_bytes() + b"\0")
-    version = subprocess.run([compiler, "--version"], capture_output=True, text=True).stdout
-    import jaxlib
-
-    h.update(" ".join(CXXFLAGS).encode() + version.encode() + jaxlib.__version__.encode())
-    return h.hexdigest()[:16]
-
-
-def build(quiet: bool = True) -> pathlib.Path:
-    """Compile the library if the cache has no build of these sources; return its path.
-
-    Raises NativeUnavailable (no compiler, or the compile failed).
-    """
-    compiler = find_compiler()
-    if compiler is None:
-        raise NativeUnavailable("no C++ compiler found (install g++ or set CXX)")
-    out_dir = cache_root() / "native" / _build_key(compiler)
-    lib = out_dir / "liblunar_lander.so"
-    if lib.exists():
-        return lib
-    tmp = out_dir / f"liblunar_lander.{os.getpid()}.tmp"
-
-    def unwritable(err: OSError) -> NativeUnavailable:  # a full disk, a quota, a read-only cache
-        return NativeUnavailable(f"cannot write the build cache {out_dir} ({err.strerror or err}); free space there "
-                                 "or set VBDSQN_JAX_CACHE to a writable directory")
+def _build_in_place(lib: pathlib.Path) -> None:
+    """A source checkout's first use: compile the library beside its sources, once
+    (concurrent processes wait on a file lock and load the one result)."""
+    def unwritable(err: OSError) -> NativeUnavailable:  # a read-only checkout, a full disk, a quota
+        return NativeUnavailable(f"the native library must be rebuilt from the sources beside it, but {lib.parent} "
+                                 f"cannot be written ({err.strerror or err}); make it writable, or install the package "
+                                 "(pip install .), which builds the library")
 
     try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-        lock = open(out_dir / ".lock", "w")
+        lock = open(lib.parent / ".native-build.lock", "a")
     except OSError as err:
         raise unwritable(err) from None
-    # One process compiles; the others wait for it and then load its result.
     with lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
-        if lib.exists():
-            return lib
-        cmd = [compiler, *CXXFLAGS, "-isystem", jax.ffi.include_dir(), "-o", str(tmp), str(SOURCE_DIR / "ffi.cc")]
-        if not quiet:
-            print(f"building the native LunarLander step: {' '.join(cmd)}", file=sys.stderr)
+        if not _stale(lib):
+            return
         try:
-            res = subprocess.run(cmd, capture_output=True, text=True)
-            if res.returncode != 0:
-                tail = (res.stderr.strip().splitlines() or ["(no output)"])[-1]
-                raise NativeUnavailable(f"the C++ compile failed ({compiler}): {tail}")
-            os.replace(tmp, lib)
+            native_build.compile_library(lib)
+        except native_build.BuildError as err:
+            raise NativeUnavailable(str(err)) from None
         except OSError as err:
-            raise unwritable(err) if err.errno in _WRITE_ERRORS else NativeUnavailable(
-                f"the C++ compiler could not be run ({compiler}: {err.strerror or err})") from None
-        finally:
-            with contextlib.suppress(OSError):
-                tmp.unlink(missing_ok=True)
+            raise unwritable(err) from None
+
+
+def library() -> pathlib.Path:
+    """The library this process loads: the one built with the package, rebuilt first in
+    a source checkout where it is missing or stale. Raises NativeUnavailable."""
+    lib = LIBRARY
+    if is_source_checkout():
+        _refuse_untrusted(lib)  # before anything is read or written there
+        if _stale(lib):
+            _build_in_place(lib)
+    elif not lib.exists():
+        raise NativeUnavailable(f"this installation of vbdsqn-jax has no native library ({lib}); reinstall it from "
+                                "its wheel, or from its sdist on a machine with a C++ compiler")
+    _refuse_untrusted(lib)
     return lib
-
-
-# The errors of a file system that refuses a write.
-_WRITE_ERRORS = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EACCES, errno.EPERM, errno.EROFS)
 
 
 @functools.lru_cache(maxsize=None)
 def _load() -> str:
-    """Build (if needed), load and register the FFI targets once per process.
-
-    Returns "" on success, else the reason the library is unavailable.
-    """
+    """Build (a stale source checkout only), load and register the FFI targets once per
+    process. Returns "" on success, else the reason the library is unavailable."""
     try:
-        lib = ctypes.CDLL(str(build()))
-    except (NativeUnavailable, OSError) as err:
+        path = library()
+    except NativeUnavailable as err:
         return str(err)
-    for name, symbol in _TARGETS.items():
-        jax.ffi.register_ffi_target(_PREFIX + name, jax.ffi.pycapsule(getattr(lib, symbol)), platform="cpu")
+    try:
+        lib = ctypes.CDLL(str(path))
+        handlers = {name: getattr(lib, symbol) for name, symbol in _TARGETS.items()}
+    except (OSError, AttributeError) as err:
+        return f"{path} could not be loaded as the native LunarLander library ({err}); reinstall vbdsqn-jax"
+    for name, handler in handlers.items():
+        jax.ffi.register_ffi_target(_PREFIX + name, jax.ffi.pycapsule(handler), platform="cpu")
     return ""
 
 

@@ -285,6 +285,16 @@ ffi::Error TimeOfImpact(ffi::Buffer<ffi::S32> shape, ffi::Buffer<ffi::F32> edge,
 }  // namespace
 }  // namespace ll
 
+// The hash of the sources and flags this library was built from (native_build.py
+// passes it as -DVBDSQN_SOURCE_HASH). A source checkout compares it with its own
+// sources, reading it from the file's bytes (native_build.built_hash) so that a stale
+// library is never loaded; the exported function lets a loaded library say it too.
+#ifndef VBDSQN_SOURCE_HASH
+#define VBDSQN_SOURCE_HASH "unknown"
+#endif
+extern "C" const char kLunarLanderSourceHash[] = "vbdsqn-lunar-lander-sources:" VBDSQN_SOURCE_HASH;
+extern "C" const char* LunarLanderSourceHash() { return kLunarLanderSourceHash + 28; }
+
 XLA_FFI_DEFINE_HANDLER_SYMBOL(LunarLanderStep, ll::Step,
                               ffi::Ffi::Bind()
                                   .RemainingArgs()
