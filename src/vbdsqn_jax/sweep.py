@@ -6,7 +6,7 @@ run directory; at the end the metrics tables and `report.md` (figures, Table 2,
 Table 3) are written there.
 
     python -m vbdsqn_jax.sweep configs/cartpole.yaml
-    python -m vbdsqn_jax.sweep configs/lunar.yaml --set seeds=4 total_steps=200000
+    python -m vbdsqn_jax.sweep lunar --set seeds=4 total_steps=200000   # a shipped config, from any directory
     python -m vbdsqn_jax.sweep --resume runs/lunar-20261215-101500
 
 With `--distributed` the sweep is one of several processes (`jax.distributed`; see
@@ -37,7 +37,7 @@ import time
 from pathlib import Path
 from typing import IO, NamedTuple, Sequence
 
-from vbdsqn_jax import checkpoint, divergence, plan
+from vbdsqn_jax import checkpoint, divergence, plan, shipped
 from vbdsqn_jax.cli import EXIT_USAGE, OneLineParser, UsageError
 from vbdsqn_jax.config import Config, ConfigError, evaluates, keys_table, load, warnings_for, with_backend
 from vbdsqn_jax.devices import (DeviceError, barrier, cpu_kind, enable_compilation_cache, start_distributed,
@@ -57,7 +57,8 @@ def build_parser() -> argparse.ArgumentParser:
         prog="python -m vbdsqn_jax.sweep",
         description="Train DQN / DSN / VBDSQN × τ × seeds as one compiled JAX program and write a report.",
     )
-    p.add_argument("config", nargs="?", help="YAML config (e.g. configs/cartpole.yaml)")
+    p.add_argument("config", nargs="?",
+                   help="YAML config file, or the name of a shipped config (e.g. lunar; --configs lists them)")
     p.add_argument("--set", dest="overrides", nargs="+", action="extend", default=[], metavar="KEY=VALUE",
                    help="override config keys, e.g. --set seeds=4 total_steps=50000")
     p.add_argument("--out", help="run directory (default: runs/<config name>-<timestamp>)")
@@ -67,6 +68,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--no-report", action="store_true", help="write the tables but not report.md and figures")
     p.add_argument("--keys", action="store_true", help="list every config key with its default and meaning, and exit")
+    p.add_argument("--configs", action="store_true", help="list the shipped configs (run one by name) and exit")
     p.add_argument("--dry-run", action="store_true",
                    help="print the resolved config, the runs and the memory estimate, and exit without training")
     p.add_argument("--distributed", action="store_true",
@@ -85,6 +87,27 @@ def split_config_argument(args) -> None:
         if len(paths) == 1:
             args.config = paths[0]
             args.overrides = [o for o in args.overrides if "=" in o]
+
+
+def config_file(argument: str) -> Path:
+    """The config file a CONFIG argument names: a file, or a shipped config's bare name.
+    Raises UsageError naming the shipped configs."""
+    path = shipped.resolve(argument)
+    if path is not None:
+        return path
+    names = ", ".join(shipped.configs()) or "none (this copy of vbdsqn-jax has no configs)"
+    raise UsageError(f"{argument!r} is neither a config file nor a shipped config; the shipped configs are {names} "
+                     f"(run one by name, e.g. python -m vbdsqn_jax.sweep lunar; --configs describes them)")
+
+
+def configs_table() -> str:
+    """The shipped configs, each with its file and first comment line."""
+    from tabulate import tabulate
+
+    rows = [(name, shipped.describe(path)) for name, path in shipped.configs().items()]
+    where = shipped.configs_dir()
+    table = tabulate(rows, headers=["config", "what it runs"], maxcolwidths=[None, 90])
+    return f"{table}\n\n(in {where}; copy one to edit it)"
 
 
 def _devices(config: Config, distributed: bool) -> tuple[Config, Layout]:
@@ -146,8 +169,9 @@ def _start(args) -> _Start:
     """Resolves a new sweep's config and creates and locks its run directory (with
     --distributed, process 0 creates it)."""
     if not args.config:
-        raise UsageError("give a config file (e.g. configs/cartpole.yaml) or --resume RUN_DIR")
-    config = load(args.config, args.overrides)
+        raise UsageError("give a config file or a shipped config's name (e.g. configs/cartpole.yaml or lunar; "
+                         "--configs lists them) or --resume RUN_DIR")
+    config = load(config_file(args.config), args.overrides)
     if not evaluates(config):
         raise UsageError("every evaluation is off (eval_every_episodes: 0, eval_every_steps: 0, eval_final: false); "
                          "the sweep's results are its evaluations, so turn at least one on")
@@ -177,13 +201,17 @@ def run(args) -> int:
     if args.keys:
         print(keys_table())
         return 0
+    if args.configs:
+        print(configs_table())
+        return 0
     split_config_argument(args)
     if args.dry_run:
         if args.resume or not args.config:
             raise UsageError("--dry-run takes a config file (and --set overrides), not --resume")
         enable_compilation_cache()  # the sweep that follows reuses the compile of the time estimate
         use_unrolled_threefry()  # the program as the sweep compiles it
-        plan.dry_run(with_backend(with_devices(load(args.config, args.overrides))), Path(args.out or "runs"))
+        config = load(config_file(args.config), args.overrides)
+        plan.dry_run(with_backend(with_devices(config)), Path(args.out or "runs"))
         return 0
     start_from = _resume(args) if args.resume else _start(args)  # holds the lock as long as this frame
     config, run_dir = start_from.config, start_from.run_dir
