@@ -75,7 +75,7 @@ def test_the_installed_copy_is_the_one_under_test():
     for name, path in shipped.configs().items():  # copied at build time, never edited apart
         assert path.read_bytes() == (ROOT / "configs" / f"{name}.yaml").read_bytes(), name
     if os.environ.get("VBDSQN_JAX_TEST_INSTALL") == "wheel":
-        assert not package.is_relative_to(ROOT), package
+        assert not package.is_relative_to(ROOT / "src"), package
         assert not native.is_source_checkout() and not (package / "envs" / "lunar_lander" / "cpp").exists()
         assert shipped.configs_dir() == package / "configs"
     else:

@@ -96,8 +96,10 @@ def config_file(argument: str) -> Path:
     if path is not None:
         return path
     names = ", ".join(shipped.configs()) or "none (this copy of vbdsqn-jax has no configs)"
-    raise UsageError(f"{argument!r} is neither a config file nor a shipped config; the shipped configs are {names} "
-                     f"(run one by name, e.g. python -m vbdsqn_jax.sweep lunar; --configs describes them)")
+    hint = f"the shipped configs are {names} (run one by name, e.g. python -m vbdsqn_jax.sweep lunar; --configs describes them)"
+    if Path(argument).name != argument or Path(argument).suffix:
+        raise UsageError(f"{argument}: no such config file; {hint}")
+    raise UsageError(f"{argument!r} is neither a config file nor a shipped config; {hint}")
 
 
 def configs_table() -> str:
