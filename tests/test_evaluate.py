@@ -95,6 +95,27 @@ def test_the_cli_rescores_a_sweep_run(reference, capsys):
     assert len(table) == 8 and table[["jax_mean", "gymnasium_mean"]].notna().all().all()
 
 
+@pytest.mark.optimized
+@pytest.mark.parametrize("damage", ["cut to a third", "zeros"])
+def test_a_damaged_policies_file_is_one_sentence(reference, tmp_path, capsys, damage):
+    """RunDir.policies raises the typed RunDirError; `evaluate` says it in one line, exit 2."""
+    import shutil
+
+    from vbdsqn_jax.rundir import RunDirError
+
+    run = tmp_path / "run"
+    shutil.copytree(reference, run, ignore=shutil.ignore_patterns("checkpoint*"))
+    path = run / POLICIES
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 3] if damage == "cut to a third" else bytes(len(data)))
+    with pytest.raises(RunDirError, match=f"^{path}: cannot be read "):
+        RunDir(run).policies()
+    assert evaluate.main([str(run), "--out", str(tmp_path / "rescored.csv")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith(f"error: {path}: cannot be read ("), err
+    assert not (tmp_path / "rescored.csv").exists()
+
+
 def test_cli_errors_are_one_sentence(tmp_path, capsys):
     assert evaluate.main([str(tmp_path)]) == 2
     assert capsys.readouterr().err.count("\n") == 1

@@ -32,6 +32,7 @@ import json
 import os
 import shutil
 import subprocess
+import zipfile
 from importlib import metadata
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
@@ -384,7 +385,7 @@ class RunDir:
         try:
             with np.load(path, allow_pickle=False) as data:
                 arrays = {k: data[k] for k in data.files}
-        except (OSError, ValueError, KeyError, EOFError) as err:
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as err:  # cut short, overwritten
             raise RunDirError(f"{path}: cannot be read ({err}).") from None
         if all(k.startswith("layer") for k in arrays):
             arrays = {"params/Dense_" + k.removeprefix("layer"): v for k, v in arrays.items()}
