@@ -91,21 +91,6 @@ def test_the_library_records_the_sources_it_was_built_from():
 # -- the native library's build --------------------------------------------------------
 
 
-def test_library_builds_warnings_clean(tmp_path):
-    """The shipped sources compile with -Wall -Wextra -Werror, never fast-math, against
-    the vendored XLA FFI headers alone (no jaxlib needed to build)."""
-    nb = checkout_native_build()
-    assert {"-Wall", "-Wextra", "-ffp-contract=off", "-fno-fast-math"} <= set(nb.CXXFLAGS)
-    assert not any("fast-math" in f and not f.startswith("-fno-") for f in nb.CXXFLAGS)
-    assert not any(f.startswith("-march") or f.startswith("-Ofast") for f in nb.CXXFLAGS)
-    if nb.find_compiler() is None:
-        pytest.skip("no C++ compiler on this machine")
-    out = tmp_path / "lib.so"
-    assert nb.compile_library(out, extra_flags=nb.WERROR) == ""
-    assert nb.built_hash(out) == nb.source_hash()
-    assert "jaxlib" not in " ".join(nb.command("c++", out)) and (nb.INCLUDE_DIR / "xla/ffi/api/ffi.h").is_file()
-
-
 def source_copy(tmp_path: Path, with_library: bool) -> Path:
     """A source checkout of the package (the checkout's src/, optionally with a built
     library); returns the directory to put on PYTHONPATH."""
@@ -127,9 +112,15 @@ def probe(src: Path, env: dict) -> tuple[str, str, str, str]:
     return library, reason, backend, res.stderr
 
 
-def test_a_source_checkout_rebuilds_a_stale_library_in_place_and_never_loads_it(tmp_path):
-    """A library built from other sources is not loaded: without a compiler the JAX port
-    runs after one sentence; with one, the library is rebuilt beside its sources."""
+def test_a_source_checkout_rebuilds_a_stale_library_in_place_warnings_clean(tmp_path):
+    """A library built from other sources is never loaded: without a compiler the JAX
+    port runs after one sentence; with one, the library is rebuilt beside its sources,
+    against the vendored XLA FFI headers alone, and the compiler (-Wall -Wextra, never
+    fast-math) prints no warning."""
+    nb = checkout_native_build()
+    assert {"-Wall", "-Wextra", "-ffp-contract=off", "-fno-fast-math"} <= set(nb.CXXFLAGS)
+    assert not any(("fast-math" in f and not f.startswith("-fno-")) or f.startswith(("-march", "-Ofast")) for f in nb.CXXFLAGS)
+    assert "jaxlib" not in " ".join(nb.command("c++", tmp_path / "x.so")) and (nb.INCLUDE_DIR / "xla/ffi/api/ffi.h").is_file()
     src = source_copy(tmp_path, with_library=True)
     lunar = src / "vbdsqn_jax" / "envs" / "lunar_lander"
     with open(lunar / "cpp" / "math2d.h", "a") as f:
@@ -144,9 +135,9 @@ def test_a_source_checkout_rebuilds_a_stale_library_in_place_and_never_loads_it(
     if native.find_compiler() is None:
         pytest.skip("no C++ compiler on this machine")
     env = {k: v for k, v in user_env(tmp_path).items() if k != "CXX"}
-    library, reason, backend, _ = probe(src, env)
+    library, reason, backend, stderr = probe(src, env)
     assert (reason, backend) == ("''", "native")
-    nb = checkout_native_build()
+    assert "warning" not in stderr, stderr
     assert nb.built_hash(Path(library)) != nb.built_hash(native.LIBRARY)  # rebuilt from the edited sources
     assert sorted(p.name for p in lunar.iterdir() if p.name.startswith(".") or p.suffix == ".tmp") == [".native-build.lock"]
 

@@ -22,6 +22,7 @@ import ctypes
 import fcntl
 import functools
 import pathlib
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -116,11 +117,13 @@ def _build_in_place(lib: pathlib.Path) -> None:
         if not _stale(lib):
             return
         try:
-            native_build.compile_library(lib)
+            warnings = native_build.compile_library(lib)
         except native_build.BuildError as err:
             raise NativeUnavailable(str(err)) from None
         except OSError as err:
             raise unwritable(err) from None
+        if warnings.strip():
+            print(warnings.rstrip(), file=sys.stderr)
 
 
 def library() -> pathlib.Path:

@@ -26,10 +26,9 @@ INCLUDE_DIR = SOURCE_DIR / "third_party"
 LIBRARY_NAME = "_lunar_lander.so"
 # -ffp-contract=off: no fused multiply-adds, so every product is rounded as in the JAX
 # port and in Box2D. No -march: the library runs on any x86-64 (or aarch64) CPU with the
-# same bits. -Werror is not here: a newer compiler's new warning must not stop a user's
-# install; the tests build with WERROR added, so the shipped sources stay warnings-clean.
+# same bits. No -Werror: a newer compiler's new warning must not stop a user's install;
+# the compiler's output is shown instead, and the tests require it to be empty.
 CXXFLAGS = ("-std=c++17", "-O2", "-fPIC", "-shared", "-Wall", "-Wextra", "-ffp-contract=off", "-fno-fast-math")
-WERROR = ("-Werror",)
 _HASH_MARK = b"vbdsqn-lunar-lander-sources:"
 _HASH_LEN = 64
 
