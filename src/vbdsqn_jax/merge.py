@@ -148,6 +148,18 @@ def _merged_status(shards: Sequence[Path], configs: Sequence[Config], statuses: 
     }
 
 
+def _write_curves(out: Path, merged: Config, frames: dict, shards: Sequence[Path]) -> None:
+    """The merged directory's TensorBoard curves: each run's own from its shard, the
+    configuration means and HParams from the joined tables (`tensorboard.Curves`)."""
+    from vbdsqn_jax.runs import runs_axis
+    from vbdsqn_jax.tensorboard import Curves, eps_schedule
+
+    runs, hparams, _ = runs_axis(merged)
+    tables = {"evaluations": frames[EVALUATIONS], "episodes": frames[EPISODES], "updates": frames[DIAGNOSTICS]}
+    schedule = "episode" if merged.eval_every_episodes > 0 else "step"
+    Curves.write_finished(out, merged, runs, eps_schedule(hparams), tables, schedule, copy_from=shards)
+
+
 def merge(out: str | Path, shards: Sequence[str | Path], *, name: str | None = None, force: bool = False,
           write_report: bool = True) -> Path:
     """Writes the run directory `out` that joins finished seed `shards`; returns its path.
@@ -190,6 +202,7 @@ def merge(out: str | Path, shards: Sequence[str | Path], *, name: str | None = N
         written.save_frames(merged, frames, header=f"# merged from seed shards: {shard_list}\n")
         written.save_policies(params)
         written.write_status(_merged_status(shards, [t.config for t in tables], statuses, merged))
+        _write_curves(tmp, merged, frames, shards)
         # The old OUT is renamed aside, not deleted, until the new one is in place.
         aside = out.with_name(f".{out.name}.replaced-{os.getpid()}")
         if out.exists():

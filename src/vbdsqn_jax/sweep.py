@@ -67,6 +67,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="overwrite an existing run directory; start an experiment larger than the memory check allows")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--no-report", action="store_true", help="write the tables but not report.md and figures")
+    p.add_argument("--no-tensorboard", action="store_true",
+                   help="no TensorBoard event files (by default RUN_DIR/tensorboard gets every run's curves as it trains)")
     p.add_argument("--keys", action="store_true", help="list every config key with its default and meaning, and exit")
     p.add_argument("--configs", action="store_true", help="list the shipped configs (run one by name) and exit")
     p.add_argument("--dry-run", action="store_true",
@@ -230,6 +232,18 @@ def run(args) -> int:
           f"τ {list(config.taus)}{plan.grid_text(config)} × {plan.seeds_text(config)}, {where}on {exp.num_devices} device(s); "
           f"{plan.memory_line(state_bytes)}; {plan.disk_line(exp, run_dir.path)})", file=sys.stderr)
 
+    curves = None
+    if layout.writes_results and not args.no_tensorboard:
+        from vbdsqn_jax.tensorboard import Curves, eps_schedule
+
+        try:
+            resumed = start_from.runner is not None
+            curves = Curves(run_dir.path, config, exp.runs, eps_schedule(exp.hparams),
+                            results=runner.results() if resumed else None, env_steps=runner.env_steps if resumed else None)
+        except OSError as err:
+            raise WriteError.of(run_dir.path / "tensorboard", err) from None
+        print(f"TensorBoard: tensorboard --logdir {run_dir.path / 'tensorboard'}", file=sys.stderr)
+
     stop = {"requested": False, "code": EXIT_INTERRUPTED}
 
     def on_stop_signal(signum, frame):
@@ -252,9 +266,15 @@ def run(args) -> int:
 
     narrowings = 0  # of this sitting, reported as they happen
 
+    chunk_started = [time.perf_counter()]
+
     def on_chunk(runner: Runner) -> None:
         nonlocal chunks, narrowings
         chunks += 1
+        if curves is not None:  # before the checkpoint: the curves' sizes at it are known when it resumes
+            now = time.perf_counter()
+            curves.add_chunk(runner.results(), now - chunk_started[0])
+            chunk_started[0] = now
         run_dir.save_checkpoint(runner.state, runner.records, runner.config, runner.env_steps)
         saved["at"] = runner.env_step
         for n in runner.narrowings[narrowings:]:
@@ -295,6 +315,8 @@ def run(args) -> int:
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
+        if curves is not None:
+            curves.close()
     run_dir.drop_fallback()
     policies = runner.final_params()  # every process takes part in gathering them
     failed = False
@@ -302,6 +324,9 @@ def run(args) -> int:
         try:
             run_dir.save_results(runner.results())
             run_dir.save_policies(policies)
+            if curves is not None:
+                curves.finish(runner.results())
+                curves.close()
             if not args.no_report:
                 from vbdsqn_jax import report  # matplotlib only when a report is wanted
 

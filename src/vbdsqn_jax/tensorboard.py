@@ -1,0 +1,447 @@
+"""Live TensorBoard curves of a sweep, written on the host after every chunk.
+
+    tensorboard --logdir RUN_DIR/tensorboard
+
+`RUN_DIR/tensorboard/` holds one TensorBoard run per run of the sweep (named
+`vbdsqn_tau5_seed3`, with the grid point when there is one) and one per configuration
+(`mean/vbdsqn_tau5`): the mean and spread over its seeds. The x axis of a run's
+curves is that run's env steps. Tags:
+
+- `charts/episodic_return`, `charts/episodic_length` (every training episode, at the
+  env step it ended), `charts/epsilon`, `charts/SPS` (per chunk);
+- `losses/td_loss`, `losses/q_values`, `losses/beta` (β of VBDSQN's target and the
+  other τ-using algorithms), the chunk's means over its updates;
+- `eval/<schedule>/return` and `eval/<schedule>/return_std`: the paper's evaluation
+  protocol (the greedy policy's mean return over the evaluation episodes), at each
+  evaluation point;
+- `status/diverged` = 1 where the divergence check flags the run;
+- the run's hyperparameters (algorithm, τ, seed, grid values) in the HParams view,
+  grouped by configuration so that all seeds of one sit together, with the score after
+  convergence (the paper's Table 2 number) as the metric once the run ends.
+
+The configuration runs have `eval_over_seeds/return_mean|lower|upper` (mean ± std over
+seeds at each evaluation point, x = the training episode of the point, which the seeds
+share under the paper's every-100-episodes schedule; env steps under the step
+schedule), drawn as one band per configuration in the Custom Scalars view.
+
+Everything is written from the same records the parquet tables are made of, never from
+inside the compiled program (a callback's effects may be dropped or repeated). Each
+sitting of a sweep appends to its own event file per run; the sizes of all files after
+every chunk are kept in `sizes.json` (written before the chunk's checkpoint), so a
+`--resume` first cuts every file back to its size at the checkpoint it resumes from
+and then continues: the curves hold every point once, as an uninterrupted run's do.
+Each resumed sitting's files start with TensorBoard's restart marker just past the
+resumed step, so a TensorBoard that is watching drops what it had read past that step. Where
+`sizes.json` has no entry for the checkpoint (a run directory from before this
+existed), the curves are rebuilt from the records, without the SPS of earlier sittings.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import shutil
+import struct
+import time
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import pandas as pd
+from tensorboardX.proto import api_pb2, event_pb2, plugin_hparams_pb2, summary_pb2
+from tensorboardX.record_writer import masked_crc32c
+from tensorboardX.summary import custom_scalars, scalar
+
+from vbdsqn_jax import divergence, stats
+from vbdsqn_jax.config import ALGORITHMS, Config
+from vbdsqn_jax.files import WriteError, atomic_write
+from vbdsqn_jax.results import Records, Results
+from vbdsqn_jax.runs import RunSpec
+
+DIR = "tensorboard"
+MEAN = "mean"
+SIZES = "sizes.json"
+SCORE_TAG = "hparams/score_after_convergence"
+_FILE = re.compile(r"^events\.out\.tfevents\.(\d{4})\.vbdsqn$")
+_PLUGIN = "hparams"
+
+
+def event_file(sitting: int) -> str:
+    return f"events.out.tfevents.{sitting:04d}.vbdsqn"
+
+
+def _number(value: float) -> str:
+    return f"{value:g}".replace("+", "")
+
+
+def config_name(spec: RunSpec) -> str:
+    """The configuration a run belongs to: algorithm, τ and grid point, no seed."""
+    parts = [spec.algorithm]
+    if spec.tau is not None:
+        parts.append(f"tau{_number(spec.tau)}")
+    parts += [f"{key}{_number(float(value))}" for key, value in spec.point]
+    return "_".join(parts)
+
+
+def run_name(spec: RunSpec) -> str:
+    """A run's TensorBoard run: its configuration and seed."""
+    return f"{config_name(spec)}_seed{spec.seed}"
+
+
+def records_key(records: Records) -> str:
+    """What identifies a chunk boundary of a sweep: how many rows each table holds."""
+    return ":".join(str(len(records[t]["run"])) for t in ("evaluations", "episodes", "updates"))
+
+
+class _EventFile:
+    """One append-only TensorBoard event file (TFRecord framing of `Event` protos)."""
+
+    def __init__(self, path: Path):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.path = path
+        self._file = open(path, "ab")
+        if self._file.tell() == 0:
+            self.write(event_pb2.Event(wall_time=time.time(), file_version="brain.Event:2"))
+
+    def write(self, event: event_pb2.Event) -> None:
+        data = event.SerializeToString()
+        header = struct.pack("<Q", len(data))
+        self._file.write(header + struct.pack("<I", masked_crc32c(header)) + data + struct.pack("<I", masked_crc32c(data)))
+
+    def scalars(self, step: int, values: dict[str, float], wall_time: float) -> None:
+        summary = summary_pb2.Summary(value=[v for tag, x in values.items() for v in scalar(tag, float(x)).value])
+        self.write(event_pb2.Event(wall_time=wall_time, step=int(step), summary=summary))
+
+    def summary(self, summary: summary_pb2.Summary, step: int = 0) -> None:
+        self.write(event_pb2.Event(wall_time=time.time(), step=int(step), summary=summary))
+
+    def flush(self) -> int:
+        self._file.flush()
+        return self._file.tell()
+
+    def close(self) -> None:
+        self._file.close()
+
+
+def _hparams_summary(tag: str, data: plugin_hparams_pb2.HParamsPluginData) -> summary_pb2.Summary:
+    meta = summary_pb2.SummaryMetadata(plugin_data=summary_pb2.SummaryMetadata.PluginData(
+        plugin_name=_PLUGIN, content=data.SerializeToString()))
+    return summary_pb2.Summary(value=[summary_pb2.Summary.Value(tag=tag, metadata=meta)])
+
+
+def run_hparams(config: Config, spec: RunSpec) -> dict:
+    """The hyperparameters a run shows in TensorBoard's HParams view."""
+    out = {"algorithm": spec.algorithm, "tau": float("nan") if spec.tau is None else float(spec.tau),
+           "seed": float(spec.seed), "env": config.env}
+    out.update({key: float(value) for key, value in spec.point})
+    return out
+
+
+def _session_start(config: Config, spec: RunSpec) -> summary_pb2.Summary:
+    info = plugin_hparams_pb2.SessionStartInfo(group_name=config_name(spec), start_time_secs=time.time())
+    for key, value in run_hparams(config, spec).items():
+        if isinstance(value, str):
+            info.hparams[key].string_value = value
+        elif math.isnan(value):
+            info.hparams[key].string_value = "-"  # an algorithm without τ
+        else:
+            info.hparams[key].number_value = value
+    return _hparams_summary("_hparams_/session_start_info", plugin_hparams_pb2.HParamsPluginData(session_start_info=info))
+
+
+def _experiment(config: Config, runs: Sequence[RunSpec]) -> summary_pb2.Summary:
+    keys = list(run_hparams(config, runs[0]))
+    infos = [api_pb2.HParamInfo(name=k, type=api_pb2.DATA_TYPE_STRING if k in ("algorithm", "env", "tau")
+                                else api_pb2.DATA_TYPE_FLOAT64) for k in keys]
+    metrics = [api_pb2.MetricInfo(name=api_pb2.MetricName(tag=SCORE_TAG), display_name="score after convergence")]
+    experiment = api_pb2.Experiment(name=config.name, hparam_infos=infos, metric_infos=metrics)
+    return _hparams_summary("_hparams_/experiment", plugin_hparams_pb2.HParamsPluginData(experiment=experiment))
+
+
+def _session_end() -> summary_pb2.Summary:
+    info = plugin_hparams_pb2.SessionEndInfo(status=api_pb2.STATUS_SUCCESS, end_time_secs=time.time())
+    return _hparams_summary("_hparams_/session_end_info", plugin_hparams_pb2.HParamsPluginData(session_end_info=info))
+
+
+def _layout(schedules: Sequence[str]) -> summary_pb2.Summary:
+    charts = {f"evaluation return, mean ± std over seeds ({s})": [
+        "Margin", [f"eval_over_seeds/{s}/return_mean", f"eval_over_seeds/{s}/return_lower", f"eval_over_seeds/{s}/return_upper"]]
+        for s in schedules}
+    return custom_scalars({"vbdsqn-jax": charts})
+
+
+class Curves:
+    """The sweep's TensorBoard event files (`RUN_DIR/tensorboard`), appended chunk by
+    chunk from `Results` (the records so far). Process 0 of a distributed sweep writes
+    them, as it writes every other result file."""
+
+    def __init__(self, run_dir: Path, config: Config, runs: Sequence[RunSpec], eps: dict[str, np.ndarray],
+                 results: Results | None = None, env_steps: np.ndarray | None = None):
+        """eps: the runs' ε schedule, {"eps_start", "eps_end", "eps_decay_steps"} [run].
+        results, env_steps: a resumed sweep's records and its runs' env steps [run] at
+        the checkpoint (None for a new sweep)."""
+        self._setup(run_dir, config, runs, eps)
+        if results is None:
+            if self.root.exists():
+                shutil.rmtree(self.root)  # --force over an old run directory
+            self.sitting = 0
+            self._start()
+            return
+        self._sizes = self._read_sizes()
+        resumed_from = self._cut_back(self._sizes.get(records_key(results.records)))
+        steps = np.zeros(len(self.runs), int) if env_steps is None else np.asarray(env_steps)
+        self._previous_step = {spec.index: int(steps[spec.index]) for spec in self.runs}
+        if resumed_from is None:  # rebuilt from the records: every point but earlier sittings' SPS
+            self._sizes = {}
+            self.sitting = 0
+            self._start()
+            self._write_rows(tables_of(results), results.default_schedule, None, time.time())
+            self._save_sizes(results.records)
+            return
+        self.sitting = resumed_from
+        self._mark_written(tables_of(results))
+        self._layout_written = True
+        for spec in self.runs:  # a watching TensorBoard drops what it read past the resumed step
+            self._restart(run_name(spec), self._previous_step[spec.index] + 1)
+
+    def _setup(self, run_dir: Path, config: Config, runs: Sequence[RunSpec], eps: dict[str, np.ndarray]) -> None:
+        self.root = Path(run_dir) / DIR
+        self.config, self.runs = config, tuple(runs)
+        self._eps = {k: np.asarray(v, dtype=np.float64) for k, v in eps.items()}
+        self._files: dict[str, _EventFile] = {}
+        self._written: dict[str, dict] = {"evaluations": {}, "episodes": {}, "updates": {}}  # group -> rows written
+        self._means_written: dict[tuple, int] = {}
+        self._flagged: set[int] = set()
+        self._previous_step: dict[int, int] = {}  # run -> env step at the last chunk end (for SPS)
+        self._layout_written = False
+        self._sizes: dict[str, dict] = {}
+
+    def _start(self) -> None:
+        self._file(None).summary(_experiment(self.config, self.runs))
+        for spec in self.runs:
+            self._file(run_name(spec)).summary(_session_start(self.config, spec))
+
+    # -- files -------------------------------------------------------------------
+
+    def _file(self, name: str | None) -> _EventFile:
+        key = name or ""
+        if key not in self._files:
+            self._files[key] = _EventFile(self.root / key / event_file(self.sitting))
+        return self._files[key]
+
+    def _restart(self, name: str, step: int) -> None:
+        self._file(name).write(event_pb2.Event(wall_time=time.time(), step=int(step),
+                                               session_log=event_pb2.SessionLog(status=event_pb2.SessionLog.START)))
+
+    def _read_sizes(self) -> dict:
+        try:
+            return json.loads((self.root / SIZES).read_text())
+        except (OSError, ValueError):
+            return {}
+
+    def _cut_back(self, sizes: dict | None) -> int | None:
+        """Cuts every event file back to its size at the checkpoint the sweep resumes
+        from and returns the next sitting's number; None (and nothing cut) where those
+        sizes are not known or a file is shorter than they say."""
+        files = sorted(self.root.rglob("events.out.tfevents.*")) if self.root.exists() else []
+        if sizes is None or not all((self.root / rel).is_file() and (self.root / rel).stat().st_size >= size
+                                    for rel, size in sizes.items()):
+            if self.root.exists():
+                shutil.rmtree(self.root)
+            return None
+        for f in files:
+            rel = f.relative_to(self.root).as_posix()
+            if rel not in sizes:
+                f.unlink()
+            elif f.stat().st_size > sizes[rel]:
+                with open(f, "r+b") as handle:
+                    handle.truncate(sizes[rel])
+        numbers = [int(m.group(1)) for f in files if (m := _FILE.match(f.name))]
+        return max(numbers, default=-1) + 1
+
+    def _save_sizes(self, records: Records) -> None:
+        """Records the size of every event file at this chunk boundary (before the
+        chunk's checkpoint is written), keeping the entries of earlier boundaries too."""
+        sizes = {f.relative_to(self.root).as_posix(): f.stat().st_size for f in sorted(self.root.rglob("events.out.tfevents.*"))}
+        for f in self._files.values():
+            sizes[f.path.relative_to(self.root).as_posix()] = f.flush()
+        self._sizes[records_key(records)] = sizes
+        self._sizes = dict(list(self._sizes.items())[-4:])  # the checkpoint's, its previous one's, and newer
+        atomic_write(self.root / SIZES, lambda tmp: tmp.write_text(json.dumps(self._sizes)))
+
+    # -- what has been written ---------------------------------------------------
+
+    def _mark_written(self, tables: dict[str, pd.DataFrame]) -> None:
+        for table, frame in tables.items():
+            for group, rows in frame.groupby(self._group_columns(table), sort=False):
+                self._written[table][group] = len(rows)
+        self._means_written = {key: len(points) for key, points in self._mean_points(tables["evaluations"]).items()}
+        self._flagged = {int(r) for r in divergence.diverged(tables["updates"], self.config)["run"]}
+
+    @staticmethod
+    def _group_columns(table: str):
+        return ["run", "schedule"] if table == "evaluations" else ["run"]
+
+    # -- writing -----------------------------------------------------------------
+
+    def add_chunk(self, results: Results, seconds: float) -> None:
+        """Appends what the last chunk added to `results` (the records after it; the
+        chunk took `seconds` of wall time) and records the files' sizes for a resume."""
+        try:
+            self._write_rows(tables_of(results), results.default_schedule, seconds, time.time())
+            self._save_sizes(results.records)
+        except WriteError:
+            raise
+        except OSError as err:  # a full disk, a quota: the sweep's one sentence, exit 74
+            raise WriteError.of(self.root, err) from None
+
+    def _write_rows(self, tables: dict[str, pd.DataFrame], default_schedule: str, seconds: float | None, now: float,
+                    means: bool = True) -> None:
+        for table, frame in tables.items():
+            if not len(frame):
+                continue
+            for group, rows in frame.groupby(self._group_columns(table), sort=False):
+                done = self._written[table].get(group, 0)
+                if len(rows) <= done:
+                    continue
+                self._written[table][group] = len(rows)
+                run = int(group[0] if isinstance(group, tuple) else group)
+                getattr(self, f"_write_{table}")(self._file(run_name(self.runs[run])), run, rows.iloc[done:], seconds, now)
+        for row in divergence.diverged(tables["updates"], self.config).itertuples():
+            if int(row.run) not in self._flagged:
+                self._flagged.add(int(row.run))
+                self._file(run_name(self.runs[int(row.run)])).scalars(row.env_step, {"status/diverged": 1.0}, now)
+        if means:
+            self._write_means(tables["evaluations"], default_schedule, now)
+
+    def _write_evaluations(self, out: _EventFile, run: int, rows: pd.DataFrame, seconds, now) -> None:
+        for row in rows.itertuples():
+            out.scalars(row.env_step, {f"eval/{row.schedule}/return": row.eval_return,
+                                       f"eval/{row.schedule}/return_std": row.eval_std}, now)
+
+    def _write_episodes(self, out: _EventFile, run: int, rows: pd.DataFrame, seconds, now) -> None:
+        for end_step, ret, length in zip(rows["end_step"], rows["return"], rows["length"]):
+            out.scalars(end_step, {"charts/episodic_return": ret, "charts/episodic_length": length}, now)
+
+    def _write_updates(self, out: _EventFile, run: int, rows: pd.DataFrame, seconds, now) -> None:
+        uses_tau = ALGORITHMS[self.runs[run].algorithm].uses_tau
+        e = self._eps
+        for row in rows.itertuples():
+            frac = min(max(row.env_step / e["eps_decay_steps"][run], 0.0), 1.0)
+            values = {"charts/epsilon": e["eps_start"][run] + frac * (e["eps_end"][run] - e["eps_start"][run]),
+                      "losses/td_loss": row.loss, "losses/q_values": row.q}
+            if uses_tau:
+                values["losses/beta"] = row.beta
+            out.scalars(row.env_step, values, now)
+        if seconds and len(rows):
+            steps = int(rows["env_step"].iloc[-1]) - self._previous_step.get(run, 0)
+            if steps > 0:
+                out.scalars(int(rows["env_step"].iloc[-1]), {"charts/SPS": steps / seconds}, now)
+        self._previous_step[run] = int(rows["env_step"].iloc[-1])
+
+    def _mean_points(self, ev: pd.DataFrame) -> dict[tuple, list]:
+        """Per (configuration, schedule): the evaluation points every seed has reached,
+        as (x, mean, std) over seeds, from the evaluations table `ev`."""
+        out: dict[tuple, list] = {}
+        if not len(ev):
+            return out
+        configs = {spec.index: config_name(spec) for spec in self.runs}
+        ev = ev.assign(config=[configs[r] for r in ev["run"]])
+        seeds = pd.Series(configs).value_counts()
+        for (name, schedule), group in ev.groupby(["config", "schedule"], sort=False):
+            per_run = [g.sort_values("env_step")["eval_return"].to_numpy() for _, g in group.groupby("run")]
+            xs_col = "episode" if schedule == "episode" else "env_step"
+            xs = [g.sort_values("env_step")[xs_col].to_numpy() for _, g in group.groupby("run")]
+            if len(per_run) < seeds[name]:
+                out[(name, schedule)] = []
+                continue
+            k = min(len(p) for p in per_run)
+            points = []
+            for i in range(k):
+                values = np.array([p[i] for p in per_run], dtype=float)
+                points.append((int(np.round(np.mean([x[i] for x in xs]))), float(values.mean()), float(values.std())))
+            out[(name, schedule)] = points
+        return out
+
+    def _write_means(self, ev: pd.DataFrame, default_schedule: str, now: float) -> None:
+        means = self._mean_points(ev)
+        for (name, schedule), points in means.items():
+            done = self._means_written.get((name, schedule), 0)
+            if len(points) <= done:
+                continue
+            out = self._file(f"{MEAN}/{name}")
+            for x, mean, std in points[done:]:
+                tag = f"eval_over_seeds/{schedule}/return"
+                out.scalars(x, {f"{tag}_mean": mean, f"{tag}_lower": mean - std, f"{tag}_upper": mean + std}, now)
+            self._means_written[(name, schedule)] = len(points)
+        if not self._layout_written:
+            self._file(None).summary(_layout(sorted({s for _, s in means} or {default_schedule})))
+            self._layout_written = True
+
+    def finish(self, results: Results) -> None:
+        """The sweep's end: every run's score after convergence as its HParams metric."""
+        try:
+            self._finish(tables_of(results), results.default_schedule)
+            self._save_sizes(results.records)
+        except WriteError:
+            raise
+        except OSError as err:
+            raise WriteError.of(self.root, err) from None
+
+    def _finish(self, tables: dict[str, pd.DataFrame], default_schedule: str) -> None:
+        ev = tables["evaluations"]
+        ev = ev[ev["schedule"] == default_schedule] if len(ev) else ev
+        scores = stats.after_convergence(ev) if len(ev) else pd.DataFrame(columns=["run", "score"])
+        last = tables["updates"].groupby("run")["env_step"].max().to_dict() if len(tables["updates"]) else {}
+        for row in scores.itertuples():
+            run = int(row.run)
+            out = self._file(run_name(self.runs[run]))
+            out.scalars(last.get(run, 0), {SCORE_TAG: row.score}, time.time())
+            out.summary(_session_end(), last.get(run, 0))
+        for f in self._files.values():
+            f.flush()
+
+    @classmethod
+    def write_finished(cls, run_dir: Path, config: Config, runs: Sequence[RunSpec], eps: dict[str, np.ndarray],
+                       tables: dict[str, pd.DataFrame], default_schedule: str, copy_from: Sequence[Path] = ()) -> None:
+        """The curves of a finished run directory written whole from its tables
+        (`merge`): each run's own curves are copied from the first of `copy_from` (the
+        shards' run directories) that has them, with their SPS; the others are written
+        from the tables; the configuration means and HParams from the joined tables."""
+        self = cls.__new__(cls)
+        self._setup(run_dir, config, runs, eps)
+        if self.root.exists():
+            shutil.rmtree(self.root)
+        self.sitting = 0
+        copied = set()
+        for shard in copy_from:
+            for spec in self.runs:
+                source = Path(shard) / DIR / run_name(spec)
+                if spec.index not in copied and source.is_dir():
+                    shutil.copytree(source, self.root / run_name(spec))
+                    copied.add(spec.index)
+        self._file(None).summary(_experiment(config, self.runs))
+        for spec in self.runs:
+            if spec.index not in copied:
+                self._file(run_name(spec)).summary(_session_start(config, spec))
+        own = {name: frame[~frame["run"].isin(copied)] if len(frame) else frame for name, frame in tables.items()}
+        self._write_rows(own, default_schedule, None, time.time(), means=False)
+        self._write_means(tables["evaluations"], default_schedule, time.time())
+        self._finish(own, default_schedule)
+        self.close()
+
+    def close(self) -> None:
+        for f in self._files.values():
+            f.close()
+        self._files = {}
+
+
+def tables_of(results: Results) -> dict[str, pd.DataFrame]:
+    """The three tables the curves are written from, as the run directory stores them."""
+    return {"evaluations": results.evaluations(), "episodes": results.episodes(), "updates": results.diagnostics()}
+
+
+def eps_schedule(hparams) -> dict[str, np.ndarray]:
+    """The ε-schedule leaves of an experiment's HParams, as numpy [run]."""
+    return {k: np.asarray(getattr(hparams, k)) for k in ("eps_start", "eps_end", "eps_decay_steps")}
