@@ -171,6 +171,9 @@ def test_merged_shards_equal_one_sweep_of_every_seed(tmp_path):
     pd.testing.assert_frame_equal(merged.evaluations.drop(columns="eval_returns"), full.evaluations.drop(columns="eval_returns"))
     for a, b in zip(jax.tree.leaves(RunDir(out).policies()), jax.tree.leaves(RunDir(tmp_path / "full").policies()), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+    from test_tensorboard import assert_same_curves
+
+    assert_same_curves(tmp_path / "full", out)  # each run's curves from its shard, the means from the joined tables
 
 
 def test_a_merge_the_file_system_refuses_is_one_sentence_and_leaves_out_as_it_was(tmp_path, capsys):

@@ -159,6 +159,9 @@ def test_sigterm_saves_says_how_to_resume_and_resumes_bit_identically(tmp_path, 
     assert status(run_dir)["complete"] is False
     assert main(["--resume", str(run_dir), *QUIET]) == 0
     assert_same_tables(reference, run_dir)
+    from test_tensorboard import assert_same_curves
+
+    assert_same_curves(reference, run_dir)  # every tag's steps once each, as the uninterrupted run's
 
 
 def test_force_overwrites(tmp_path):
