@@ -204,3 +204,36 @@ def test_a_tensorboard_server_serves_every_run_and_its_curves(reference):
             proc.wait(timeout=20)
         except subprocess.TimeoutExpired:
             proc.kill()
+
+
+def test_the_disk_estimate_counts_every_event_the_curves_hold(reference):
+    """`--dry-run`'s disk estimate counts one event per training episode, evaluation
+    point and chunk of every run at `tensorboard.event_bytes`: no event in the files is
+    larger than its estimate (steps up to 1M), and the files are no larger in all."""
+    import struct
+
+    from tensorboardX.proto import event_pb2
+
+    from vbdsqn_jax import tensorboard as tb
+    from vbdsqn_jax.experiment import Experiment
+    from vbdsqn_jax.plan import estimate_disk
+
+    budget = {tuple(tb.EPISODE_TAGS): tb.event_bytes(tb.EPISODE_TAGS)}
+    seen, total = 0, 0
+    for path in (reference / DIR).rglob("events.out.tfevents.*"):
+        data = path.read_bytes()
+        total += len(data)
+        at = 0
+        while at < len(data):
+            (length,) = struct.unpack("<Q", data[at:at + 8])
+            event = event_pb2.Event.FromString(data[at + 12:at + 12 + length])
+            tags = tuple(v.tag for v in event.summary.value)
+            if tags in budget:
+                assert length + 16 <= budget[tags]
+                seen += 1
+            at += length + 16
+    tables = RunDir(reference).tables()
+    assert seen == len(tables.episodes)
+    experiment = Experiment(tables.config)
+    episodes = int(tables.episodes.groupby("run").size().max())
+    assert total <= estimate_disk(experiment).at(episodes)

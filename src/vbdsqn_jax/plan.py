@@ -87,16 +87,25 @@ class DiskEstimate:
 
 
 def estimate_disk(experiment: Experiment) -> DiskEstimate:
-    """A run directory's size from the experiment's shapes, without allocating."""
+    """A run directory's size from the experiment's shapes, without allocating; with
+    its TensorBoard event files (`tensorboard`: one event per training episode, per
+    evaluation point and per chunk of every run, and the configuration means)."""
+    from vbdsqn_jax import tensorboard as tb
+
     c, runs = experiment.config, experiment.num_runs
     shapes = experiment.state_shapes()
     point = _EVALUATION_ROW + 4 * c.eval_episodes
     step_points = (c.total_steps // c.eval_every_steps if c.eval_every_steps else 0) + 1 + int(c.eval_final)
     checkpoints = 3  # the checkpoint, its previous copy, and the next one being written
     copies = checkpoints + 1  # and the tables
-    fixed = checkpoints * _nbytes(shapes) + copies * runs * step_points * point + _nbytes(shapes.params)
+    chunks = -(-c.total_steps // c.chunk_steps)
+    events = runs * (step_points * 2 * tb.event_bytes(tb.EVALUATION_TAGS) + chunks * tb.event_bytes((*tb.CHUNK_TAGS, "charts/SPS")))
+    fixed = checkpoints * _nbytes(shapes) + copies * runs * step_points * point + _nbytes(shapes.params) + events
+    episode_events = tb.event_bytes(tb.EPISODE_TAGS)
+    if c.eval_every_episodes:  # the run's point and its share of its configuration's mean
+        episode_events += 2 * tb.event_bytes(tb.EVALUATION_TAGS) / c.eval_every_episodes
     episode = _EPISODE_ROW + (point / c.eval_every_episodes if c.eval_every_episodes else 0)
-    return DiskEstimate(fixed=int(fixed), per_episode=int(copies * runs * episode))
+    return DiskEstimate(fixed=int(fixed), per_episode=int(copies * runs * episode + runs * episode_events))
 
 
 @dataclasses.dataclass(frozen=True)

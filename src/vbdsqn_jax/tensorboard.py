@@ -437,6 +437,18 @@ class Curves:
         self._files = {}
 
 
+def event_bytes(tags: Sequence[str], step: int = 1_000_000) -> int:
+    """What one event of scalars `tags` takes in an event file (framing included): the
+    disk estimate of `--dry-run`."""
+    summary = summary_pb2.Summary(value=[v for tag in tags for v in scalar(tag, 1.0).value])
+    return len(event_pb2.Event(wall_time=time.time(), step=step, summary=summary).SerializeToString()) + 16
+
+
+EPISODE_TAGS = ("charts/episodic_return", "charts/episodic_length")
+EVALUATION_TAGS = ("eval/episode/return", "eval/episode/return_std")
+CHUNK_TAGS = ("charts/epsilon", "losses/td_loss", "losses/q_values", "losses/beta")
+
+
 def tables_of(results: Results) -> dict[str, pd.DataFrame]:
     """The three tables the curves are written from, as the run directory stores them."""
     return {"evaluations": results.evaluations(), "episodes": results.episodes(), "updates": results.diagnostics()}
