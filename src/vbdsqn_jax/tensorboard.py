@@ -260,13 +260,13 @@ class Curves:
         numbers = [int(m.group(1)) for f in files if (m := _FILE.match(f.name))]
         return max(numbers, default=-1) + 1
 
-    def _save_sizes(self, records: Records) -> None:
+    def _save_sizes(self, key: str | Records) -> None:
         """Records the size of every event file at this chunk boundary (before the
         chunk's checkpoint is written), keeping the entries of earlier boundaries too."""
         sizes = {f.relative_to(self.root).as_posix(): f.stat().st_size for f in sorted(self.root.rglob("events.out.tfevents.*"))}
         for f in self._files.values():
             sizes[f.path.relative_to(self.root).as_posix()] = f.flush()
-        self._sizes[records_key(records)] = sizes
+        self._sizes[key if isinstance(key, str) else records_key(key)] = sizes
         self._sizes = dict(list(self._sizes.items())[-4:])  # the checkpoint's, its previous one's, and newer
         atomic_write(self.root / SIZES, lambda tmp: tmp.write_text(json.dumps(self._sizes)))
 
@@ -288,9 +288,14 @@ class Curves:
     def add_chunk(self, results: Results, seconds: float) -> None:
         """Appends what the last chunk added to `results` (the records after it; the
         chunk took `seconds` of wall time) and records the files' sizes for a resume."""
+        self.add_tables(tables_of(results), results.default_schedule, records_key(results.records), seconds)
+
+    def add_tables(self, tables: dict[str, pd.DataFrame], default_schedule: str, key: str, seconds: float | None) -> None:
+        """`add_chunk` from the tables themselves (`tables_of`); `key` names the chunk
+        boundary (`records_key`)."""
         try:
-            self._write_rows(tables_of(results), results.default_schedule, seconds, time.time())
-            self._save_sizes(results.records)
+            self._write_rows(tables, default_schedule, seconds, time.time())
+            self._save_sizes(key)
         except WriteError:
             raise
         except OSError as err:  # a full disk, a quota: the sweep's one sentence, exit 74

@@ -1,0 +1,124 @@
+"""What the sweep's live TensorBoard curves cost, two ways in one invocation.
+
+1. `configs/quickstart.yaml` end to end, with and without `--no-tensorboard`, each turn
+   a fresh process (XLA's compilation cache warm for both after a first, untimed,
+   turn), alternating; the median wall-time ratio over the rounds.
+2. A 100-run LunarLander chunk loop at `configs/lunar.yaml`'s shape, replayed from a
+   committed run directory's tables: the curves are fed the records chunk by chunk
+   (50,000 env steps per run each) and the seconds of each chunk's writes are set
+   against the seconds that chunk trains on this machine class (the committed
+   `lunar_late_profile` record's env-steps/s with the paper's evaluation, or
+   `--chunk-seconds`).
+
+    python benchmarks/tensorboard_cost.py --rounds 3 --out benchmarks/results/tensorboard_cost.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor()
+
+
+def quickstart_turn(tensorboard: bool, out: Path) -> float:
+    args = [sys.executable, "-m", "vbdsqn_jax.sweep", str(ROOT / "configs" / "quickstart.yaml"), "--out", str(out),
+            "--force", "--no-progress", "--no-report"] + ([] if tensorboard else ["--no-tensorboard"])
+    start = time.perf_counter()
+    subprocess.run(args, check=True, capture_output=True, text=True)
+    return time.perf_counter() - start
+
+
+def quickstart(rounds: int) -> dict:
+    with tempfile.TemporaryDirectory() as tmp:
+        quickstart_turn(True, Path(tmp) / "warm")  # fills XLA's compilation cache for both
+        on, off = [], []
+        for r in range(rounds):
+            for tensorboard in ((True, False) if r % 2 == 0 else (False, True)):
+                (on if tensorboard else off).append(quickstart_turn(tensorboard, Path(tmp) / f"r{r}-{tensorboard}"))
+        size = sum(p.stat().st_size for p in (Path(tmp) / "r0-True" / "tensorboard").rglob("*") if p.is_file())
+    ratios = [a / b for a, b in zip(on, off)]
+    return {"with_s": on, "without_s": off, "ratios": ratios, "median_ratio": statistics.median(ratios),
+            "tensorboard_bytes": size}
+
+
+def lunar_replay(run_dir: Path, chunk_seconds: float | None) -> dict:
+    import numpy as np
+
+    from vbdsqn_jax.rundir import RunDir
+    from vbdsqn_jax.runs import runs_axis
+    from vbdsqn_jax.tensorboard import Curves, eps_schedule
+
+    tables = RunDir(run_dir).tables()
+    config = tables.config
+    if chunk_seconds is None:
+        record = json.loads((ROOT / "benchmarks" / "results" / "lunar_late_profile_avx2.json").read_text())
+        rate = record["summary"]["env_steps_per_s_with_paper_evaluation"]
+        chunk_seconds = config.chunk_steps * record["runs"] / rate
+    runs, hparams, _ = runs_axis(config)
+    frames = {"evaluations": tables.evaluations, "episodes": tables.episodes, "updates": tables.diagnostics}
+    step_column = {"evaluations": "env_step", "episodes": "end_step", "updates": "env_step"}
+    schedule = "episode" if config.eval_every_episodes > 0 else "step"
+    seconds = []
+    with tempfile.TemporaryDirectory() as tmp:
+        curves = Curves(Path(tmp), config, runs, eps_schedule(hparams))
+        for k, boundary in enumerate(range(config.chunk_steps, config.total_steps + 1, config.chunk_steps)):
+            upto = {name: frame[frame[step_column[name]] <= boundary] for name, frame in frames.items()}
+            start = time.perf_counter()
+            curves.add_tables(upto, schedule, f"chunk{k}", chunk_seconds)
+            seconds.append(time.perf_counter() - start)
+        curves.close()
+        size = sum(p.stat().st_size for p in (Path(tmp) / "tensorboard").rglob("*") if p.is_file())
+    return {"run_dir": str(run_dir.relative_to(ROOT)), "runs": len(runs), "chunks": len(seconds),
+            "write_s_per_chunk": seconds, "median_write_s": float(np.median(seconds)), "max_write_s": float(max(seconds)),
+            "chunk_s": chunk_seconds, "median_fraction": float(np.median(seconds)) / chunk_seconds,
+            "max_fraction": float(max(seconds)) / chunk_seconds, "tensorboard_bytes": size,
+            "episodes": int(len(tables.episodes))}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--rounds", type=int, default=3, help="quickstart turns with and without the curves")
+    p.add_argument("--lunar-run", default=str(ROOT / "docs" / "results" / "lunar-paper"),
+                   help="run directory of configs/lunar.yaml whose records are replayed")
+    p.add_argument("--chunk-seconds", type=float, default=None,
+                   help="a lunar.yaml chunk's wall time here (default: from the committed lunar_late_profile record)")
+    p.add_argument("--skip-quickstart", action="store_true")
+    p.add_argument("--out", default=None)
+    args = p.parse_args(argv)
+    report = {"cpu": cpu_model(), "load": list(os.getloadavg())}
+    report["lunar"] = lunar_replay(Path(args.lunar_run), args.chunk_seconds)
+    print(f"lunar.yaml replay: {report['lunar']['median_write_s']:.2f} s of writes per chunk (max "
+          f"{report['lunar']['max_write_s']:.2f} s) against {report['lunar']['chunk_s']:.0f} s of training: "
+          f"{100 * report['lunar']['median_fraction']:.2f} % (max {100 * report['lunar']['max_fraction']:.2f} %)")
+    if not args.skip_quickstart:
+        report["quickstart"] = quickstart(args.rounds)
+        q = report["quickstart"]
+        print(f"quickstart: with/without the curves {q['median_ratio']:.3f} (median of {len(q['ratios'])}: "
+              + ", ".join(f"{r:.3f}" for r in q["ratios"]) + ")")
+    report["load_after"] = list(os.getloadavg())
+    if args.out:
+        Path(args.out).write_text(json.dumps(report, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
