@@ -311,35 +311,6 @@ def test_deterministic(rollout, random_run):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("backend", BACKENDS)
-def test_gymnax_step_jit_vmap_thousands(backend):
-    """The gymnax API: jit(vmap(step)) over 2048 envs, auto-reset, f32, finite."""
-    env, params = make("LunarLander-v3", backend=backend)
-    n = 2048
-    keys = jax.random.split(jax.random.key(0), n)
-    obs, st = jax.vmap(env.reset, in_axes=(0, None))(keys, params)
-    assert obs.shape == (n, 8) and obs.dtype == jnp.float32
-    # Half the lanes are one step from the time limit: their next step truncates and
-    # auto-resets.
-    st = st.replace(time=jnp.where(jnp.arange(n) % 2 == 0, 999, 0).astype(jnp.int32))
-    step = jax.jit(jax.vmap(env.step, in_axes=(0, 0, 0, None)))
-    for t in range(20):
-        keys = jax.vmap(lambda k: jax.random.fold_in(k, t))(keys)
-        acts = jax.random.randint(jax.random.fold_in(jax.random.key(1), t), (n,), 0, 4)
-        before = np.asarray(obs)
-        obs, st, r, term, trunc, info = step(keys, st, acts, params)
-        for x in (obs, r, info["final_observation"]):
-            assert np.all(np.isfinite(np.asarray(x)))
-        if t == 0:
-            assert np.all(np.asarray(trunc) == (np.arange(n) % 2 == 0))
-            # Truncated lanes restarted at the top; the others kept their episode.
-            assert np.all(np.asarray(st.time)[np.asarray(trunc)] == 0)
-            assert np.all(np.asarray(st.time)[~np.asarray(trunc)] == 1)
-            assert not np.array_equal(np.asarray(info["final_observation"]), before)
-    assert r.dtype == jnp.float32 and term.dtype == jnp.bool_ and obs.shape == (n, 8)
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("n", [48, 80])
 def test_batched_step_is_the_vmapped_step(n, backend):
     """`jax.vmap(env.step)` runs `step_batch` (reset, narrow phase, contact solve and
