@@ -226,6 +226,7 @@ def test_vmapped_runs_equal_runs_trained_alone():
 
 
 @pytest.mark.optimized
+@pytest.mark.xdist_group("tiny-optimized")  # tiny() at the optimised level, as the next test's first run
 def test_runs_split_over_devices():
     """Six runs on the two test devices (conftest): three per device, all recorded;
     five runs are padded to six and the padding never reaches the results."""
@@ -249,16 +250,25 @@ def test_runs_split_over_devices():
 
 
 @pytest.mark.optimized
+@pytest.mark.xdist_group("tiny-optimized")
 def test_results_do_not_depend_on_chunk_boundaries():
     """Chunks end where the host asks or where any run's log fills up, and snapshots
     are played whenever a run's slots are full, so a run's randomness must not depend
-    on either: one long chunk, many short ones, chunks cut early by a full episode log
-    or a full evaluation record (every episode evaluated) and two snapshot slots give
-    the same run."""
+    on either: one long chunk, many short ones, and chunks cut early by a full episode
+    log in which two snapshot slots fill mid-chunk give the same run (every episode
+    evaluated). A chunk's evaluation record (16 points a slot) never fills here."""
     cfg = tiny(eval_every_episodes=1, episode_slots=32)
+    # Two programs (chunk_steps is traced): the first three share tiny()'s. The last
+    # one cuts its chunks early with a full 4-episode log and plays its 2 snapshot
+    # slots mid-chunk (every 2 episodes).
+    cut = cfg.replace(eval_slots=2, episode_slots=4)
+    exp = Experiment(cut)
+    state, metrics = exp.run_chunk(exp.init())
+    assert (np.asarray(state.step) < cut.chunk_steps).any()  # a full log ended the chunk early
+    assert (np.asarray(metrics.evaluations.count) > cut.eval_slots).any()  # slots played mid-chunk
     tables = []
-    for changes in (dict(chunk_steps=300), dict(chunk_steps=37), dict(chunk_steps=1), dict(episode_slots=4),
-                    dict(eval_slots=2), dict(eval_slots=2, episode_slots=512)):
+    for changes in (dict(chunk_steps=300), dict(chunk_steps=37), dict(chunk_steps=1),
+                    dict(eval_slots=2, episode_slots=4)):
         results = run_experiment(cfg.replace(**changes), progress=False)
         tables.append((results.evaluations(), results.episodes()))
     for evaluations, episodes in tables[1:]:
