@@ -398,25 +398,25 @@ def test_a_flat_discrete_gymnax_env_is_one_register_call(tmp_path, capsys):
     if "Acrobot-v1" not in envs.names():
         envs.register(envs.EnvSpec("Acrobot-v1", lambda: gymnax.make("Acrobot-v1"), reward_scale=1.0,
                                    gymnasium_id="Acrobot-v1"))
-    results = run_experiment(tiny(env="Acrobot-v1", algorithms=("vbdsqn",), seeds=1, eval_every_episodes=0,
-                                  eval_every_steps=150, episode_cap=100), progress=False)
-    ev = results.evaluations()
-    assert set(ev.schedule) == {"step", "final"} and np.isfinite(ev.eval_return).all()
-    assert (ev.eval_return >= -100).all() and (results.episodes().length <= 100).all()
-    assert np.isfinite(results.diagnostics()[list(METRICS)].to_numpy()).all()
+    from vbdsqn_jax.rundir import RunDir
 
     # The facts of the spec, where they are used: a divergence bound from its reward
     # scale (10 x 1 x min(1 / (1 - γ), the 100-step cap)), no paper task.
     assert divergence.q_bound(tiny(env="Acrobot-v1", episode_cap=100)) == pytest.approx(1000.0)
     assert paper.paper_env("Acrobot-v1") is None and paper.paper_env("LunarLander-v3") == "LunarLander-v2"
 
-    # The user's path: the sweep, gymnasium scoring, the report, the dry run.
+    # The user's path: the sweep (the training run), gymnasium scoring, the report, the dry run.
     config = tmp_path / "acrobot.yaml"
     config.write_text("env: Acrobot-v1\nalgorithms: [vbdsqn]\nseeds: 2\ntotal_steps: 400\nchunk_steps: 200\n"
                       "hidden: [16]\nbuffer_size: 200\nbatch_size: 8\nlearning_starts: 50\nepisode_cap: 100\n"
                       "eval_every_episodes: 2\neval_episodes: 2\ndevices: 1\n")
     run_dir = tmp_path / "run"
     assert sweep.main([str(config), "--out", str(run_dir)]) == 0
+    tables = RunDir(run_dir).tables()
+    ev = tables.evaluations
+    assert set(ev.schedule) == {"episode", "final"} and np.isfinite(ev.eval_return).all()
+    assert (ev.eval_return >= -100).all() and (tables.episodes.length <= 100).all() and len(tables.episodes) > 0
+    assert np.isfinite(tables.diagnostics[list(METRICS)].to_numpy()).all() and len(tables.diagnostics) > 0
     if importlib.util.find_spec("gymnasium") is not None:
         assert evaluate.main([str(run_dir), "--episodes", "2", "--gymnasium"]) == 0
     assert report.main([str(run_dir)]) == 0 and (run_dir / "report.md").exists()
