@@ -17,7 +17,7 @@ ROOT = Path(__file__).resolve().parent.parent
 def test_accelerator_script_measures_and_writes_every_shape(tmp_path):
     out = tmp_path / "accelerator.json"
     done = subprocess.run(
-        [sys.executable, str(ROOT / "benchmarks" / "accelerator.py"), "--shapes", "cartpole:2,cartpole:3",
+        [sys.executable, str(ROOT / "benchmarks" / "accelerator.py"), "--shapes", "cartpole:1,cartpole:2",
          "--steps", "20", "--matmul", "128", "--out", str(out)],
         capture_output=True, text=True, timeout=600,
     )
@@ -25,7 +25,9 @@ def test_accelerator_script_measures_and_writes_every_shape(tmp_path):
     report = json.loads(out.read_text())
     assert report["platform"] == "cpu"
     steps = [m for m in report["measurements"] if m["what"] == "training step"]
-    assert [m["runs"] for m in steps] == [2, 3]
+    # 1 run is padded to 2 rows (MIN_RUNS_PER_DEVICE): the second shape is the first's
+    # program, a hit in the on-disk cache the script inherits (conftest).
+    assert [m["runs"] for m in steps] == [1, 2]
     for m in steps:
         assert "error" not in m and "skipped" not in m, m
         assert m["env_steps_per_s"] > 0 and 0 < m["fraction_of_f32"]
