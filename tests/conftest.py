@@ -33,7 +33,8 @@ import pytest  # noqa: E402
 # module's tests (one group per backend, if parametrized by backend), and the
 # session-scoped smoke runs below group every test that uses them, whatever its module
 # (a module that defines its own fixture of the same name keeps it to itself).
-_SHARED_FIXTURES = {"reference", "stopped", "real_run", "rollout", "random_run", "heuristic_run", "wide", "narrowed"}
+_SHARED_FIXTURES = {"reference", "stopped", "real_run", "rollout", "random_run", "heuristic_run", "wide", "narrowed",
+                    "grid_full"}
 
 
 @pytest.fixture(scope="session")

@@ -114,13 +114,26 @@ def test_a_run_inside_a_grid_equals_the_same_run_alone_at_the_shipped_shape():
                     np.testing.assert_array_equal(np.asarray(a)[i], np.asarray(b)[j])
 
 
-def test_a_grid_sweep_writes_its_point_columns_and_its_report_names_the_point(tmp_path, capsys):
+# The grid sweep the three tests below share: smoke.yaml over 2 learning rates, 2 seeds
+# (16 runs), 300 steps (chunks of 200 and 100), with its report. One program serves
+# every sweep of them (total_steps, seeds' values and the grid's values are traced).
+GRID_SWEEP = [str(CONFIGS / "smoke.yaml"), "--set", "grid={lr: [0.0001, 0.001]}", "total_steps=300"]
+
+
+@pytest.fixture(scope="module")
+def grid_full(tmp_path_factory) -> Path:
+    from vbdsqn_jax.sweep import main
+
+    out = tmp_path_factory.mktemp("grid") / "full"
+    assert main([*GRID_SWEEP, "seeds=2", "--out", str(out), "--no-progress"]) == 0
+    return out
+
+
+def test_a_grid_sweep_writes_its_point_columns_and_its_report_names_the_point(grid_full, capsys):
     from vbdsqn_jax.rundir import RunDir
     from vbdsqn_jax.sweep import main
 
-    out = tmp_path / "grid"
-    assert main([str(CONFIGS / "smoke.yaml"), "--set", "grid={lr: [0.0001, 0.001]}", "--out", str(out),
-                 "--no-progress"]) == 0
+    out = grid_full
     tables = RunDir(out).tables()
     assert tables.config.grid == (("lr", (1e-4, 1e-3)),)
     assert set(tables.evaluations["lr"]) == {1e-4, 1e-3}
@@ -130,33 +143,26 @@ def test_a_grid_sweep_writes_its_point_columns_and_its_report_names_the_point(tm
     assert "× 2 gamma values (0.9, 0.99)" in capsys.readouterr().out
 
 
-def test_grid_seed_shards_merge_into_the_grid(tmp_path):
+def test_grid_seed_shards_merge_into_the_grid(grid_full, tmp_path):
     from vbdsqn_jax.merge import merge
     from vbdsqn_jax.rundir import RunDir
     from vbdsqn_jax.sweep import main
 
-    def sweep(out, *keys):
-        assert main([str(CONFIGS / "smoke.yaml"), "--set", "grid={lr: [0.0001, 0.001]}", "total_steps=300", *keys,
-                     "--out", str(out), "--no-progress", "--no-report"]) == 0
-
-    sweep(tmp_path / "full", "seeds=2")
     for first in (0, 1):
-        sweep(tmp_path / f"s{first}", "seeds=1", f"first_seed={first}")
+        assert main([*GRID_SWEEP, "seeds=1", f"first_seed={first}", "--out", str(tmp_path / f"s{first}"),
+                     "--no-progress", "--no-report"]) == 0
     merged = RunDir(merge(tmp_path / "merged", [tmp_path / "s0", tmp_path / "s1"], write_report=False)).tables()
-    full = RunDir(tmp_path / "full").tables()
+    full = RunDir(grid_full).tables()
     pd.testing.assert_frame_equal(merged.evaluations, full.evaluations)
 
 
-def test_a_grid_sweep_resumes_bit_identically(tmp_path):
+def test_a_grid_sweep_resumes_bit_identically(grid_full, tmp_path):
     from test_sweep import assert_same_tables
 
     from vbdsqn_jax.sweep import main
 
-    def sweep(out, *extra):
-        return main([str(CONFIGS / "smoke.yaml"), "--set", "grid={gamma: [0.9, 0.99]}", "total_steps=250",
-                     "chunk_steps=125", "--out", str(out), "--no-progress", "--no-report", *extra])
-
-    assert sweep(tmp_path / "whole") == 0
-    assert sweep(tmp_path / "stopped", "--stop-after-chunks", "1") == 130
-    assert main(["--resume", str(tmp_path / "stopped"), "--no-progress", "--no-report"]) == 0
-    assert_same_tables(tmp_path / "whole", tmp_path / "stopped")
+    stopped = tmp_path / "stopped"
+    assert main([*GRID_SWEEP, "seeds=2", "--out", str(stopped), "--no-progress", "--no-report",
+                 "--stop-after-chunks", "1"]) == 130
+    assert main(["--resume", str(stopped), "--no-progress", "--no-report"]) == 0
+    assert_same_tables(grid_full, stopped)
