@@ -7,7 +7,7 @@ import numpy as np
 import pandas as pd
 import pytest
 import yaml
-from test_train import run_all
+from test_train import TINY, run_all
 
 from vbdsqn_jax import Config, run_experiment
 from vbdsqn_jax.config import GRID_KEYS, ConfigError, from_dict, load
@@ -81,7 +81,9 @@ def test_a_grid_round_trips_through_yaml_and_set(tmp_path):
 
 
 def test_the_tables_name_every_runs_grid_point():
-    c = Config(**SMALL, grid=(("lr", (1e-4, 1e-3)),))
+    # 3 algorithms x 2 points x 1 seed at TINY's shape: tiny()'s 6 runs, its program.
+    c = Config(**{**TINY, "algorithms": ("dqn", "dsn", "vbdsqn"), "seeds": 1}, grid=(("lr", (1e-4, 1e-3)),))
+    assert len(run_specs(c)) == len(run_specs(Config(**TINY)))
     results = run_experiment(c, progress=False)
     for table in (results.evaluations(), results.episodes(), results.diagnostics()):
         assert "lr" in table.columns
