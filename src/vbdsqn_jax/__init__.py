@@ -13,24 +13,35 @@ anything, so the runs of an experiment are spread over the cores; on CPU,
 (same bits; the sweep CLI calls both).
 """
 
-from vbdsqn_jax.config import ALGORITHMS, Config, ConfigError
-from vbdsqn_jax.devices import use_cpu_cores, use_unrolled_threefry
-from vbdsqn_jax.experiment import Experiment
-from vbdsqn_jax.losses import (
-    BETA_RULES,
-    TargetCoefficients,
-    adaptive_td_error,
-    double_q_learning,
-    mixed_td_error,
-    mse_loss,
-    q_learning,
-    sarsa,
-    value_difference_beta,
-    vbdsqn,
-)
-from vbdsqn_jax.results import Results
-from vbdsqn_jax.runner import Runner, run_experiment
-from vbdsqn_jax.rundir import RunDir
+import importlib
+
+# The public API, loaded on first use (PEP 562): `import vbdsqn_jax` stays cheap, so
+# `python -m vbdsqn_jax.sweep` reaches its own first line (where it takes over the stop
+# signals) before jax is imported.
+_EXPORTS = {
+    "ALGORITHMS": "config", "Config": "config", "ConfigError": "config",
+    "use_cpu_cores": "devices", "use_unrolled_threefry": "devices",
+    "Experiment": "experiment",
+    "BETA_RULES": "losses", "TargetCoefficients": "losses", "adaptive_td_error": "losses",
+    "double_q_learning": "losses", "mixed_td_error": "losses", "mse_loss": "losses", "q_learning": "losses",
+    "sarsa": "losses", "value_difference_beta": "losses", "vbdsqn": "losses",
+    "Results": "results",
+    "Runner": "runner", "run_experiment": "runner",
+    "RunDir": "rundir",
+}
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        value = getattr(importlib.import_module(f"vbdsqn_jax.{_EXPORTS[name]}"), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'vbdsqn_jax' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted([*globals(), *_EXPORTS])
+
 
 __version__ = "0.1.0"
 

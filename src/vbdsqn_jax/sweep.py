@@ -28,28 +28,70 @@ is `rundir.RunDir`, what an experiment will take (`--dry-run`) is `plan`.
 
 from __future__ import annotations
 
-import argparse
-import errno
-import os
 import signal
 import sys
-import time
-from pathlib import Path
-from typing import IO, NamedTuple, Sequence
-
-from vbdsqn_jax import checkpoint, divergence, plan, shipped
-from vbdsqn_jax.cli import EXIT_USAGE, OneLineParser, UsageError
-from vbdsqn_jax.config import Config, ConfigError, evaluates, keys_table, load, warnings_for, with_backend
-from vbdsqn_jax.devices import (DeviceError, barrier, cpu_kind, enable_compilation_cache, start_distributed,
-                                use_unrolled_threefry, with_devices)
-from vbdsqn_jax.experiment import Experiment
-from vbdsqn_jax.files import EXIT_WRITE_FAILED, WriteError, writable
-from vbdsqn_jax.rundir import SINGLE, Layout, RunDir, RunDirError
-from vbdsqn_jax.runner import Runner, run_experiment
 
 EXIT_INTERRUPTED = 130
 EXIT_PREEMPTED = 75  # EX_TEMPFAIL: stopped by SIGTERM / SIGUSR1, resume later
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGUSR1)
+
+
+class StartupStop(BaseException):
+    """A stop signal that arrived before the chunk loop took the signals over (while
+    jax is imported, the config checked, the run directory made or the checkpoint
+    restored), raised at the next step of the start-up. A BaseException, like
+    KeyboardInterrupt: no `except Exception` stops it."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+
+    @property
+    def code(self) -> int:
+        return EXIT_INTERRUPTED if self.signum == signal.SIGINT else EXIT_PREEMPTED
+
+
+_pending: list[int] = []  # the stop signals the start-up received
+
+
+def _remember(signum, frame):
+    # Only noted: raising here would interrupt whatever runs, a half-written file or a
+    # callback whose exceptions Python prints and ignores (jax's gc callback). The
+    # start-up's steps take seconds; `stop_if_signalled` acts between them.
+    _pending.append(signum)
+
+
+def stop_if_signalled() -> None:
+    """Raises StartupStop for a stop signal the start-up received."""
+    if _pending:
+        raise StartupStop(_pending[0])
+
+
+def guard_startup() -> dict:
+    """Stop signals are noted for the start-up to act on (`stop_if_signalled`), not
+    left to their default action; returns the handlers it replaced."""
+    return {sig: signal.signal(sig, _remember) for sig in STOP_SIGNALS}
+
+
+if __name__ == "__main__":  # the command's first instruction: no signal kills it from here on
+    guard_startup()
+
+import argparse  # noqa: E402 (after the signals are taken)
+import errno  # noqa: E402
+import os  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+from typing import IO, NamedTuple, Sequence  # noqa: E402
+
+from vbdsqn_jax import checkpoint, divergence, plan, shipped  # noqa: E402
+from vbdsqn_jax.cli import EXIT_USAGE, OneLineParser, UsageError  # noqa: E402
+from vbdsqn_jax.config import Config, ConfigError, evaluates, keys_table, load, warnings_for, with_backend  # noqa: E402
+from vbdsqn_jax.devices import (DeviceError, barrier, cpu_kind, enable_compilation_cache, start_distributed,  # noqa: E402
+                                use_unrolled_threefry, with_devices)
+from vbdsqn_jax.experiment import Experiment  # noqa: E402
+from vbdsqn_jax.files import EXIT_WRITE_FAILED, WriteError, writable  # noqa: E402
+from vbdsqn_jax.rundir import SINGLE, Layout, RunDir, RunDirError  # noqa: E402
+from vbdsqn_jax.runner import Runner, run_experiment  # noqa: E402
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -189,6 +231,7 @@ def _start(args) -> _Start:
     plan.check_disk(experiment, out, args.force)
     run_dir = RunDir(out, layout)
     if layout.writes_results:
+        args.created_run_dir = out  # from here on a stop before training says how to resume
         lock = run_dir.create(args.force)
         run_dir.write_config(config)
     barrier("run directory ready")
@@ -202,6 +245,24 @@ class _Stopped(Exception):
 
 
 def run(args) -> int:
+    try:
+        return _run(args)
+    except StartupStop as stop:  # only the start-up has these handlers: nothing of this sitting was trained
+        for sig in STOP_SIGNALS:  # the sentence and the exit code, whatever arrives now
+            signal.signal(sig, signal.SIG_IGN)
+        name = signal.Signals(stop.signum).name
+        run_dir = args.resume or getattr(args, "created_run_dir", None)
+        if run_dir is None:
+            print(f"{name}: stopped before training began; nothing to resume: run the same command again", file=sys.stderr)
+        else:
+            began = "this sitting trained" if args.resume else "training began"
+            resume = f"python -m vbdsqn_jax.sweep --resume {run_dir}" + (" --distributed" if args.distributed else "")
+            print(f"{name}: stopped before {began}; continue with: {resume}", file=sys.stderr)
+        return stop.code
+
+
+def _run(args) -> int:
+    stop_if_signalled()  # while jax was imported or the arguments parsed
     if args.keys:
         print(keys_table())
         return 0
@@ -217,7 +278,9 @@ def run(args) -> int:
         config = load(config_file(args.config), args.overrides)
         plan.dry_run(with_backend(with_devices(config)), Path(args.out or "runs"))
         return 0
+    stop_if_signalled()
     start_from = _resume(args) if args.resume else _start(args)  # holds the lock as long as this frame
+    stop_if_signalled()
     config, run_dir = start_from.config, start_from.run_dir
     layout = run_dir.layout
     for warning in warnings_for(config):
@@ -294,7 +357,9 @@ def run(args) -> int:
         if stop["requested"] and not runner.done:
             raise _Stopped
 
+    stop_if_signalled()  # the last moment of the start-up
     previous = {sig: signal.signal(sig, on_stop_signal) for sig in STOP_SIGNALS}
+    late: list[int] = []
     resume = f"python -m vbdsqn_jax.sweep --resume {run_dir}" + (" --distributed" if layout.count > 1 else "")
     try:
         run_experiment(config, progress=not args.no_progress, on_chunk=on_chunk, runner=runner)
@@ -313,8 +378,8 @@ def run(args) -> int:
                                 else "no chunk had finished, so there is no checkpoint"), file=sys.stderr)
         return stop["code"]
     finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+        for sig in previous:  # a stop signal from now on lets the final writes finish: the run is complete after them
+            signal.signal(sig, lambda signum, frame: late.append(signum))
         if curves is not None:
             curves.close()
     run_dir.drop_fallback()
@@ -339,10 +404,14 @@ def run(args) -> int:
         else:
             print(f"done: {run_dir / 'report.md' if not args.no_report else run_dir}", file=sys.stderr)
     barrier("results written")  # the other processes wait for process 0 either way
+    if late and not failed:
+        print(f"{signal.Signals(late[0]).name} came during the final writes, which are complete: the run is done, "
+              "nothing to resume", file=sys.stderr)
     return EXIT_WRITE_FAILED if failed else 0
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    previous = guard_startup()  # in-process callers too; `python -m` did it at the first line
     try:
         args = build_parser().parse_args(argv)
         return run(args)
@@ -355,6 +424,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("\nstopped", file=sys.stderr)
         return EXIT_INTERRUPTED
+    except StartupStop as stop:  # while the arguments were parsed
+        print(f"{signal.Signals(stop.signum).name}: stopped before training began; nothing to resume: "
+              "run the same command again", file=sys.stderr)
+        return stop.code
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        _pending.clear()
 
 
 if __name__ == "__main__":
