@@ -27,7 +27,7 @@ CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 
 @pytest.mark.optimized
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["lunar", "cartpole"])
+@pytest.mark.parametrize("name", ["lunar", pytest.param("cartpole", marks=pytest.mark.xdist_group("cartpole-config-shape"))])
 def test_a_run_has_the_same_bits_among_1_9_or_50_runs_at_the_config_shape(name):
     if name == "lunar" and not native.available():
         pytest.skip("the native LunarLander step does not build here")

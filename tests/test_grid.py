@@ -94,18 +94,20 @@ def test_the_tables_name_every_runs_grid_point():
 
 @pytest.mark.optimized
 @pytest.mark.slow
+@pytest.mark.xdist_group("cartpole-config-shape")  # test_bits[cartpole]'s programs: 9 runs and 1 (2 rows)
 def test_a_run_inside_a_grid_equals_the_same_run_alone_at_the_shipped_shape():
-    """On one device, the run (VBDSQN, lr 3e-4, seed 1) of a learning-rate grid has the
+    """On one device, the run (VBDSQN, lr 3e-4, seed 0) of a learning-rate grid has the
     bits of the same run in a config that sets lr 3e-4 alone, at configs/cartpole.yaml's
     network, batch and buffer: a grid value is a traced number, not another program."""
     shipped = load(CONFIGS / "cartpole.yaml")
     base = shipped.replace(total_steps=1500, learning_starts=500, chunk_steps=750, eval_every_episodes=10,
-                           eval_episodes=2, eval_slots=16, episode_slots=400, tau_sweep=(), devices=1, seeds=2)
+                           eval_episodes=2, eval_slots=16, episode_slots=400, tau_sweep=(), devices=1, seeds=1)
     grid = base.replace(grid=(("lr", (1e-4, 3e-4, 1e-3)),))
     alone = base.replace(lr=3e-4, algorithms=("vbdsqn",))
     s_grid, c_grid = run_all(Experiment(grid))
     s_one, c_one = run_all(Experiment(alone))
     specs = run_specs(grid)
+    assert len(specs) == 9 and len(run_specs(alone)) == 1  # 3 lr x 3 algorithms; the run alone
     for j, spec in enumerate(run_specs(alone)):
         i = next(s.index for s in specs if (s.algorithm, s.seed, s.point) == (spec.algorithm, spec.seed, (("lr", 3e-4),)))
         for a, b in zip(jax.tree.leaves(s_grid.params), jax.tree.leaves(s_one.params), strict=True):
