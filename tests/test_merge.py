@@ -182,11 +182,13 @@ def test_a_merge_the_file_system_refuses_is_one_sentence_and_leaves_out_as_it_wa
     shards = [str(_shard(tmp_path, 0, 1)), str(_shard(tmp_path, 1, 1))]
     out = tmp_path / "m"
     assert merge_main([str(out), *shards, "--no-report"]) == 0
-    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    files = lambda: {p.relative_to(out).as_posix(): p.read_bytes() for p in out.rglob("*") if p.is_file()}  # noqa: E731
+    before = files()
+    assert "tensorboard/events.out.tfevents.0000.vbdsqn" in before  # the merged curves are part of it
     capsys.readouterr()
     with file_size_limit(256):  # config.yaml and the tables are larger
         assert merge_main([str(out), *shards, "--no-report", "--force"]) == 74
     line = _last_line(capsys.readouterr().err)
     assert line.startswith("error: cannot write ") and "(File too large)" in line, line
-    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    assert files() == before
     assert not _leftovers(tmp_path) and not list(tmp_path.glob(".m.merging-*"))
