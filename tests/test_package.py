@@ -252,6 +252,21 @@ def test_xla_cache_in_a_directory_others_can_write_stays_off(tmp_path, monkeypat
         f"note: XLA's compilation cache is off: {shared / 'vbdsqn_jax'} can be written by other users (mode 777)"]
 
 
+def test_xla_cache_under_a_home_that_cannot_be_written_stays_off_quietly(tmp_path, monkeypatch, capsys):
+    import jax
+
+    from vbdsqn_jax.devices import enable_compilation_cache
+
+    env = user_env(tmp_path)
+    monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR")
+    monkeypatch.delenv("XDG_CACHE_HOME", raising=False)
+    monkeypatch.setenv("HOME", env["HOME"])
+    before = jax.config.jax_compilation_cache_dir
+    enable_compilation_cache()
+    assert jax.config.jax_compilation_cache_dir == before and capsys.readouterr().err == ""
+    assert not Path(env["HOME"]).exists()
+
+
 # -- the shipped configs by name -----------------------------------------------------
 
 
@@ -304,10 +319,10 @@ def test_a_gymnax_client_steps_the_native_lunar_lander(empty_dir, tmp_path):
 
 
 def test_a_shipped_config_by_name_end_to_end(empty_dir, tmp_path):
-    """`python -m vbdsqn_jax.sweep smoke` from a directory without configs/, home
-    unwritable (XLA's cache quietly off), writes the run and its report."""
-    env = {k: v for k, v in user_env(tmp_path).items() if k != "JAX_COMPILATION_CACHE_DIR"}
-    res = run_client(["-m", "vbdsqn_jax.sweep", "smoke", "--no-progress", "--out", "run"], cwd=empty_dir, env=env)
+    """`python -m vbdsqn_jax.sweep smoke` from a directory without configs/, with no
+    compiler and a home that cannot be written, writes the run and its report. (XLA's
+    cache stays the tests' own, so the smoke program compiled by other tests is reused.)"""
+    res = run_client(["-m", "vbdsqn_jax.sweep", "smoke", "--no-progress", "--out", "run"], cwd=empty_dir, env=user_env(tmp_path))
     assert res.returncode == 0, res.stderr
     report = (empty_dir / "run" / "report.md").read_text()
     assert "Table 2" in report
