@@ -64,7 +64,7 @@ def lunar_replay(run_dir: Path, chunk_seconds: float | None) -> dict:
     import numpy as np
 
     from vbdsqn_jax.rundir import RunDir
-    from vbdsqn_jax.runs import runs_axis
+    from vbdsqn_jax.runs import run_specs
     from vbdsqn_jax.tensorboard import Curves, eps_schedule
 
     tables = RunDir(run_dir).tables()
@@ -73,13 +73,13 @@ def lunar_replay(run_dir: Path, chunk_seconds: float | None) -> dict:
         record = json.loads((ROOT / "benchmarks" / "results" / "lunar_late_profile_avx2.json").read_text())
         rate = record["summary"]["env_steps_per_s_with_paper_evaluation"]
         chunk_seconds = config.chunk_steps * record["runs"] / rate
-    runs, hparams, _ = runs_axis(config)
+    runs = run_specs(config)
     frames = {"evaluations": tables.evaluations, "episodes": tables.episodes, "updates": tables.diagnostics}
     step_column = {"evaluations": "env_step", "episodes": "end_step", "updates": "env_step"}
     schedule = "episode" if config.eval_every_episodes > 0 else "step"
     seconds = []
     with tempfile.TemporaryDirectory() as tmp:
-        curves = Curves(Path(tmp), config, runs, eps_schedule(hparams))
+        curves = Curves(Path(tmp), config, runs, eps_schedule(config, runs))
         for k, boundary in enumerate(range(config.chunk_steps, config.total_steps + 1, config.chunk_steps)):
             upto = {name: frame[frame[step_column[name]] <= boundary] for name, frame in frames.items()}
             start = time.perf_counter()

@@ -151,13 +151,12 @@ def _merged_status(shards: Sequence[Path], configs: Sequence[Config], statuses: 
 def _write_curves(out: Path, merged: Config, frames: dict, shards: Sequence[Path]) -> None:
     """The merged directory's TensorBoard curves: each run's own from its shard, the
     configuration means and HParams from the joined tables (`tensorboard.Curves`)."""
-    from vbdsqn_jax.runs import runs_axis
     from vbdsqn_jax.tensorboard import Curves, eps_schedule
 
-    runs, hparams, _ = runs_axis(merged)
+    runs = run_specs(merged)
     tables = {"evaluations": frames[EVALUATIONS], "episodes": frames[EPISODES], "updates": frames[DIAGNOSTICS]}
     schedule = "episode" if merged.eval_every_episodes > 0 else "step"
-    Curves.write_finished(out, merged, runs, eps_schedule(hparams), tables, schedule, copy_from=shards)
+    Curves.write_finished(out, merged, runs, eps_schedule(merged, runs), tables, schedule, copy_from=shards)
 
 
 def merge(out: str | Path, shards: Sequence[str | Path], *, name: str | None = None, force: bool = False,

@@ -301,7 +301,7 @@ def _run(args) -> int:
 
         try:
             resumed = start_from.runner is not None
-            curves = Curves(run_dir.path, config, exp.runs, eps_schedule(exp.hparams),
+            curves = Curves(run_dir.path, config, exp.runs, eps_schedule(config, exp.runs),
                             results=runner.results() if resumed else None, env_steps=runner.env_steps if resumed else None)
         except OSError as err:
             raise WriteError.of(run_dir.path / "tensorboard", err) from None

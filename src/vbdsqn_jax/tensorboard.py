@@ -459,6 +459,10 @@ def tables_of(results: Results) -> dict[str, pd.DataFrame]:
     return {"evaluations": results.evaluations(), "episodes": results.episodes(), "updates": results.diagnostics()}
 
 
-def eps_schedule(hparams) -> dict[str, np.ndarray]:
-    """The ε-schedule leaves of an experiment's HParams, as numpy [run]."""
+def eps_schedule(config: Config, runs: Sequence[RunSpec]) -> dict[str, np.ndarray]:
+    """The runs' ε schedules as host arrays [run] (made from the config: an experiment's
+    own HParams may be spread over other processes' devices)."""
+    from vbdsqn_jax.runs import make_hparams
+
+    hparams = make_hparams(config, tuple(runs))
     return {k: np.asarray(getattr(hparams, k)) for k in ("eps_start", "eps_end", "eps_decay_steps")}
