@@ -81,9 +81,10 @@ def lunar_replay(run_dir: Path, chunk_seconds: float | None) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         curves = Curves(Path(tmp), config, runs, eps_schedule(config, runs))
         for k, boundary in enumerate(range(config.chunk_steps, config.total_steps + 1, config.chunk_steps)):
-            upto = {name: frame[frame[step_column[name]] <= boundary] for name, frame in frames.items()}
+            new = {name: frame[(frame[step_column[name]] > boundary - config.chunk_steps) & (frame[step_column[name]] <= boundary)]
+                   for name, frame in frames.items()}  # the chunk's rows, as the sweep hands them over
             start = time.perf_counter()
-            curves.add_tables(upto, schedule, f"chunk{k}", chunk_seconds)
+            curves.add_tables(new, schedule, f"chunk{k}", chunk_seconds)
             seconds.append(time.perf_counter() - start)
         curves.close()
         size = sum(p.stat().st_size for p in (Path(tmp) / "tensorboard").rglob("*") if p.is_file())

@@ -196,11 +196,15 @@ class Curves:
             self._sizes = {}
             self.sitting = 0
             self._start()
-            self._write_rows(tables_of(results), results.default_schedule, None, time.time())
+            tables = tables_of(results)
+            self._write_rows(tables, results.default_schedule, None, time.time())
+            self._evals = tables["evaluations"]
+            self._seen = {t: len(results.records[t]["run"]) for t in self._seen}
             self._save_sizes(results.records)
             return
         self.sitting = resumed_from
         self._mark_written(tables_of(results))
+        self._seen = {t: len(results.records[t]["run"]) for t in self._seen}
         self._layout_written = True
         for spec in self.runs:  # a watching TensorBoard drops what it read past the resumed step
             self._restart(run_name(spec), self._previous_step[spec.index] + 1)
@@ -216,6 +220,8 @@ class Curves:
         self._previous_step: dict[int, int] = {}  # run -> env step at the last chunk end (for SPS)
         self._layout_written = False
         self._sizes: dict[str, dict] = {}
+        self._seen = {"evaluations": 0, "episodes": 0, "updates": 0}  # records rows already written
+        self._evals = pd.DataFrame()  # every evaluation so far, for the configuration means
 
     def _start(self) -> None:
         self._file(None).summary(_experiment(self.config, self.runs))
@@ -278,6 +284,7 @@ class Curves:
                 self._written[table][group] = len(rows)
         self._means_written = {key: len(points) for key, points in self._mean_points(tables["evaluations"]).items()}
         self._flagged = {int(r) for r in divergence.diverged(tables["updates"], self.config)["run"]}
+        self._evals = tables["evaluations"]
 
     @staticmethod
     def _group_columns(table: str):
@@ -288,13 +295,20 @@ class Curves:
     def add_chunk(self, results: Results, seconds: float) -> None:
         """Appends what the last chunk added to `results` (the records after it; the
         chunk took `seconds` of wall time) and records the files' sizes for a resume."""
-        self.add_tables(tables_of(results), results.default_schedule, records_key(results.records), seconds)
+        records = results.records
+        new = Records()  # only the rows since the last chunk: a chunk's writes cost its rows, not the sweep's
+        for table, columns in new.tables.items():
+            for column in columns:
+                columns[column] = records[table][column][self._seen[table]:]
+        self._seen = {t: len(records[t]["run"]) for t in self._seen}
+        self.add_tables(tables_of(Results(results.config, results.runs, new)), results.default_schedule,
+                        records_key(records), seconds)
 
-    def add_tables(self, tables: dict[str, pd.DataFrame], default_schedule: str, key: str, seconds: float | None) -> None:
-        """`add_chunk` from the tables themselves (`tables_of`); `key` names the chunk
-        boundary (`records_key`)."""
+    def add_tables(self, new: dict[str, pd.DataFrame], default_schedule: str, key: str, seconds: float | None) -> None:
+        """`add_chunk` from the tables of the chunk's new rows (`tables_of`); `key` names
+        the chunk boundary (`records_key`)."""
         try:
-            self._write_rows(tables, default_schedule, seconds, time.time())
+            self._write_rows(new, default_schedule, seconds, time.time(), fresh=True)
             self._save_sizes(key)
         except WriteError:
             raise
@@ -302,15 +316,17 @@ class Curves:
             raise WriteError.of(self.root, err) from None
 
     def _write_rows(self, tables: dict[str, pd.DataFrame], default_schedule: str, seconds: float | None, now: float,
-                    means: bool = True) -> None:
+                    means: bool = True, fresh: bool = False) -> None:
+        """Writes the tables' rows not written yet (fresh: every row is new, the rows
+        since the last chunk) and the configuration means they complete."""
         for table, frame in tables.items():
             if not len(frame):
                 continue
             for group, rows in frame.groupby(self._group_columns(table), sort=False):
-                done = self._written[table].get(group, 0)
+                done = 0 if fresh else self._written[table].get(group, 0)
                 if len(rows) <= done:
                     continue
-                self._written[table][group] = len(rows)
+                self._written[table][group] = self._written[table].get(group, 0) + len(rows) if fresh else len(rows)
                 run = int(group[0] if isinstance(group, tuple) else group)
                 getattr(self, f"_write_{table}")(self._file(run_name(self.runs[run])), run, rows.iloc[done:], seconds, now)
         for row in divergence.diverged(tables["updates"], self.config).itertuples():
@@ -318,7 +334,10 @@ class Curves:
                 self._flagged.add(int(row.run))
                 self._file(run_name(self.runs[int(row.run)])).scalars(row.env_step, {"status/diverged": 1.0}, now)
         if means:
-            self._write_means(tables["evaluations"], default_schedule, now)
+            if fresh:
+                parts = [f for f in (self._evals, tables["evaluations"]) if len(f)]
+                self._evals = pd.concat(parts, ignore_index=True) if len(parts) > 1 else (parts[0] if parts else self._evals)
+            self._write_means(self._evals if fresh else tables["evaluations"], default_schedule, now)
 
     def _write_evaluations(self, out: _EventFile, run: int, rows: pd.DataFrame, seconds, now) -> None:
         for row in rows.itertuples():
