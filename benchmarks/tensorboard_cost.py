@@ -60,6 +60,30 @@ def quickstart(rounds: int) -> dict:
             "tensorboard_bytes": size}
 
 
+SHARE = """
+import json, sys, time
+from vbdsqn_jax import tensorboard as tb
+spent, orig = [], tb.Curves.add_chunk
+def timed(self, *a, **k):
+    t = time.perf_counter(); orig(self, *a, **k); spent.append(time.perf_counter() - t)
+tb.Curves.add_chunk = timed
+from vbdsqn_jax.sweep import main
+t0 = time.perf_counter()
+assert main([sys.argv[1], "--out", sys.argv[2], "--force", "--no-progress", "--no-report"]) == 0
+print(json.dumps({"curves_s": sum(spent), "wall_s": time.perf_counter() - t0, "chunks": len(spent), "max_chunk_s": max(spent)}))
+"""
+
+
+def quickstart_share() -> dict:
+    """The curves' own seconds inside one quickstart sweep (Curves.add_chunk timed)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        out = subprocess.run([sys.executable, "-c", SHARE, str(ROOT / "configs" / "quickstart.yaml"), str(Path(tmp) / "run")],
+                             check=True, capture_output=True, text=True).stdout
+    share = json.loads(out.strip().splitlines()[-1])
+    share["fraction"] = share["curves_s"] / share["wall_s"]
+    return share
+
+
 def lunar_replay(run_dir: Path, chunk_seconds: float | None) -> dict:
     import numpy as np
 
@@ -115,6 +139,9 @@ def main(argv=None) -> int:
         q = report["quickstart"]
         print(f"quickstart: with/without the curves {q['median_ratio']:.3f} (median of {len(q['ratios'])}: "
               + ", ".join(f"{r:.3f}" for r in q["ratios"]) + ")")
+        report["quickstart_share"] = share = quickstart_share()
+        print(f"quickstart, timed inside one sweep: the curves took {share['curves_s']:.2f} s of {share['wall_s']:.1f} s "
+              f"({100 * share['fraction']:.2f} %), at most {share['max_chunk_s']:.2f} s per chunk")
     report["load_after"] = list(os.getloadavg())
     if args.out:
         Path(args.out).write_text(json.dumps(report, indent=1) + "\n")
