@@ -214,7 +214,6 @@ class Curves:
         self.config, self.runs = config, tuple(runs)
         self._eps = {k: np.asarray(v, dtype=np.float64) for k, v in eps.items()}
         self._files: dict[str, _EventFile] = {}
-        self._written: dict[str, dict] = {"evaluations": {}, "episodes": {}, "updates": {}}  # group -> rows written
         self._means_written: dict[tuple, int] = {}
         self._flagged: set[int] = set()
         self._previous_step: dict[int, int] = {}  # run -> env step at the last chunk end (for SPS)
@@ -279,9 +278,6 @@ class Curves:
     # -- what has been written ---------------------------------------------------
 
     def _mark_written(self, tables: dict[str, pd.DataFrame]) -> None:
-        for table, frame in tables.items():
-            for group, rows in frame.groupby(self._group_columns(table), sort=False):
-                self._written[table][group] = len(rows)
         self._means_written = {key: len(points) for key, points in self._mean_points(tables["evaluations"]).items()}
         self._flagged = {int(r) for r in divergence.diverged(tables["updates"], self.config)["run"]}
         self._evals = tables["evaluations"]
@@ -317,18 +313,14 @@ class Curves:
 
     def _write_rows(self, tables: dict[str, pd.DataFrame], default_schedule: str, seconds: float | None, now: float,
                     means: bool = True, fresh: bool = False) -> None:
-        """Writes the tables' rows not written yet (fresh: every row is new, the rows
-        since the last chunk) and the configuration means they complete."""
+        """Writes every row of the tables (all rows of a rebuild, or a chunk's new rows:
+        fresh) and the configuration means they complete."""
         for table, frame in tables.items():
             if not len(frame):
                 continue
             for group, rows in frame.groupby(self._group_columns(table), sort=False):
-                done = 0 if fresh else self._written[table].get(group, 0)
-                if len(rows) <= done:
-                    continue
-                self._written[table][group] = self._written[table].get(group, 0) + len(rows) if fresh else len(rows)
                 run = int(group[0] if isinstance(group, tuple) else group)
-                getattr(self, f"_write_{table}")(self._file(run_name(self.runs[run])), run, rows.iloc[done:], seconds, now)
+                getattr(self, f"_write_{table}")(self._file(run_name(self.runs[run])), run, rows, seconds, now)
         for row in divergence.diverged(tables["updates"], self.config).itertuples():
             if int(row.run) not in self._flagged:
                 self._flagged.add(int(row.run))
