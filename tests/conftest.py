@@ -24,6 +24,9 @@ jax.config.update("jax_compilation_cache_dir", _CACHE)
 # count is even are split over both, so the sharded program is what gets tested.
 jax.config.update("jax_num_cpu_devices", 2)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+# Made now, so that no test's sweep (which sizes the CPU platform to its config's
+# devices when JAX has not started) leaves a later test one device.
+assert len(jax.devices()) == 2
 
 import pytest  # noqa: E402
 

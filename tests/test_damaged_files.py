@@ -1,4 +1,4 @@
-"""Every file of a run directory, damaged (cut to a third of its size, or its bytes
+"""Every file of a run directory, damaged (cut at the line a third of the way in, or its bytes
 overwritten with zeros), is refused in one sentence that names it, exit 2, by every
 command that reads it (`report`, `evaluate`, `merge`, `sweep --resume`), and by
 `RunDir` in Python with a typed error; never a traceback, never NumPy's hint about
@@ -36,8 +36,11 @@ CASES = [(name, command, damage) for name, commands in FINISHED for command in c
 
 
 def damage(path, how: str) -> None:
+    """cut: to the end of the line a third of the way in (a text file cut between lines
+    still parses, which is the hard case); zeros: every byte."""
     data = path.read_bytes()
-    path.write_bytes(data[: len(data) // 3] if how == "cut" else bytes(len(data)))
+    path.write_bytes(data[: data.rfind(b"\n", 0, len(data) // 3) + 1 or len(data) // 3] if how == "cut"
+                     else bytes(len(data)))
 
 
 def assert_one_sentence(err: str, path) -> None:

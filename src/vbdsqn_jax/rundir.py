@@ -295,8 +295,19 @@ class RunDir:
         """The config in config.yaml."""
         if not self.is_run_dir():
             raise RunDirError(f"{self.path} is not a run directory: it has no {CONFIG}")
+        path = self.path / CONFIG
         try:
-            return config_lib.load(self.path / CONFIG)
+            text = path.read_text()
+            body = text[len(_header(text)):]
+        except (OSError, UnicodeDecodeError):
+            body = ""  # config_lib.load names what is wrong with it
+        # write_config opens the document with `---` and closes it with `...`: a file cut
+        # at a line boundary is still YAML, and would load with defaults for the rest.
+        if body.startswith("---") and body.rstrip().splitlines()[-1] != "...":
+            raise RunDirError(f"{path} is cut short: it lacks the `...` line that ends a run's config "
+                              "(a disk that filled, or a copy that stopped); copy it again or start the run anew")
+        try:
+            return config_lib.load(path)
         except ConfigError as err:
             raise RunDirError(str(err)) from None
 
@@ -308,7 +319,7 @@ class RunDir:
             header = _header(path.read_text()) if path.is_file() else (
                 f"# started on {cpu_kind()}: the same config and devices give the same bits on this CPU kind\n"
                 f"# code: {code_version()}\n")
-        text = header + yaml.safe_dump(config.to_dict(), sort_keys=False)
+        text = header + yaml.safe_dump(config.to_dict(), sort_keys=False, explicit_start=True, explicit_end=True)
         atomic_write(path, lambda p: p.write_text(text))
 
     def status(self) -> dict:
