@@ -321,21 +321,23 @@ class Curves:
         if not len(ev):
             return out
         configs = {spec.index: config_name(spec) for spec in self.runs}
-        ev = ev.assign(config=[configs[r] for r in ev["run"]])
         seeds = pd.Series(configs).value_counts()
-        for (name, schedule), group in ev.groupby(["config", "schedule"], sort=False):
-            per_run = [g.sort_values("env_step")["eval_return"].to_numpy() for _, g in group.groupby("run")]
-            xs_col = "episode" if schedule == "episode" else "env_step"
-            xs = [g.sort_values("env_step")[xs_col].to_numpy() for _, g in group.groupby("run")]
-            if len(per_run) < seeds[name]:
+        run, schedule_of, step = (ev[c].to_numpy() for c in ("run", "schedule", "env_step"))
+        config_of = np.array([configs[r] for r in run])
+        for name, schedule in dict.fromkeys(zip(config_of, schedule_of)):
+            mask = (config_of == name) & (schedule_of == schedule)
+            order = np.lexsort((step[mask], run[mask]))  # each run's points in env-step order
+            xs = ev["episode" if schedule == "episode" else "env_step"].to_numpy()[mask][order]
+            returns = ev["eval_return"].to_numpy()[mask][order].astype(float)
+            ids, starts, counts = np.unique(run[mask][order], return_index=True, return_counts=True)
+            if len(ids) < seeds[name]:
                 out[(name, schedule)] = []
                 continue
-            k = min(len(p) for p in per_run)
-            points = []
-            for i in range(k):
-                values = np.array([p[i] for p in per_run], dtype=float)
-                points.append((int(np.round(np.mean([x[i] for x in xs]))), float(values.mean()), float(values.std())))
-            out[(name, schedule)] = points
+            # [point, run], one contiguous row per point: the i-th point of every seed
+            # in run order, added in the order it always has been.
+            take = (starts[:, None] + np.arange(counts.min())).T
+            out[(name, schedule)] = [(int(np.round(np.mean(x))), float(v.mean()), float(v.std()))
+                                     for x, v in zip(np.ascontiguousarray(xs[take]), np.ascontiguousarray(returns[take]))]
         return out
 
     def _write_means(self, ev: pd.DataFrame, default_schedule: str, now: float) -> None:
@@ -466,14 +468,14 @@ def points(tables: dict[str, pd.DataFrame], runs: Sequence[RunSpec], eps: dict[s
     for run, rows in updates.groupby("run", sort=False):
         run = int(run)
         uses_tau = ALGORITHMS[runs[run].algorithm].uses_tau
-        for row in rows.itertuples():
-            frac = min(max(row.env_step / e["eps_decay_steps"][run], 0.0), 1.0)
-            values = {"charts/epsilon": e["eps_start"][run] + frac * (e["eps_end"][run] - e["eps_start"][run]),
-                      "losses/td_loss": row.loss, "losses/q_values": row.q}
-            if uses_tau:
-                values["losses/beta"] = row.beta
-            yield run, int(row.env_step), values
-        last = int(rows["env_step"].iloc[-1])
+        steps = rows["env_step"].to_numpy()
+        frac = np.clip(steps / e["eps_decay_steps"][run], 0.0, 1.0)
+        epsilon = e["eps_start"][run] + frac * (e["eps_end"][run] - e["eps_start"][run])
+        columns = [("charts/epsilon", epsilon), ("losses/td_loss", rows["loss"].to_numpy()),
+                   ("losses/q_values", rows["q"].to_numpy())] + ([("losses/beta", rows["beta"].to_numpy())] if uses_tau else [])
+        for i, step in enumerate(steps.tolist()):
+            yield run, step, {tag: column[i] for tag, column in columns}
+        last = int(steps[-1])
         if seconds and last - previous_step.get(run, 0) > 0:
             yield run, last, {"charts/SPS": (last - previous_step.get(run, 0)) / seconds}
         previous_step[run] = last
