@@ -1,7 +1,8 @@
 """Does the JAX port's batched LunarLander step give every episode the per-episode
-step's bits, on draws other than the slow test's? The program of
-`tests/envs/test_lunar_lander.py::test_batched_step_is_the_vmapped_step[48-jax]`
-(48 worlds, 250 steps, every draw from one key argument), run for several keys:
+step's bits, on draws other than the slow test's? A program like that of
+`tests/envs/test_lunar_lander.py::test_batched_step_is_the_vmapped_step[jax]`
+(48 worlds, 250 steps, every draw from one key argument, here split over the lanes
+rather than folded in by lane index), run for several keys:
 prints how many of the rollout's values differ between `jax.vmap(env.step)` (the
 batched step) and the vmapped gymnax `Environment.step` (the per-episode one).
 

@@ -226,6 +226,18 @@ def to_host(tree):
     gathered from all of them (every process must call this together)."""
     if jax.process_count() == 1:
         return jax.device_get(tree)
-    from jax.experimental import multihost_utils
+    leaves, treedef = jax.tree.flatten(tree)
+    spread = [isinstance(x, jax.Array) and not x.is_fully_addressable for x in leaves]
+    if not all(spread):
+        from jax.experimental import multihost_utils
 
-    return multihost_utils.process_allgather(tree, tiled=True)
+        return multihost_utils.process_allgather(tree, tiled=True)
+    # One program gathers every leaf (process_allgather compiles and runs one per leaf,
+    # ~14 ms each over gloo: a chunk's records are a hundred leaves).
+    whole = [x.sharding.update(spec=PartitionSpec()) for x in leaves]
+    gathered = jax.jit(_same, out_shardings=tuple(whole))(*leaves)
+    return jax.tree.unflatten(treedef, [np.asarray(x.addressable_data(0)) for x in gathered])
+
+
+def _same(*xs):
+    return xs

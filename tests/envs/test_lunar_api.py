@@ -20,7 +20,10 @@ BACKENDS = ["jax", pytest.param("native", marks=pytest.mark.skipif(
 def test_gymnax_step_jit_vmap_thousands(backend):
     """The gymnax API: jit(vmap(step)) over 2048 envs, auto-reset, f32, finite. At 2048
     the batched step's contact sub-batches are wider than `world.MERGE_BODIES_UP_TO`
-    (its unmerged bodies), as in the 1,024-env benchmark."""
+    (its unmerged bodies), as in the 1,024-env benchmark. Three steps: the first
+    truncates and resets half the lanes, the next two step both kinds of lane (at this
+    level a step of the JAX port at 2048 lanes takes ~1.7 s; staying finite over
+    hundreds of steps from hard states is `test_no_nan_on_extreme_states`)."""
     env, params = make("LunarLander-v3", backend=backend)
     n = 2048
     keys = jax.random.split(jax.random.key(0), n)
@@ -30,7 +33,7 @@ def test_gymnax_step_jit_vmap_thousands(backend):
     # auto-resets.
     st = st.replace(time=jnp.where(jnp.arange(n) % 2 == 0, 999, 0).astype(jnp.int32))
     step = jax.jit(jax.vmap(env.step, in_axes=(0, 0, 0, None)))
-    for t in range(20):
+    for t in range(3):
         keys = jax.vmap(lambda k: jax.random.fold_in(k, t))(keys)
         acts = jax.random.randint(jax.random.fold_in(jax.random.key(1), t), (n,), 0, 4)
         before = np.asarray(obs)

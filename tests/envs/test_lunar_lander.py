@@ -309,43 +309,57 @@ def test_deterministic(rollout, random_run):
         np.testing.assert_array_equal(a.obs[:n], b.obs[:n])
 
 
+def _lane_rollout(env, step_fn, n: int, steps: int = 250):
+    """n episodes of `steps` random-action steps through `jax.vmap(step_fn)`, every
+    draw of lane i made from fold_in(key, i): lane i's episode is the same whatever n.
+    Returns (final state [n, ...], per-step (obs, reward, terminated, truncated,
+    leg contact) [steps, n, ...])."""
+    params = env.default_params
+
+    @jax.jit
+    def run(key):
+        lane_keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(n))
+        _, st = jax.vmap(env.reset, in_axes=(0, None))(lane_keys, params)
+
+        def body(st, t):
+            k1, k2 = jnp.moveaxis(jax.vmap(lambda k: jax.random.split(jax.random.fold_in(k, t)))(lane_keys), 1, 0)
+            a = jax.vmap(lambda k: jax.random.randint(k, (), 0, 4))(k2)
+            out = jax.vmap(step_fn, in_axes=(0, 0, 0, None))(k1, st, a, params)
+            return out[1], (out[0], out[2], out[3], out[4], out[1].world.leg_contact)
+
+        return jax.lax.scan(body, st, jnp.arange(1, steps + 1))
+
+    return run(jax.random.key(4))
+
+
+def _first_lanes(rollout, n: int):
+    state, per_step = rollout
+    return jax.tree.map(lambda x: np.asarray(x)[:n], state), jax.tree.map(lambda x: np.asarray(x)[:, :n], per_step)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("backend", BACKENDS)
-@pytest.mark.parametrize("n", [48, 80])
-def test_batched_step_is_the_vmapped_step(n, backend):
+def test_batched_step_is_the_vmapped_step(backend):
     """`jax.vmap(env.step)` runs `step_batch` (reset, narrow phase, contact solve and
     TOI only where needed); every episode must get the per-episode step's bits.
-    48 worlds solve their contacts all at once, 80 in sub-batches (world.py)."""
+    48 worlds solve their contacts all at once, 80 in sub-batches (world.py). The
+    per-episode step (gymnax's `Environment.step`, vmapped) is one 80-world rollout:
+    its first 48 lanes are the 48-world rollout's episodes (each lane's draws are its
+    own, and the plain step's lanes never mix: checked equal bit for bit when this
+    test was written), so both batched rollouts compare against it."""
     from gymnax.environments.environment import Environment
 
     from vbdsqn_jax.envs.lunar_lander import world as Wd
 
-    assert (n <= Wd.WHOLE_BATCH_UP_TO) == (n == 48)
     env = make_lunar_lander(backend)
-    params = env.default_params
-    steps = 250
-
-    def roll(step_fn):
-        @jax.jit
-        def run(key):
-            _, st = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(key, n), params)
-
-            def body(st, k):
-                k1, k2 = jax.random.split(k)
-                a = jax.random.randint(k2, (n,), 0, 4)
-                out = jax.vmap(step_fn, in_axes=(0, 0, 0, None))(jax.random.split(k1, n), st, a, params)
-                return out[1], (out[0], out[2], out[3], out[4], out[1].world.leg_contact)
-
-            return jax.lax.scan(body, st, jax.random.split(key, steps))
-
-        return run(jax.random.key(4))
-
-    batched = roll(env.step)
-    plain = roll(lambda *a: Environment.step(env, *a))
-    for x, y in zip(jax.tree.leaves(batched), jax.tree.leaves(plain)):
-        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-    terminated, legs = np.asarray(batched[1][2]), np.asarray(batched[1][4])
-    assert terminated.sum() >= 10 and legs.any()  # the batch crashed, landed, restarted
+    plain = _lane_rollout(env, lambda *a: Environment.step(env, *a), 80)
+    for n in (48, 80):
+        assert (n <= Wd.WHOLE_BATCH_UP_TO) == (n == 48)
+        batched = _lane_rollout(env, env.step, n)
+        for x, y in zip(jax.tree.leaves(_first_lanes(batched, n)), jax.tree.leaves(_first_lanes(plain, n)), strict=True):
+            np.testing.assert_array_equal(x, y, err_msg=f"{n} worlds")
+        terminated, legs = np.asarray(batched[1][2]), np.asarray(batched[1][4])
+        assert terminated.sum() >= 10 and legs.any()  # the batch crashed, landed, restarted
 
 
 @pytest.mark.slow
