@@ -29,6 +29,7 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 assert len(jax.devices()) == 2
 
 import pytest  # noqa: E402
+from jax._src import compiler as _xla_compiler  # noqa: E402
 
 # Fixtures that cost a compile or a training run. Under pytest-xdist (`-n auto --dist
 # loadgroup`, as the Makefile runs the tiers) the tests that use one go to one worker,
@@ -75,6 +76,29 @@ def public_tmp():
 # `optimized`.
 
 
+# The quick level also compiles fusions with XLA:CPU's older LLVM IR emitters rather
+# than its MLIR fusion emitters: the smoke config's chunk compiles in 1.9 s instead of
+# 3.4 s (Zen 3). In this process that is a debug option of every compile at the quick
+# level, as a jit's compiler_options are; a CLI subprocess gets it in XLA_FLAGS.
+QUICK_FLAG = "--xla_cpu_use_fusion_emitters=false"
+_compile_options = _xla_compiler.get_compile_options
+
+
+def _quick_compile_options(*args, **kwargs):
+    options = _compile_options(*args, **kwargs)
+    if jax.config.values["jax_disable_most_optimizations"]:
+        options.env_option_overrides = [*options.env_option_overrides, ("xla_cpu_use_fusion_emitters", False)]
+    return options
+
+
+_xla_compiler.get_compile_options = _quick_compile_options
+
+
+def _xla_flags(quick: bool) -> str:
+    flags = [f for f in os.environ.get("XLA_FLAGS", "").split() if f != QUICK_FLAG]
+    return " ".join(flags + [QUICK_FLAG] * quick)
+
+
 def _optimized(item) -> bool:
     return item.get_closest_marker("optimized") is not None
 
@@ -114,3 +138,4 @@ def pytest_runtest_setup(item):
         jax.config.update("jax_disable_most_optimizations", quick)
         jax.clear_caches()  # the in-memory executables were compiled at the other level
     os.environ["JAX_DISABLE_MOST_OPTIMIZATIONS"] = "1" if quick else "0"
+    os.environ["XLA_FLAGS"] = _xla_flags(quick)

@@ -1,11 +1,6 @@
 """Under an episode budget the runner steps only the runs still training
 (`vbdsqn_jax.narrowing`): the same results, bit for bit, as the program that keeps
-computing the finished runs, through checkpoints and a restore too.
-
-The tiny-config tests here compile at the quick level (the logic: which runs are
-dropped, the restore of the full layout, the same bits from the same kind of program);
-that the optimised programs of two widths round alike is the slow test at the shipped
-10k-episode config's shape, compiled as users compile."""
+computing the finished runs, through checkpoints and a restore too."""
 
 from pathlib import Path
 
@@ -106,6 +101,7 @@ def test_auto_keeps_a_short_sweep_s_program():
     assert set(_train(narrow="auto").widths) == {10}
 
 
+@pytest.mark.optimized
 def test_narrowing_changes_no_bit_of_the_results(wide, narrowed):
     assert set(wide.widths) == {10}
     assert narrowed.widths[0] == 10 and narrowed.widths[-1] < 10  # it did narrow
@@ -113,6 +109,7 @@ def test_narrowing_changes_no_bit_of_the_results(wide, narrowed):
     _assert_same_results(wide, narrowed)
 
 
+@pytest.mark.optimized
 def test_a_narrowed_run_checkpoints_the_full_layout_and_resumes_to_the_same_bits(wide, narrowed, tmp_path):
     stop = next(i for i, w in enumerate(narrowed.widths) if w < 10) + 1  # a chunk after the first narrowing
     path = tmp_path / "checkpoint.npz"
