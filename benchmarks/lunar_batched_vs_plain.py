@@ -1,6 +1,6 @@
 """Does the JAX port's batched LunarLander step give every episode the per-episode
 step's bits, on draws other than the slow test's? A program like that of
-`tests/envs/test_lunar_lander.py::test_batched_step_is_the_vmapped_step[jax]`
+`tests/envs/test_lunar_lander.py::test_every_episode_gets_the_per_episode_steps_bits_in_a_batch_and_in_any_wave[jax]`
 (48 worlds, 250 steps, every draw from one key argument, here split over the lanes
 rather than folded in by lane index), run for several keys:
 prints how many of the rollout's values differ between `jax.vmap(env.step)` (the

@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from gymnax.environments.environment import Environment
 
 from vbdsqn_jax import envs
 from vbdsqn_jax.envs import make, names
@@ -309,11 +310,12 @@ def test_deterministic(rollout, random_run):
         np.testing.assert_array_equal(a.obs[:n], b.obs[:n])
 
 
-def _lane_rollout(env, step_fn, n: int, steps: int = 250):
-    """n episodes of `steps` random-action steps through `jax.vmap(step_fn)`, every
-    draw of lane i made from fold_in(key, i): lane i's episode is the same whatever n.
-    Returns (final state [n, ...], per-step (obs, reward, terminated, truncated,
-    leg contact) [steps, n, ...])."""
+def _lane_rollout(env, batched_step, n: int, steps: int = 250):
+    """n episodes of `steps` random-action steps, every draw of lane i made from
+    fold_in(key, i), so that lane i's episode is the same whatever n.
+    batched_step(keys [n], state [n], actions [n]) -> (obs, state, reward, terminated,
+    truncated), each [n, ...]. Returns (final state [n, ...], per-step (obs, reward,
+    terminated, truncated, leg contact) [steps, n, ...])."""
     params = env.default_params
 
     @jax.jit
@@ -324,12 +326,32 @@ def _lane_rollout(env, step_fn, n: int, steps: int = 250):
         def body(st, t):
             k1, k2 = jnp.moveaxis(jax.vmap(lambda k: jax.random.split(jax.random.fold_in(k, t)))(lane_keys), 1, 0)
             a = jax.vmap(lambda k: jax.random.randint(k, (), 0, 4))(k2)
-            out = jax.vmap(step_fn, in_axes=(0, 0, 0, None))(k1, st, a, params)
+            out = batched_step(k1, st, a)
             return out[1], (out[0], out[2], out[3], out[4], out[1].world.leg_contact)
 
         return jax.lax.scan(body, st, jnp.arange(1, steps + 1))
 
     return run(jax.random.key(4))
+
+
+def _vmapped(env, step_fn):
+    return lambda k, st, a: jax.vmap(step_fn, in_axes=(0, 0, 0, None))(k, st, a, env.default_params)[:5]
+
+
+def _wave(env, n: int):
+    """The evaluation's step of an n-episode wave: its live episodes (here all) in
+    sub-batches of `lanes.sub_batch_width(n, the env's lane_capacity)`."""
+    from vbdsqn_jax import lanes
+
+    width = lanes.sub_batch_width(n, envs.spec("LunarLander-v3").lane_capacity)
+
+    def step(k, st, a):
+        shapes = jax.eval_shape(_vmapped(env, env.step), k, st, a)
+        default = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
+        return lanes.where_lanes(jnp.ones(n, bool), lambda k, s, a: env.step(k, s, a, env.default_params)[:5],
+                                 (k, st, a), default, width)
+
+    return step
 
 
 def _first_lanes(rollout, n: int):
@@ -339,60 +361,35 @@ def _first_lanes(rollout, n: int):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("backend", BACKENDS)
-def test_batched_step_is_the_vmapped_step(backend):
+def test_every_episode_gets_the_per_episode_steps_bits_in_a_batch_and_in_any_wave(backend):
     """`jax.vmap(env.step)` runs `step_batch` (reset, narrow phase, contact solve and
-    TOI only where needed); every episode must get the per-episode step's bits.
-    48 worlds solve their contacts all at once, 80 in sub-batches (world.py). The
-    per-episode step (gymnax's `Environment.step`, vmapped) is one 80-world rollout:
-    its first 48 lanes are the 48-world rollout's episodes (each lane's draws are its
-    own, and the plain step's lanes never mix: checked equal bit for bit when this
-    test was written), so both batched rollouts compare against it."""
-    from gymnax.environments.environment import Environment
+    TOI only where needed), and the evaluation steps a wave's live episodes in
+    sub-batches of `lanes.sub_batch_width(lanes in the wave, lane_capacity)`: every
+    episode must get the per-episode step's bits (gymnax's `Environment.step`,
+    vmapped) either way, whatever the batch or the wave.
 
+    - 48 worlds solve their contacts all at once (world.py);
+    - a 100-episode wave (2 runs x 50 episodes) steps them as one 104-world batch,
+      whose contacts are solved in sub-batches of merged bodies;
+    - a 256-episode wave is the widest sub-batch (`lane_capacity`): the batched step
+      rounds differently in a sub-batch that is not whole vectors, so this and the
+      100-episode wave must agree.
+    One 256-world per-episode rollout serves them all: each lane's draws are its own
+    and the per-episode step's lanes never mix (its first 48 and 80 lanes equalled
+    48- and 80-world rollouts bit for bit when this test was written)."""
+    from vbdsqn_jax import lanes
     from vbdsqn_jax.envs.lunar_lander import world as Wd
 
+    assert Wd.WHOLE_BATCH_UP_TO >= 48
+    width = lanes.sub_batch_width(100, envs.spec("LunarLander-v3").lane_capacity)
+    assert width > Wd.WHOLE_BATCH_UP_TO and lanes.default_capacity(width) <= Wd.MERGE_BODIES_UP_TO
+
     env = make_lunar_lander(backend)
-    plain = _lane_rollout(env, lambda *a: Environment.step(env, *a), 80)
-    for n in (48, 80):
-        assert (n <= Wd.WHOLE_BATCH_UP_TO) == (n == 48)
-        batched = _lane_rollout(env, env.step, n)
-        for x, y in zip(jax.tree.leaves(_first_lanes(batched, n)), jax.tree.leaves(_first_lanes(plain, n)), strict=True):
-            np.testing.assert_array_equal(x, y, err_msg=f"{n} worlds")
-        terminated, legs = np.asarray(batched[1][2]), np.asarray(batched[1][4])
+    plain = _lane_rollout(env, _vmapped(env, lambda *a: Environment.step(env, *a)), 256)
+    for what, step, n in (("48 worlds", _vmapped(env, env.step), 48), ("a 100-episode wave", _wave(env, 100), 100),
+                          ("a 256-episode wave", _wave(env, 256), 256)):
+        ours = _lane_rollout(env, step, n)
+        for x, y in zip(jax.tree.leaves(_first_lanes(ours, n)), jax.tree.leaves(_first_lanes(plain, n)), strict=True):
+            np.testing.assert_array_equal(x, y, err_msg=what)
+        terminated, legs = np.asarray(ours[1][2]), np.asarray(ours[1][4])
         assert terminated.sum() >= 10 and legs.any()  # the batch crashed, landed, restarted
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("backend", BACKENDS)
-def test_an_episode_gets_the_same_bits_whatever_the_wave_size(backend):
-    """Evaluation steps a wave's live episodes in sub-batches of
-    `lanes.sub_batch_width(lanes in the wave, envs.spec("LunarLander-v3").lane_capacity)`. Each of a
-    100-episode wave (2 runs x 50 episodes) must be stepped as in a 256-episode one:
-    the batched step rounds differently in a sub-batch that is not whole vectors."""
-    from vbdsqn_jax import lanes
-
-    env = make_lunar_lander(backend)
-    params = env.default_params
-    keys = jax.random.split(jax.random.key(0), 256)
-    actions = jax.random.randint(jax.random.key(1), (40, 256), 0, 4)
-
-    def roll(n):
-        width = lanes.sub_batch_width(n, envs.spec("LunarLander-v3").lane_capacity)
-
-        def one(k, s, a):
-            obs, s, *_ = env.step(k, s, a, params)
-            return obs, s
-
-        @jax.jit
-        def run(keys, actions):
-            obs0, st = jax.vmap(env.reset, in_axes=(0, None))(keys, params)
-
-            def body(st, a):
-                obs, st = lanes.where_lanes(jnp.ones(n, bool), one, (keys, st, a), (obs0, st), width)
-                return st, obs
-
-            return jax.lax.scan(body, st, actions)[1]
-
-        return np.asarray(run(keys[:n], actions[:, :n]))
-
-    np.testing.assert_array_equal(roll(100), roll(256)[:, :100])
