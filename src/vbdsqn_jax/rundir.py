@@ -304,8 +304,8 @@ class RunDir:
         # write_config opens the document with `---` and closes it with `...`: a file cut
         # at a line boundary is still YAML, and would load with defaults for the rest.
         if body.startswith("---") and body.rstrip().splitlines()[-1] != "...":
-            raise RunDirError(f"{path} is cut short: it lacks the `...` line that ends a run's config "
-                              "(a disk that filled, or a copy that stopped); copy it again or start the run anew")
+            raise RunDirError(f"{path} lacks the `...` line that ends a run's config: it was cut short (a disk "
+                              "that filled, a copy that stopped) or that line was edited away; restore it whole")
         try:
             return config_lib.load(path)
         except ConfigError as err:
