@@ -80,14 +80,15 @@ def public_tmp():
 # than its MLIR fusion emitters: the smoke config's chunk compiles in 1.9 s instead of
 # 3.4 s (Zen 3). In this process that is a debug option of every compile at the quick
 # level, as a jit's compiler_options are; a CLI subprocess gets it in XLA_FLAGS.
-QUICK_FLAG = "--xla_cpu_use_fusion_emitters=false"
+QUICK_OPTION = "xla_cpu_use_fusion_emitters"
+QUICK_FLAG = f"--{QUICK_OPTION}=false"
 _compile_options = _xla_compiler.get_compile_options
 
 
 def _quick_compile_options(*args, **kwargs):
     options = _compile_options(*args, **kwargs)
     if jax.config.values["jax_disable_most_optimizations"]:
-        options.env_option_overrides = [*options.env_option_overrides, ("xla_cpu_use_fusion_emitters", False)]
+        options.env_option_overrides = [*options.env_option_overrides, (QUICK_OPTION, False)]
     return options
 
 

@@ -12,9 +12,10 @@ MANY_CHUNKS = ["total_steps=1200", "chunk_steps=40"]
 QUIET = ["--no-progress", "--no-report"]
 
 
-def train_reference(run_dir: Path) -> Path:
-    """The smoke config with MANY_CHUNKS, trained without interruption."""
-    assert main([str(SMOKE), "--set", *MANY_CHUNKS, "--out", str(run_dir), *QUIET]) == 0
+def train_reference(run_dir: Path, chunks: list[str] = MANY_CHUNKS) -> Path:
+    """The smoke config with `chunks` (its steps and chunk size), trained without
+    interruption."""
+    assert main([str(SMOKE), "--set", *chunks, "--out", str(run_dir), *QUIET]) == 0
     return run_dir
 
 

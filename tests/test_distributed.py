@@ -14,7 +14,7 @@ import pytest
 
 from vbdsqn_jax import checkpoint
 
-from smoke_runs import QUIET, ROOT, SMOKE
+from smoke_runs import ROOT, SMOKE, train_reference
 from test_sweep import assert_same_tables, status
 
 # 15 chunks of 40 steps: a failure injected after the 4th lands mid-run, and each of the
@@ -27,11 +27,7 @@ CHUNKS = ["total_steps=600", "chunk_steps=40"]
 def reference(tmp_path_factory):
     """The smoke config at CHUNKS, trained in one process with two devices, at full
     optimisation: the level of the tests that compare against it."""
-    from vbdsqn_jax.sweep import main
-
-    run_dir = tmp_path_factory.mktemp("reference") / "run"
-    assert main([str(SMOKE), "--set", *CHUNKS, "--out", str(run_dir), *QUIET]) == 0
-    return run_dir
+    return train_reference(tmp_path_factory.mktemp("reference") / "run", CHUNKS)
 
 
 def _free_port() -> int:

@@ -322,20 +322,20 @@ class Curves:
             return out
         configs = {spec.index: config_name(spec) for spec in self.runs}
         seeds = pd.Series(configs).value_counts()
-        run, schedule_of, step = (ev[c].to_numpy() for c in ("run", "schedule", "env_step"))
+        run, schedule_of, step, episode = (ev[c].to_numpy() for c in ("run", "schedule", "env_step", "episode"))
+        returns = ev["eval_return"].to_numpy().astype(float)
         config_of = np.array([configs[r] for r in run])
         for name, schedule in dict.fromkeys(zip(config_of, schedule_of)):
-            mask = (config_of == name) & (schedule_of == schedule)
-            order = np.lexsort((step[mask], run[mask]))  # each run's points in env-step order
-            xs = ev["episode" if schedule == "episode" else "env_step"].to_numpy()[mask][order]
-            returns = ev["eval_return"].to_numpy()[mask][order].astype(float)
-            ids, starts, counts = np.unique(run[mask][order], return_index=True, return_counts=True)
+            rows = np.flatnonzero((config_of == name) & (schedule_of == schedule))
+            rows = rows[np.lexsort((step[rows], run[rows]))]  # each run's points in env-step order
+            ids, starts, counts = np.unique(run[rows], return_index=True, return_counts=True)
             if len(ids) < seeds[name]:
                 out[(name, schedule)] = []
                 continue
             # [point, run], one contiguous row per point: the i-th point of every seed
             # in run order, added in the order it always has been.
-            take = (starts[:, None] + np.arange(counts.min())).T
+            take = rows[(starts[:, None] + np.arange(counts.min())).T]
+            xs = episode if schedule == "episode" else step
             out[(name, schedule)] = [(int(np.round(np.mean(x))), float(v.mean()), float(v.std()))
                                      for x, v in zip(np.ascontiguousarray(xs[take]), np.ascontiguousarray(returns[take]))]
         return out
