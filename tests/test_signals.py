@@ -10,6 +10,7 @@ import re
 import shutil
 import signal
 import time
+from pathlib import Path
 
 import pytest
 
@@ -29,8 +30,25 @@ def _answers(run_dir, resumed: bool) -> list[str]:
     ]
 
 
+def _handles(pid: int, sig: int) -> bool:
+    """Whether process `pid` has a handler for `sig` (its SigCgt mask in /proc)."""
+    try:
+        status = Path(f"/proc/{pid}/status").read_text()
+    except FileNotFoundError:  # it exited
+        return True
+    caught = int(next(ln for ln in status.splitlines() if ln.startswith("SigCgt:")).split()[1], 16)
+    return bool(caught >> (sig - 1) & 1)
+
+
 def _stop_at(args, delay: float, sig: int) -> tuple[int, str]:
+    """`delay` seconds after the command's first instruction, which takes the stop
+    signals over. (Before it the interpreter is starting, and a signal has its default
+    action: on a loaded machine that window alone can be longer than 50 ms.)"""
     proc = sweep_process(*args)
+    if Path("/proc/self/status").is_file():
+        deadline = time.monotonic() + 60
+        while proc.poll() is None and not _handles(proc.pid, sig) and time.monotonic() < deadline:
+            time.sleep(0.001)
     time.sleep(delay)
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=300)
