@@ -270,15 +270,19 @@ def test_xla_cache_under_a_home_that_cannot_be_written_stays_off_quietly(tmp_pat
 # -- the shipped configs by name -----------------------------------------------------
 
 
-def test_an_unknown_config_name_lists_the_shipped_ones(tmp_path):
-    res = run_client(["-m", "vbdsqn_jax.sweep", "lunr"], cwd=tmp_path, env=user_env(tmp_path), timeout=300)
-    assert res.returncode == 2
+def test_an_unknown_config_name_lists_the_shipped_ones(tmp_path, monkeypatch, capsys):
+    # From an empty directory, in this process: the names come from the installed
+    # package (test_sweep.py's end-to-end test runs one in a process of its own).
+    from vbdsqn_jax import sweep
+
+    monkeypatch.chdir(tmp_path)
+    assert sweep.main(["lunr"]) == 2
     names = ", ".join(sorted(p.stem for p in (ROOT / "configs").glob("*.yaml")))
-    assert res.stderr.strip().splitlines() == [
+    assert capsys.readouterr().err.strip().splitlines() == [
         f"error: 'lunr' is neither a config file nor a shipped config; the shipped configs are {names} "
         "(run one by name, e.g. python -m vbdsqn_jax.sweep lunar; --configs describes them)"]
-    res = run_client(["-m", "vbdsqn_jax.sweep", "--configs"], cwd=tmp_path, env=user_env(tmp_path), timeout=300)
-    assert res.returncode == 0 and "LunarLander-v2, the paper's Section 3.3 / Fig. 7 / Fig. 10 protocol." in res.stdout
+    assert sweep.main(["--configs"]) == 0
+    assert "LunarLander-v2, the paper's Section 3.3 / Fig. 7 / Fig. 10 protocol." in capsys.readouterr().out
 
 
 def test_a_file_wins_over_a_shipped_name(tmp_path):
@@ -318,12 +322,5 @@ def test_a_gymnax_client_steps_the_native_lunar_lander(empty_dir, tmp_path):
     assert list(empty_dir.iterdir()) == []
 
 
-def test_a_shipped_config_by_name_end_to_end(empty_dir, tmp_path):
-    """`python -m vbdsqn_jax.sweep smoke` from a directory without configs/, with no
-    compiler and a home that cannot be written, writes the run and its report. (XLA's
-    cache stays the tests' own, so the smoke program compiled by other tests is reused.)"""
-    res = run_client(["-m", "vbdsqn_jax.sweep", "smoke", "--no-progress", "--out", "run"], cwd=empty_dir, env=user_env(tmp_path))
-    assert res.returncode == 0, res.stderr
-    report = (empty_dir / "run" / "report.md").read_text()
-    assert "Table 2" in report
-    assert sorted(p.name for p in empty_dir.iterdir()) == ["run"]
+# The sweep of a shipped config by name, end to end from an empty directory with this
+# module's user environment, is test_sweep.py's test_smoke_end_to_end_through_the_cli.

@@ -256,10 +256,6 @@ def test_step_schedule_only_has_no_episode_figure_but_the_same_statistics(tmp_pa
 # The command line.
 
 
-def run_cli(*args):
-    return subprocess.run([sys.executable, "-m", "vbdsqn_jax.report", *map(str, args)], capture_output=True, text=True, timeout=300)
-
-
 def assert_one_sentence_error(rc, err, *words):
     assert rc == 2
     assert "Traceback" not in err
@@ -269,9 +265,11 @@ def assert_one_sentence_error(rc, err, *words):
         assert w in lines[0]
 
 
-def test_cli_missing_directory_is_exit_2_with_one_sentence(tmp_path):
-    p = run_cli(tmp_path / "missing")
-    assert_one_sentence_error(p.returncode, p.stderr, "missing", "no such directory")
+def test_cli_missing_directory_is_exit_2_with_one_sentence(tmp_path, capsys):
+    # `python -m vbdsqn_jax.report` is `sys.exit(main())`; its own process (exit 2, no
+    # traceback) is run by test_write_faults.py's read-only tests.
+    assert report.main([str(tmp_path / "missing")]) == 2
+    assert_one_sentence_error(2, capsys.readouterr().err, "missing", "no such directory")
 
 
 def test_cli_bad_inputs_are_exit_2_with_one_sentence(tmp_path, capsys):
@@ -440,9 +438,9 @@ def test_a_sweep_still_training_gets_a_partial_report_and_finishes_undisturbed(r
             time.sleep(0.05)
         sweep.send_signal(signal.SIGSTOP)
         assert sweep.poll() is None, "the sweep ended before the report could be taken"
-        done = subprocess.run([sys.executable, "-m", "vbdsqn_jax.report", str(run_dir)], capture_output=True, text=True,
-                              timeout=300)
-        assert done.returncode == 0, done.stderr
+        # In this process: the claim is about the run directory a live sweep holds (the
+        # report's own process is tested in test_write_faults.py).
+        assert report.main([str(run_dir)]) == 0
         text = (run_dir / "partial" / "report.md").read_text()
         assert "**Partial report** of a sweep that is still training" in text
         assert not (run_dir / "report.md").exists()

@@ -58,10 +58,19 @@ def assert_same_tables(dir_a: Path, dir_b: Path) -> None:
 
 
 def test_smoke_end_to_end_through_the_cli(tmp_path):
-    run_dir = tmp_path / "smoke"
-    proc = sweep_process(SMOKE, "--out", run_dir)
-    out, err = proc.communicate(timeout=600)
-    assert proc.returncode == 0, err
+    """`python -m vbdsqn_jax.sweep smoke` as a user of the installed package runs it: a
+    shipped config by name, from a directory without configs/ in which it writes
+    nothing but the run, with no compiler and a home that cannot be written. (XLA's
+    cache stays the tests' own, so the smoke program compiled by other tests is reused.)"""
+    from test_package import run_client, user_env
+
+    cwd = tmp_path / "empty"
+    cwd.mkdir()
+    proc = run_client(["-m", "vbdsqn_jax.sweep", "smoke", "--no-progress", "--out", "smoke"], cwd=cwd,
+                      env=user_env(tmp_path), timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    assert sorted(p.name for p in cwd.iterdir()) == ["smoke"]
+    run_dir = cwd / "smoke"
     config = load(run_dir / "config.yaml")
     # The saved config is the resolved one: `backend: auto` becomes the env's backend.
     assert config == load(SMOKE).replace(name=config.name, backend="jax")
@@ -84,6 +93,7 @@ def test_smoke_end_to_end_through_the_cli(tmp_path):
     assert evaluations[evaluations.algorithm != "vbdsqn"].tau.isna().all()
     assert (episodes.groupby("run").length.sum() <= config.total_steps).all()
     report = (run_dir / "report.md").read_text()
+    assert "Table 2" in report
     figures = sorted((run_dir / "figures").glob("*.png"))
     assert figures
     for figure in figures:
