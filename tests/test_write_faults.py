@@ -155,12 +155,49 @@ def test_a_report_the_file_system_refuses_is_one_sentence_and_a_rerun_writes_it_
 # -- run directories the user cannot write ---------------------------------------------
 
 
-@pytest.fixture
-def read_only(reported, tmp_path):
-    """A copy of the reported run that the commands below cannot write, and a
-    writable directory for their --out. Root ignores file permissions, so as root the
-    commands see the copy through a read-only bind mount (`_as_reader`); otherwise
-    the copy's permissions forbid writing."""
+# Each command a reader runs below, as `python -m MODULE ARGS`: {name: (MODULE, ARGS)},
+# where {run} is the read-only run directory and {out} the writable one.
+READER_COMMANDS = {
+    "resume": ("vbdsqn_jax.sweep", ["--resume", "{run}", "--no-progress"]),
+    "report": ("vbdsqn_jax.report", ["{run}"]),
+    "report --out": ("vbdsqn_jax.report", ["{run}", "--out", "{out}/report"]),
+    "evaluate": ("vbdsqn_jax.evaluate", ["{run}", "--episodes", "2"]),
+    "evaluate --out": ("vbdsqn_jax.evaluate", ["{run}", "--episodes", "2", "--out", "{out}/rescored.csv"]),
+    "compare": ("vbdsqn_jax.report.compare", ["{run}", "{run}"]),
+}
+
+# Runs the commands one after another in one process, each as `python -m` runs it (runpy:
+# its `__main__` code, its sys.exit code, its own output and any traceback), and prints
+# what each did as JSON. One interpreter instead of one per command: ~3 s less each.
+_READER = """
+import contextlib, io, json, runpy, sys, traceback, warnings
+warnings.filterwarnings("ignore", category=RuntimeWarning, module="runpy")  # a module run twice
+done = {}
+for name, (module, args) in json.loads(sys.argv[1]).items():
+    out, err = io.StringIO(), io.StringIO()
+    sys.argv = [module, *args]
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            runpy.run_module(module, run_name="__main__", alter_sys=True)
+            code = 0
+        except SystemExit as e:
+            code = e.code if isinstance(e.code, int) else 1
+        except BaseException:
+            traceback.print_exc()
+            code = 1
+    done[name] = {"code": code, "stdout": out.getvalue(), "stderr": err.getvalue()}
+print(json.dumps(done))
+"""
+
+
+@pytest.fixture(scope="module")
+def read_only(reported, tmp_path_factory):
+    """A copy of the reported run that a reader cannot write, a writable directory for
+    their --out, and what each of READER_COMMANDS did there: {name: {code, stdout,
+    stderr}}. Root ignores file permissions, so as root the commands see the copy
+    through a read-only bind mount (`_as_reader`); otherwise the copy's permissions
+    forbid writing."""
+    tmp_path = tmp_path_factory.mktemp("read_only")
     run_dir = _copy(reported, tmp_path / "run")
     out = tmp_path / "out"
     out.mkdir()
@@ -168,15 +205,19 @@ def read_only(reported, tmp_path):
     if os.geteuid() != 0:
         for p in files:
             p.chmod(p.stat().st_mode & ~(stat.S_IWUSR | stat.S_IWGRP | stat.S_IWOTH))
-    yield run_dir, out
+    commands = {name: (module, [a.format(run=run_dir, out=out) for a in args])
+                for name, (module, args) in READER_COMMANDS.items()}
+    p = _as_reader(["-c", _READER, json.dumps(commands)], run_dir, out)
+    assert p.returncode == 0, p.stderr
+    yield run_dir, out, json.loads(p.stdout.strip().splitlines()[-1])
     for p in files:
         p.chmod(p.stat().st_mode | stat.S_IWUSR)
 
 
 def _as_reader(args: list, run_dir: Path, cwd: Path) -> subprocess.CompletedProcess:
-    """`python -m ARGS` by a user who may read `run_dir` but not write it: as root,
-    in a mount namespace of its own where `run_dir` is mounted read-only on itself."""
-    cmd = [sys.executable, "-m", *map(str, args)]
+    """`python ARGS` by a user who may read `run_dir` but not write it: as root, in a
+    mount namespace of its own where `run_dir` is mounted read-only on itself."""
+    cmd = [sys.executable, *map(str, args)]
     if os.geteuid() == 0:
         if shutil.which("unshare") is None:
             pytest.skip("root without util-linux's unshare: no read-only mount to test with")
@@ -188,30 +229,28 @@ def _as_reader(args: list, run_dir: Path, cwd: Path) -> subprocess.CompletedProc
 
 
 def test_resume_of_a_run_directory_that_is_not_writable_is_one_sentence(read_only):
-    run_dir, out = read_only
-    p = _as_reader(["vbdsqn_jax.sweep", "--resume", run_dir, "--no-progress"], run_dir, out)
-    assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr
-    assert p.stderr.strip() == p.stderr.strip().splitlines()[-1]  # one line
-    assert f"{run_dir} is not writable" in p.stderr and "copy it" in p.stderr
+    run_dir, out, ran = read_only
+    p = ran["resume"]
+    assert p["code"] == 2 and "Traceback" not in p["stderr"], p["stderr"]
+    assert p["stderr"].strip() == p["stderr"].strip().splitlines()[-1]  # one line
+    assert f"{run_dir} is not writable" in p["stderr"] and "copy it" in p["stderr"]
 
 
 def test_a_read_only_run_directory_is_reported_with_out_and_says_so_without(read_only, reported):
-    run_dir, out = read_only
-    p = _as_reader(["vbdsqn_jax.report", run_dir], run_dir, out)
-    assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr
-    assert f"{run_dir} is not writable" in p.stderr and "--out" in p.stderr
-    p = _as_reader(["vbdsqn_jax.report", run_dir, "--out", out / "report"], run_dir, out)
-    assert p.returncode == 0, p.stderr
+    run_dir, out, ran = read_only
+    p = ran["report"]
+    assert p["code"] == 2 and "Traceback" not in p["stderr"], p["stderr"]
+    assert f"{run_dir} is not writable" in p["stderr"] and "--out" in p["stderr"]
+    assert ran["report --out"]["code"] == 0, ran["report --out"]["stderr"]
     assert _report_files(out / "report", run_dir) == _report_files(reported)
 
 
 def test_a_read_only_run_directory_is_rescored_with_out_and_says_so_without(read_only):
-    run_dir, out = read_only
-    p = _as_reader(["vbdsqn_jax.evaluate", run_dir, "--episodes", "2"], run_dir, out)
-    assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr
-    assert f"{run_dir} is not writable" in p.stderr and "--out" in p.stderr
-    p = _as_reader(["vbdsqn_jax.evaluate", run_dir, "--episodes", "2", "--out", out / "rescored.csv"], run_dir, out)
-    assert p.returncode == 0, p.stderr
+    run_dir, out, ran = read_only
+    p = ran["evaluate"]
+    assert p["code"] == 2 and "Traceback" not in p["stderr"], p["stderr"]
+    assert f"{run_dir} is not writable" in p["stderr"] and "--out" in p["stderr"]
+    assert ran["evaluate --out"]["code"] == 0, ran["evaluate --out"]["stderr"]
     assert len(pd.read_csv(out / "rescored.csv")) == 8  # the smoke config's runs
 
 
@@ -228,9 +267,8 @@ def test_a_rescoring_the_file_system_refuses_is_one_sentence(reported, tmp_path,
 
 
 def test_compare_reads_a_read_only_run_directory(read_only):
-    run_dir, out = read_only
-    p = _as_reader(["vbdsqn_jax.report.compare", run_dir, run_dir], run_dir, out)
-    assert p.returncode == 0, p.stderr
+    run_dir, out, ran = read_only
+    assert ran["compare"]["code"] == 0, ran["compare"]["stderr"]
 
 
 # -- what a resume and a sweep say before they train -----------------------------------
