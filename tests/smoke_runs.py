@@ -7,15 +7,17 @@ from vbdsqn_jax.sweep import main
 
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE = ROOT / "configs" / "smoke.yaml"
-# Many short chunks, so a signal sent after the first checkpoint lands mid-run.
-MANY_CHUNKS = ["total_steps=1200", "chunk_steps=40"]
+# Many short chunks (15), so a signal sent after the first checkpoint lands mid-run. Each
+# chunk costs the host ~0.1 s (checkpoint, curves, records) whatever its steps, so
+# more chunks cost time without covering more: 600 steps hold ~30 training episodes and
+# 3 evaluations a run.
+MANY_CHUNKS = ["total_steps=600", "chunk_steps=40"]
 QUIET = ["--no-progress", "--no-report"]
 
 
-def train_reference(run_dir: Path, chunks: list[str] = MANY_CHUNKS) -> Path:
-    """The smoke config with `chunks` (its steps and chunk size), trained without
-    interruption."""
-    assert main([str(SMOKE), "--set", *chunks, "--out", str(run_dir), *QUIET]) == 0
+def train_reference(run_dir: Path) -> Path:
+    """The smoke config with MANY_CHUNKS, trained without interruption."""
+    assert main([str(SMOKE), "--set", *MANY_CHUNKS, "--out", str(run_dir), *QUIET]) == 0
     return run_dir
 
 

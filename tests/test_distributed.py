@@ -14,20 +14,19 @@ import pytest
 
 from vbdsqn_jax import checkpoint
 
-from smoke_runs import ROOT, SMOKE, train_reference
+from smoke_runs import MANY_CHUNKS, ROOT, SMOKE, train_reference
 from test_sweep import assert_same_tables, status
 
-# 15 chunks of 40 steps: a failure injected after the 4th lands mid-run, and each of the
-# module's two-process sittings pays for half the chunks of the smoke runs elsewhere
-# (a chunk of a distributed sweep costs ~0.2 s: its collectives and two checkpoints).
-CHUNKS = ["total_steps=600", "chunk_steps=40"]
+# MANY_CHUNKS, the smoke runs' 15 chunks of 40 steps: a failure injected after the 4th
+# lands mid-run (a chunk of a distributed sweep costs ~0.2 s: its collectives and two
+# checkpoints).
 
 
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory):
-    """The smoke config at CHUNKS, trained in one process with two devices, at full
+    """The smoke config at MANY_CHUNKS, trained in one process with two devices, at full
     optimisation: the level of the tests that compare against it."""
-    return train_reference(tmp_path_factory.mktemp("reference") / "run", CHUNKS)
+    return train_reference(tmp_path_factory.mktemp("reference") / "run")
 
 
 def _free_port() -> int:
@@ -61,7 +60,7 @@ def finish(procs, timeout=240):
 
 def test_two_processes_give_the_bits_of_one_process_with_two_devices(tmp_path, reference):
     run_dir = tmp_path / "run"
-    finish(start([SMOKE, "--set", *CHUNKS, "--out", run_dir]))
+    finish(start([SMOKE, "--set", *MANY_CHUNKS, "--out", run_dir]))
     assert_same_tables(reference, run_dir)  # evaluations, episodes, diagnostics
     assert (run_dir / "checkpoint.p0.npz").is_file() and (run_dir / "checkpoint.p1.npz").is_file()
     assert not (run_dir / "checkpoint.npz").exists()
@@ -95,7 +94,7 @@ def test_a_failing_process_ends_every_process_and_resume_is_bit_identical(tmp_pa
     code, bound = FAILURES[kind]
     run_dir = tmp_path / "run"
     extra = [["--raise-after-chunks", "6"] if kind == "exception" and i == 1 else [] for i in range(2)]
-    procs = start([SMOKE, "--set", *CHUNKS, "--out", run_dir], per_process=extra)
+    procs = start([SMOKE, "--set", *MANY_CHUNKS, "--out", run_dir], per_process=extra)
     deadline = time.time() + 180
     while status(run_dir).get("chunks", 0) < 4:
         assert time.time() < deadline and all(p.poll() is None for p in procs), "the run made no progress"
@@ -139,7 +138,7 @@ def test_a_signal_to_one_process_during_the_start_up_ends_both(tmp_path, delay):
     joins them to say so) or while it starts (4 s): both exit 75 within seconds, process
     0 saying why, instead of waiting for JAX's start-up timeout (300 s) and aborting."""
     run_dir = tmp_path / "run"
-    procs = start([SMOKE, "--set", *CHUNKS, "--out", run_dir])
+    procs = start([SMOKE, "--set", *MANY_CHUNKS, "--out", run_dir])
     time.sleep(delay)
     procs[1].send_signal(signal.SIGTERM)
     started = time.monotonic()
@@ -155,7 +154,7 @@ def test_a_signal_to_one_process_during_the_start_up_ends_both(tmp_path, delay):
 def test_processes_resume_at_their_common_chunk(tmp_path, reference):
     # Process 1 was killed before writing its latest checkpoint: it is one chunk behind.
     run_dir = tmp_path / "run"
-    procs = start([SMOKE, "--set", *CHUNKS, "--out", run_dir, "--stop-after-chunks", "3"])
+    procs = start([SMOKE, "--set", *MANY_CHUNKS, "--out", run_dir, "--stop-after-chunks", "3"])
     for p in procs:
         p.communicate(timeout=240)
         assert p.returncode == 130

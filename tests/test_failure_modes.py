@@ -113,10 +113,10 @@ def test_both_checkpoints_damaged_is_one_sentence(stopped, tmp_path, capsys):
 def test_resume_says_what_was_edited(stopped, tmp_path, capsys):
     run_dir = _copy(stopped, tmp_path / "run")
     cfg = run_dir / "config.yaml"
-    cfg.write_text(cfg.read_text().replace("total_steps: 1200", "total_steps: 1240"))
+    cfg.write_text(cfg.read_text().replace("total_steps: 600", "total_steps: 640"))
     code, err = run_cli(["--resume", run_dir, "--stop-after-chunks", "4"], capsys)
     assert code == 130
-    assert "was edited since the checkpoint (`total_steps` is 1240 in config.yaml but the checkpoint was trained with 1200)" in err
+    assert "was edited since the checkpoint (`total_steps` is 640 in config.yaml but the checkpoint was trained with 600)" in err
 
 
 # -- 4. run directories that cannot be created ---------------------------------------

@@ -213,11 +213,13 @@ def test_a_diverging_run_is_named_and_marked_in_the_report(tmp_path, capsys):
     """lr=1000 blows the Q-values up: every run gets one warning line naming it and
     the env step, and the report's tables mark the algorithms whose runs diverged."""
     run_dir = tmp_path / "diverged"
-    assert main([str(SMOKE), "--set", "lr=1000", "tau_sweep=[]", "--out", str(run_dir), "--no-progress"]) == 0
+    # (lr is a value of the program, not its shape: the smoke program, compiled once.)
+    assert main([str(SMOKE), "--set", "lr=1000", "--out", str(run_dir), "--no-progress"]) == 0
     err = capsys.readouterr().err
     warnings = [ln for ln in err.splitlines() if ln.startswith("warning: run ") and "diverged by env step" in ln]
-    assert len(warnings) == 6, err  # 3 algorithms x 2 seeds, each named once
+    assert len(warnings) == 8, err  # 3 algorithms x 2 seeds and VBDSQN τ=1 x 2 seeds, each named once
     assert any(ln.startswith("warning: run VBDSQN τ=5 seed 1 diverged by env step ") for ln in warnings)
+    assert any(ln.startswith("warning: run VBDSQN τ=1 seed 0 diverged by env step ") for ln in warnings)
     report = (run_dir / "report.md").read_text()
     assert "| DQN †" in report and "† Runs that diverged, left in the scores: run DQN seed 0 diverged" in report
 
@@ -246,9 +248,10 @@ def test_keys_lists_every_config_key_with_a_meaning(capsys):
 
 def test_dry_run_trains_nothing(tmp_path, capsys):
     run_dir = tmp_path / "dry"
-    assert main([str(SMOKE), "--set", "seeds=3", "--dry-run", "--out", str(run_dir)]) == 0
+    # (The budget is a value of the program, not its shape: the smoke program, timed.)
+    assert main([str(SMOKE), "--set", "total_steps=900", "--dry-run", "--out", str(run_dir)]) == 0
     out = capsys.readouterr().out
-    assert "seeds: 3" in out and "runs: 12 (dqn 3, dsn 3, vbdsqn 6;" in out
+    assert "total_steps: 900" in out and "runs: 8 (dqn 2, dsn 2, vbdsqn 4;" in out
     assert "memory: state ≈ " in out and "time: about " in out and out.strip().endswith("nothing was trained (--dry-run)")
     assert "of training on this machine" in out and "env-steps/s with updates, timed over 200 steps" in out
     assert not run_dir.exists()
