@@ -126,6 +126,10 @@ class Program:
         key, k_net, k_env, k_eval = run_keys(hp)
         params = self.agent.init(k_net, self.obs_shape)
         obs, env_state = self.env.reset(k_env, self.env_params)
+        # Strongly typed, as a checkpoint restores every leaf: a weak-typed leaf (gymnax's
+        # CartPole counts `time` from a Python 0) would make a resumed run's chunk a
+        # second program, compiled again, of the same bits.
+        env_state = jax.tree.map(lambda x: jnp.asarray(x, x.dtype), env_state)
         slots = evaluation.snapshot(
             evaluation.empty_slots(params, c.eval_slots), params, jnp.int32(0), jnp.int32(0), evaluation.first_flags(hp)
         )
