@@ -49,6 +49,16 @@ def tiny(**changes) -> Config:
     return Config(**{**TINY, **changes})
 
 
+@pytest.mark.parametrize("env", ["CartPole-v1", "MountainCar-v0", "LunarLander-v3"])
+def test_the_initial_state_is_typed_as_a_restored_one(env):
+    """A checkpoint restores every leaf strongly typed: a weak-typed leaf in the initial
+    state (gymnax's CartPole counts `time` from a Python 0) would make every resumed
+    run's chunk a second program to compile. Traced only (eval_shape), not compiled."""
+    shapes = Experiment(tiny(env=env)).state_shapes()
+    weak = [jax.tree_util.keystr(p) for p, x in jax.tree_util.tree_flatten_with_path(shapes)[0] if x.weak_type]
+    assert weak == []
+
+
 def run_all(exp: Experiment):
     state = exp.init()
     chunks = []
