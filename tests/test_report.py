@@ -266,8 +266,8 @@ def assert_one_sentence_error(rc, err, *words):
 
 
 def test_cli_missing_directory_is_exit_2_with_one_sentence(tmp_path, capsys):
-    # `python -m vbdsqn_jax.report` is `sys.exit(main())`; its own process (exit 2, no
-    # traceback) is run by test_write_faults.py's read-only tests.
+    # `python -m vbdsqn_jax.report` is `sys.exit(main())`; test_write_faults.py's
+    # read-only tests run that entry point as `python -m` does (exit 2, no traceback).
     assert report.main([str(tmp_path / "missing")]) == 2
     assert_one_sentence_error(2, capsys.readouterr().err, "missing", "no such directory")
 
@@ -439,7 +439,7 @@ def test_a_sweep_still_training_gets_a_partial_report_and_finishes_undisturbed(r
         sweep.send_signal(signal.SIGSTOP)
         assert sweep.poll() is None, "the sweep ended before the report could be taken"
         # In this process: the claim is about the run directory a live sweep holds (the
-        # report's own process is tested in test_write_faults.py).
+        # `python -m` entry point is run in test_write_faults.py's read-only tests).
         assert report.main([str(run_dir)]) == 0
         text = (run_dir / "partial" / "report.md").read_text()
         assert "**Partial report** of a sweep that is still training" in text
