@@ -35,10 +35,11 @@ from jax._src import compiler as _xla_compiler  # noqa: E402
 # loadgroup`, as the Makefile runs the tiers) the tests that use one go to one worker,
 # so it is built once rather than once per worker: a module-scoped one groups its
 # module's tests (one group per backend, if parametrized by backend), and the
-# session-scoped smoke runs below group every test that uses them, whatever its module
-# (a module that defines its own fixture of the same name keeps it to itself).
-_SHARED_FIXTURES = {"reference", "stopped", "real_run", "rollout", "random_run", "heuristic_run", "wide", "narrowed",
-                    "grid_full"}
+# session-scoped smoke runs below group every test that uses them, whatever its module,
+# one group per optimisation level (a module that defines its own fixture of the same
+# name keeps it to itself).
+_SHARED_FIXTURES = {"reference", "stopped", "optimized_reference", "real_run", "rollout", "random_run",
+                    "heuristic_run", "wide", "narrowed", "grid_full"}
 
 
 @pytest.fixture(scope="session")
@@ -47,6 +48,17 @@ def reference(tmp_path_factory) -> Path:
     from smoke_runs import train_reference
 
     return train_reference(tmp_path_factory.mktemp("reference") / "run")
+
+
+@pytest.fixture(scope="session")
+def optimized_reference(tmp_path_factory) -> Path:
+    """`reference` trained at XLA's full optimisation, for the (slow) tests whose claim
+    is that another program (a distributed sweep, the re-scorer) gives its bits in the
+    code users run."""
+    from smoke_runs import train_reference
+
+    assert not jax.config.values["jax_disable_most_optimizations"], "only `optimized` tests may use it"
+    return train_reference(tmp_path_factory.mktemp("optimized-reference") / "run")
 
 
 @pytest.fixture(scope="session")
@@ -109,7 +121,7 @@ def _group(item) -> str | None:
     if not shared:
         return None
     if any(fixture.scope == "session" for fixture in shared.values()):
-        return "smoke-runs"
+        return "smoke-runs-optimized" if _optimized(item) else "smoke-runs"
     callspec = getattr(item, "callspec", None)
     backend = callspec.params.get("backend", "") if callspec else ""
     return ":".join(filter(None, (item.module.__name__, backend)))

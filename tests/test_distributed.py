@@ -14,7 +14,7 @@ import pytest
 
 from vbdsqn_jax import checkpoint
 
-from smoke_runs import MANY_CHUNKS, ROOT, SMOKE, train_reference
+from smoke_runs import MANY_CHUNKS, ROOT, SMOKE
 from test_sweep import assert_same_tables, status
 
 # MANY_CHUNKS, the smoke runs' 15 chunks of 40 steps: a failure injected after the 4th
@@ -22,11 +22,11 @@ from test_sweep import assert_same_tables, status
 # checkpoints).
 
 
-@pytest.fixture(scope="module")
-def reference(tmp_path_factory):
+@pytest.fixture
+def reference(optimized_reference):
     """The smoke config at MANY_CHUNKS, trained in one process with two devices, at full
-    optimisation: the level of the tests that compare against it."""
-    return train_reference(tmp_path_factory.mktemp("reference") / "run")
+    optimisation (conftest): the level of the tests that compare against it."""
+    return optimized_reference
 
 
 def _free_port() -> int:

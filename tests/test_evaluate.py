@@ -9,16 +9,7 @@ from vbdsqn_jax import evaluate
 from vbdsqn_jax.config import Config, load
 from vbdsqn_jax.rundir import CONFIG, POLICIES, RESCORED, RunDir
 
-from smoke_runs import train_reference
-
 pytest.importorskip("gymnasium")
-
-
-@pytest.fixture(scope="module")
-def reference(tmp_path_factory):
-    """The smoke run of tests/conftest.py's `reference`, this module's own: it is
-    trained at full optimisation, the level of the tests that compare against it."""
-    return train_reference(tmp_path_factory.mktemp("reference") / "run")
 
 
 def _constant_policy(n_runs, action, obs_dim=4, num_actions=2):
@@ -73,29 +64,44 @@ def test_policies_of_the_earlier_layer_format_load(tmp_path):
         np.testing.assert_array_equal(a, b)
 
 
-@pytest.mark.optimized
-def test_evaluate_replays_the_final_in_training_evaluation(reference):
-    """The same networks with the same keys score the same bits: the re-scorer plays
-    the trainer's own evaluation, so each run's final evaluation comes back exactly."""
-    config = load(reference / CONFIG)
-    final = pd.read_parquet(reference / "evaluations.parquet").query("schedule == 'final'").sort_values("run")
-    ours = evaluate.jax_returns(config, RunDir(reference).policies(), config.eval_episodes)
+def _assert_replays_the_final_evaluation(run_dir):
+    config = load(run_dir / CONFIG)
+    final = pd.read_parquet(run_dir / "evaluations.parquet").query("schedule == 'final'").sort_values("run")
+    ours = evaluate.jax_returns(config, RunDir(run_dir).policies(), config.eval_episodes)
     np.testing.assert_array_equal(ours, np.stack(final.eval_returns.to_numpy()))
-    fresh = evaluate.jax_returns(config, RunDir(reference).policies(), config.eval_episodes, seed=3)
+    fresh = evaluate.jax_returns(config, RunDir(run_dir).policies(), config.eval_episodes, seed=3)
     assert fresh.shape == ours.shape and not np.array_equal(fresh, ours)
 
 
+def test_evaluate_replays_the_final_in_training_evaluation(reference):
+    """The same networks with the same keys score the same bits: the re-scorer plays
+    the trainer's own evaluation, so each run's final evaluation comes back exactly.
+    Here the keys, episodes and networks (the quick level, as the other fast tests)."""
+    _assert_replays_the_final_evaluation(reference)
+
+
+@pytest.mark.slow
 @pytest.mark.optimized
-def test_the_cli_rescores_a_sweep_run(reference, capsys):
-    assert (reference / POLICIES).is_file()  # the sweep writes the final networks
-    assert evaluate.main([str(reference), "--episodes", "3", "--gymnasium"]) == 0
+def test_evaluate_replays_the_final_in_training_evaluation_in_optimised_code(optimized_reference):
+    """The same in the code users run: the re-scorer's program and the trainer's
+    chunk are different programs, and at XLA's full optimisation each could round its
+    own way. The run is the distributed tests' reference, so this costs one compile."""
+    _assert_replays_the_final_evaluation(optimized_reference)
+
+
+def test_the_cli_rescores_a_sweep_run(reference, tmp_path, capsys):
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(reference, run, ignore=shutil.ignore_patterns("checkpoint*"))
+    assert (run / POLICIES).is_file()  # the sweep writes the final networks
+    assert evaluate.main([str(run), "--episodes", "3", "--gymnasium"]) == 0
     out = capsys.readouterr().out
     assert "gymnasium − JAX" in out and "VBDSQN τ=5" in out
-    table = pd.read_csv(reference / RESCORED)
+    table = pd.read_csv(run / RESCORED)
     assert len(table) == 8 and table[["jax_mean", "gymnasium_mean"]].notna().all().all()
 
 
-@pytest.mark.optimized
 @pytest.mark.parametrize("damage", ["cut to a third", "zeros"])
 def test_a_damaged_policies_file_is_one_sentence(reference, tmp_path, capsys, damage):
     """RunDir.policies raises the typed RunDirError; `evaluate` says it in one line, exit 2."""

@@ -235,8 +235,6 @@ def test_vmapped_runs_equal_runs_trained_alone():
                 np.testing.assert_array_equal(ca.episodes.returns[i], co.episodes.returns[j])
 
 
-@pytest.mark.optimized
-@pytest.mark.xdist_group("tiny-optimized")  # tiny() at the optimised level, as the next test's first run
 def test_runs_split_over_devices():
     """Six runs on the two test devices (conftest): three per device, all recorded;
     five runs are padded to six and the padding never reaches the results."""
@@ -259,14 +257,16 @@ def test_runs_split_over_devices():
         Experiment(tiny(devices=3))
 
 
-@pytest.mark.optimized
-@pytest.mark.xdist_group("tiny-optimized")
 def test_results_do_not_depend_on_chunk_boundaries():
     """Chunks end where the host asks or where any run's log fills up, and snapshots
     are played whenever a run's slots are full, so a run's randomness must not depend
     on either: one long chunk, many short ones, and chunks cut early by a full episode
     log in which two snapshot slots fill mid-chunk give the same run (every episode
-    evaluated). A chunk's evaluation record (16 points a slot) never fills here."""
+    evaluated). A chunk's evaluation record (16 points a slot) never fills here.
+
+    A claim about the keys and counters, so it compiles at the quick level. (The
+    bits of optimised programs of other shapes, the rounding side, are
+    test_bits.py's, at the shipped configs' shapes.)"""
     cfg = tiny(eval_every_episodes=1, episode_slots=32)
     # Two programs (chunk_steps is traced): the first three share tiny()'s. The last
     # one cuts its chunks early with a full 4-episode log and plays its 2 snapshot
