@@ -39,7 +39,7 @@ from jax._src import compiler as _xla_compiler  # noqa: E402
 # one group per optimisation level (a module that defines its own fixture of the same
 # name keeps it to itself).
 _SHARED_FIXTURES = {"reference", "stopped", "optimized_reference", "real_run", "rollout", "random_run",
-                    "heuristic_run", "wide", "narrowed", "grid_full"}
+                    "heuristic_run", "grid_full"}
 
 
 @pytest.fixture(scope="session")

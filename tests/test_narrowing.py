@@ -4,6 +4,7 @@ computing the finished runs, through checkpoints and a restore too."""
 
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 from test_train import tree_equal
@@ -62,31 +63,23 @@ def test_narrowing_pays_only_when_its_saving_beats_twice_the_compile():
     assert not pays(10, 20, 2e-3, steps_left=30_000, compile_seconds=20.0)  # 30 s saved
 
 
-def _train(narrow: str, stop_after: int | None = None, path=None) -> Runner:
-    """Trains CONFIG to its end; with `stop_after`, checkpoints to `path` after that
+def _train(narrow: str, stop_after: int | None = None, path=None, config: Config = CONFIG) -> Runner:
+    """Trains `config` to its end; with `stop_after`, checkpoints to `path` after that
     many chunks and continues from a restore. The runner gets the program's width
-    after each chunk (`widths`) and the env steps of all runs (`progress`)."""
-    runner = Runner(Experiment(CONFIG), narrow=narrow)
-    widths, progress = [], []
+    after each chunk (`widths`), the env steps of all runs (`progress`) and which
+    runs were training before it (`training`, bool [run] each)."""
+    runner = Runner(Experiment(config), narrow=narrow)
+    widths, progress, training = [], [], []
     while not runner.done:
         if stop_after is not None and len(widths) == stop_after:
-            checkpoint.save(path, state=runner.state, records=runner.records, config=CONFIG, env_steps=runner.env_steps)
-            runner = Runner.restore(path, CONFIG, narrow=narrow)
+            checkpoint.save(path, state=runner.state, records=runner.records, config=config, env_steps=runner.env_steps)
+            runner = Runner.restore(path, config, narrow=narrow)
+        training.append(runner.experiment.training(runner.env_steps, runner.episodes))
         runner.run_chunk()
         widths.append(runner.width)
         progress.append(int(runner.env_steps.sum()))
-    runner.widths, runner.progress = widths, progress
+    runner.widths, runner.progress, runner.training = widths, progress, training
     return runner
-
-
-@pytest.fixture(scope="module")
-def wide() -> Runner:
-    return _train(narrow="never")
-
-
-@pytest.fixture(scope="module")
-def narrowed() -> Runner:
-    return _train(narrow="always")
 
 
 def _assert_same_results(a: Runner, b: Runner) -> None:
@@ -96,44 +89,51 @@ def _assert_same_results(a: Runner, b: Runner) -> None:
     assert tree_equal({f: getattr(a.state, f) for f in CARRIED}, {f: getattr(b.state, f) for f in CARRIED})
 
 
-def test_auto_keeps_a_short_sweep_s_program():
-    # Chunks of milliseconds: no narrowing would save a compile's time.
-    assert set(_train(narrow="auto").widths) == {10}
-
-
-@pytest.mark.optimized
-def test_narrowing_changes_no_bit_of_the_results(wide, narrowed):
-    assert set(wide.widths) == {10}
-    assert narrowed.widths[0] == 10 and narrowed.widths[-1] < 10  # it did narrow
+def test_narrowing_steps_only_the_live_runs_and_a_narrowed_checkpoint_resumes(tmp_path):
+    """The narrowing's logic, at the quick level: `auto` keeps a short sweep's
+    program; `always` narrows from 10 runs to 4 and 2, every run gets its 15 episodes,
+    the runs that had finished when it first narrowed end as in the wide program,
+    and a run checkpointed from a narrower program resumes to the uninterrupted run's
+    bits. That the live runs' narrower programs give the wide one's bits is a claim
+    about optimised code at the shapes users train: the slow test below makes it at
+    the shipped 10k-episode config's shape (at the quick level XLA rounds a narrower
+    program differently)."""
+    wide = _train(narrow="auto")
+    assert set(wide.widths) == {10}  # chunks of milliseconds: no narrowing would save a compile's time
+    narrowed = _train(narrow="always")
+    assert narrowed.widths[0] == 10 and len(set(narrowed.widths)) >= 3  # it narrowed twice
     assert (narrowed.episodes == 15).all()
-    _assert_same_results(wide, narrowed)
-
-
-@pytest.mark.optimized
-def test_a_narrowed_run_checkpoints_the_full_layout_and_resumes_to_the_same_bits(wide, narrowed, tmp_path):
-    stop = next(i for i, w in enumerate(narrowed.widths) if w < 10) + 1  # a chunk after the first narrowing
+    first = next(i for i, w in enumerate(narrowed.widths) if w < 10)
+    finished = ~narrowed.training[first]
+    assert finished.any() and narrowed.training[first].any()
+    assert (narrowed.env_steps[finished] == wide.env_steps[finished]).all()
+    assert tree_equal(*(jax.tree.map(lambda x: x[finished], r.final_params()) for r in (wide, narrowed)))
+    # Stopped a chunk after the first narrowing, checkpointed and restored: the
+    # checkpoint was written from the narrower program and holds every run (the
+    # restore checks each leaf against the full shapes), and the restored runner
+    # narrows again as the uninterrupted one did.
+    stop = next(i for i, w in enumerate(narrowed.widths) if w < 10) + 1
     path = tmp_path / "checkpoint.npz"
     resumed = _train(narrow="always", stop_after=stop, path=path)
-    # The checkpoint was written from the narrower program and holds every run: the
-    # restore checks each leaf against the experiment's full shapes.
     assert resumed.widths[stop - 1] < 10 and checkpoint.progress(path) == narrowed.progress[stop - 1]
-    _assert_same_results(wide, resumed)
+    assert resumed.widths == narrowed.widths
+    _assert_same_results(narrowed, resumed)
 
 
 @pytest.mark.optimized
 @pytest.mark.slow
 def test_narrowing_changes_no_bit_at_the_10k_episode_configs_shape():
-    """At configs/lunar-10k-fig10.yaml's network, batch, buffer and devices, down to
-    one live run beside copies of itself."""
+    """At configs/lunar-10k-fig10.yaml's network, batch, buffer and devices, in the
+    code users run: narrowing down to one live run beside copies of itself (its last
+    chunk) gives the wide program's bits, and every run gets its episode budget. With
+    the fast test's (a run resumed from a narrowed checkpoint runs the uninterrupted
+    run's programs, to its bits), a resumed narrowed run has the wide run's bits."""
     if not native.available():
         pytest.skip("the native LunarLander step does not build here")
     config = load(CONFIGS / "lunar-10k-fig10.yaml", ["seeds=3", "total_episodes=60", "chunk_steps=2000",
                                                       "eval_every_episodes=10", "eval_episodes=5", "devices=2"])
-    runners = {}
-    for narrow in ("never", "always"):
-        runner = Runner(Experiment(config), narrow=narrow)
-        while not runner.done:
-            runner.run_chunk()
-        runners[narrow] = runner
-    assert [n["live"] for n in runners["always"].narrowings][-1] == 1
-    _assert_same_results(runners["never"], runners["always"])
+    wide, narrowed = (_train(narrow, config=config) for narrow in ("never", "always"))
+    assert [n["live"] for n in narrowed.narrowings][-1] == 1
+    assert set(wide.widths) == {narrowed.widths[0]} and narrowed.widths[-1] < narrowed.widths[0]
+    assert (narrowed.episodes == 60).all()
+    _assert_same_results(wide, narrowed)
