@@ -22,13 +22,6 @@ from test_sweep import assert_same_tables, status
 # checkpoints).
 
 
-@pytest.fixture
-def reference(optimized_reference):
-    """The smoke config at MANY_CHUNKS, trained in one process with two devices, at full
-    optimisation (conftest): the level of the tests that compare against it."""
-    return optimized_reference
-
-
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -58,7 +51,13 @@ def finish(procs, timeout=240):
         assert p.returncode == 0, err[-2000:]
 
 
-def test_two_processes_give_the_bits_of_one_process_with_two_devices(tmp_path, reference):
+@pytest.mark.optimized
+def test_two_processes_give_the_bits_of_one_process_with_two_devices(tmp_path, optimized_reference):
+    """In the code users run (XLA's full optimisation): the one-process run is
+    conftest's `optimized_reference`. The other tests here compare a distributed run
+    with conftest's `reference`, at the quick level: their claims are about failures
+    and resuming, and this one makes the bits' claim."""
+    reference = optimized_reference
     run_dir = tmp_path / "run"
     finish(start([SMOKE, "--set", *MANY_CHUNKS, "--out", run_dir]))
     assert_same_tables(reference, run_dir)  # evaluations, episodes, diagnostics
@@ -179,4 +178,4 @@ def test_a_distributed_run_resumes_only_with_distributed(tmp_path, capsys):
 
 
 pytestmark = [pytest.mark.skipif(sys.platform == "win32", reason="fcntl locks and gloo: Linux and macOS"),
-              pytest.mark.slow, pytest.mark.optimized]  # minutes: part of make test-all
+              pytest.mark.slow]  # minutes: part of make test-all
