@@ -6,14 +6,15 @@ import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 import pytest
+from test_train import tiny
 
-from vbdsqn_jax import Config, evaluation, run_experiment
+from vbdsqn_jax import evaluation, run_experiment
 from vbdsqn_jax.report.context import schedules
 from vbdsqn_jax.rundir import COLUMNS, EVALUATIONS, RUN_COLUMNS, RunDir
 from vbdsqn_jax.runs import make_budget, make_hparams, run_specs
 
-TINY = Config(env="CartPole-v1", seeds=2, total_steps=300, chunk_steps=100, hidden=(12, 12), buffer_size=256,
-              batch_size=8, learning_starts=50, target_period=20, eval_every_episodes=5, eval_episodes=2, eval_slots=4)
+# test_train's tiny config: its program is theirs, compiled once a test session.
+TINY = tiny()
 
 
 def _moment(config, **at):
