@@ -112,7 +112,7 @@ def test_narrowing_steps_only_the_live_runs_and_a_narrowed_checkpoint_resumes(tm
     # checkpoint was written from the narrower program and holds every run (the
     # restore checks each leaf against the full shapes), and the restored runner
     # narrows again as the uninterrupted one did.
-    stop = next(i for i, w in enumerate(narrowed.widths) if w < 10) + 1
+    stop = first + 1
     path = tmp_path / "checkpoint.npz"
     resumed = _train(narrow="always", stop_after=stop, path=path)
     assert resumed.widths[stop - 1] < 10 and checkpoint.progress(path) == narrowed.progress[stop - 1]
