@@ -96,6 +96,25 @@ def test_run_axis_is_algorithms_by_taus_by_seeds():
     np.testing.assert_array_equal(hp.tau[3:12:3], [5.0, 0.5, 20.0])
 
 
+def test_each_run_s_hyperparameters_are_those_of_its_run_alone():
+    """make_hparams builds one row per (grid point, algorithm, τ) and a column of
+    seeds: every run's row must equal the hyperparameters of a config holding that run
+    alone, at its grid point, τ and seed."""
+    cfg = tiny(algorithms=("dqn", "vbdsqn", "dsn"), tau_sweep=(0.5, 20.0), seeds=3, first_seed=4, seed=9,
+               grid=(("lr", (1e-3, 3e-4)), ("gamma", (0.9, 0.99))))
+    specs = run_specs(cfg)
+    hp = make_hparams(cfg, specs)
+    assert len(specs) == 5 * 4 * 3  # (dqn, vbdsqn at 3 τ, dsn) x 4 grid points x 3 seeds
+    for spec in specs:
+        alone = cfg.replace(grid=(), **dict(spec.point), algorithms=(spec.algorithm,), tau_sweep=(), seeds=1,
+                            first_seed=spec.seed, **({} if spec.tau is None else {"tau": spec.tau}))
+        (one,) = run_specs(alone)
+        mine = make_hparams(alone, (one,))
+        for name in hp.__dataclass_fields__:
+            np.testing.assert_array_equal(np.asarray(getattr(hp, name))[spec.index], np.asarray(getattr(mine, name))[0],
+                                          err_msg=f"{name} of {spec}")
+
+
 def test_state_and_metric_shapes_and_finiteness():
     cfg = tiny()
     exp = Experiment(cfg)
