@@ -57,13 +57,12 @@ def test_two_processes_give_the_bits_of_one_process_with_two_devices(tmp_path, o
     conftest's `optimized_reference`. The other tests here compare a distributed run
     with conftest's `reference`, at the quick level: their claims are about failures
     and resuming, and this one makes the bits' claim."""
-    reference = optimized_reference
     run_dir = tmp_path / "run"
     finish(start([SMOKE, "--set", *MANY_CHUNKS, "--out", run_dir]))
-    assert_same_tables(reference, run_dir)  # evaluations, episodes, diagnostics
+    assert_same_tables(optimized_reference, run_dir)  # evaluations, episodes, diagnostics
     assert (run_dir / "checkpoint.p0.npz").is_file() and (run_dir / "checkpoint.p1.npz").is_file()
     assert not (run_dir / "checkpoint.npz").exists()
-    assert _same_npz(run_dir / "policies.npz", reference / "policies.npz")
+    assert _same_npz(run_dir / "policies.npz", optimized_reference / "policies.npz")
 
 
 def _same_npz(a, b) -> bool:

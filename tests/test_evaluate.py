@@ -1,5 +1,7 @@
 """Re-scoring final policies in our JAX env and in gymnasium's."""
 
+import shutil
+
 import jax
 import numpy as np
 import pandas as pd
@@ -64,6 +66,13 @@ def test_policies_of_the_earlier_layer_format_load(tmp_path):
         np.testing.assert_array_equal(a, b)
 
 
+def _finished_copy(run_dir, dest):
+    """A copy of a finished run directory without its checkpoints, for a test that
+    writes into it or damages it (the session's run stays as it was)."""
+    shutil.copytree(run_dir, dest, ignore=shutil.ignore_patterns("checkpoint*"))
+    return dest
+
+
 def _assert_replays_the_final_evaluation(run_dir):
     config = load(run_dir / CONFIG)
     final = pd.read_parquet(run_dir / "evaluations.parquet").query("schedule == 'final'").sort_values("run")
@@ -90,10 +99,7 @@ def test_evaluate_replays_the_final_in_training_evaluation_in_optimised_code(opt
 
 
 def test_the_cli_rescores_a_sweep_run(reference, tmp_path, capsys):
-    import shutil
-
-    run = tmp_path / "run"
-    shutil.copytree(reference, run, ignore=shutil.ignore_patterns("checkpoint*"))
+    run = _finished_copy(reference, tmp_path / "run")
     assert (run / POLICIES).is_file()  # the sweep writes the final networks
     assert evaluate.main([str(run), "--episodes", "3", "--gymnasium"]) == 0
     out = capsys.readouterr().out
@@ -105,12 +111,9 @@ def test_the_cli_rescores_a_sweep_run(reference, tmp_path, capsys):
 @pytest.mark.parametrize("damage", ["cut to a third", "zeros"])
 def test_a_damaged_policies_file_is_one_sentence(reference, tmp_path, capsys, damage):
     """RunDir.policies raises the typed RunDirError; `evaluate` says it in one line, exit 2."""
-    import shutil
-
     from vbdsqn_jax.rundir import RunDirError
 
-    run = tmp_path / "run"
-    shutil.copytree(reference, run, ignore=shutil.ignore_patterns("checkpoint*"))
+    run = _finished_copy(reference, tmp_path / "run")
     path = run / POLICIES
     data = path.read_bytes()
     path.write_bytes(data[: len(data) // 3] if damage == "cut to a third" else bytes(len(data)))

@@ -163,12 +163,12 @@ def make_hparams(config: Config, runs: tuple[RunSpec, ...]) -> HParams:
     at_point = {point: config.replace(grid=(), **dict(point)) if point else config for point in {r.point for r in runs}}
     # The runs of one (grid point, algorithm, τ) differ only in their seed: one row each
     # (a sweep of 100,000 seeds builds 3 rows, not 300,000), the seeds a column.
+    keys = [(run.point, run.algorithm, run.tau) for run in runs]
     shared: dict = {}
-    for run in runs:
-        key = (run.point, run.algorithm, run.tau)
+    for key, run in zip(keys, runs):
         if key not in shared:
             c = at_point[run.point]
             shared[key] = {f.name: getattr(c, f.name) for f in fields if hasattr(config, f.name)} | _run_values(c, run)
-    rows = [shared[run.point, run.algorithm, run.tau] for run in runs]
+    rows = [shared[key] for key in keys]
     columns = {f.name: [row[f.name] for row in rows] for f in fields} | {"seed": [run.seed for run in runs]}
     return HParams(**{f.name: jnp.asarray(np.array(columns[f.name]), f.metadata["dtype"]) for f in fields})
