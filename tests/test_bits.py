@@ -28,7 +28,11 @@ CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 @pytest.mark.optimized
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["lunar", pytest.param("cartpole", marks=pytest.mark.xdist_group("cartpole-config-shape"))])
-def test_a_run_has_the_same_bits_among_1_9_or_50_runs_at_the_config_shape(name):
+def test_a_run_has_the_same_bits_alone_and_among_51_runs_of_every_algorithm_at_the_config_shape(name):
+    """DQN's seed 0 trained alone (beside a copy of itself) and among 51 runs (every
+    algorithm × 17 seeds): one program of many runs with runs of the other algorithms
+    beside it, so the two claims (the run count, the other runs' algorithms) share
+    one compile."""
     if name == "lunar" and not native.available():
         pytest.skip("the native LunarLander step does not build here")
     shipped = load(CONFIGS / f"{name}.yaml")
@@ -38,20 +42,22 @@ def test_a_run_has_the_same_bits_among_1_9_or_50_runs_at_the_config_shape(name):
     )
     assert (base.hidden, base.batch_size, base.buffer_size) == (shipped.hidden, shipped.batch_size, shipped.buffer_size)
     alone = base.replace(algorithms=("dqn",), seeds=1)
+    others = base.replace(seeds=17)
+    specs = run_specs(others)
+    assert len(specs) == 51 and {s.algorithm for s in specs} == {"dqn", "dsn", "vbdsqn"}
     s_one, c_one = run_all(Experiment(alone))
-    for others in (base.replace(seeds=3), base.replace(algorithms=("dqn",), seeds=50)):
-        s_all, c_all = run_all(Experiment(others))
-        i = next(s.index for s in run_specs(others) if (s.algorithm, s.seed) == ("dqn", 0))
-        for a, b in zip(jax.tree.leaves(s_all.params), jax.tree.leaves(s_one.params), strict=True):
-            np.testing.assert_array_equal(np.asarray(a)[i], np.asarray(b)[0])
-        for a, b in zip(jax.tree.leaves(s_all.opt_state), jax.tree.leaves(s_one.opt_state), strict=True):
-            np.testing.assert_array_equal(np.asarray(a)[i], np.asarray(b)[0])
-        # Slots that never fill end every chunk at chunk_steps, so the chunks are the same.
-        for ca, co in zip(c_all, c_one, strict=True):
-            assert co.evaluations.count[0] > 0 or co.episodes.count[0] > 0
-            for table in ("evaluations", "episodes", "updates"):
-                for a, b in zip(jax.tree.leaves(getattr(ca, table)), jax.tree.leaves(getattr(co, table)), strict=True):
-                    np.testing.assert_array_equal(np.asarray(a)[i], np.asarray(b)[0])
+    s_all, c_all = run_all(Experiment(others))
+    i = next(s.index for s in specs if (s.algorithm, s.seed) == ("dqn", 0))
+    for a, b in zip(jax.tree.leaves(s_all.params), jax.tree.leaves(s_one.params), strict=True):
+        np.testing.assert_array_equal(np.asarray(a)[i], np.asarray(b)[0])
+    for a, b in zip(jax.tree.leaves(s_all.opt_state), jax.tree.leaves(s_one.opt_state), strict=True):
+        np.testing.assert_array_equal(np.asarray(a)[i], np.asarray(b)[0])
+    # Slots that never fill end every chunk at chunk_steps, so the chunks are the same.
+    for ca, co in zip(c_all, c_one, strict=True):
+        assert co.evaluations.count[0] > 0 or co.episodes.count[0] > 0
+        for table in ("evaluations", "episodes", "updates"):
+            for a, b in zip(jax.tree.leaves(getattr(ca, table)), jax.tree.leaves(getattr(co, table)), strict=True):
+                np.testing.assert_array_equal(np.asarray(a)[i], np.asarray(b)[0])
 
 
 def test_the_trainer_s_compiler_options_make_a_vmapped_sum_independent_of_the_run_count():
