@@ -25,6 +25,9 @@ B2 = pytest.importorskip("Box2D")
 
 N = 300
 SHAPES = {"hull": (G.HULL, C.HULL_LOCAL_CENTER), "leg": (G.LEG, C.LEG_LOCAL_CENTER)}
+# The step collides each body through its padded `body_shape`, chosen by the traced
+# body index: the JAX port is compared in that form (one body of each shape).
+BODY = {"hull": bodies.HULL, "leg": bodies.LEG0}
 IMPLEMENTATIONS = ["jax", pytest.param("native", marks=pytest.mark.skipif(
     not native.available(), reason=f"native step unavailable: {native.unavailable_reason()}"))]
 
@@ -79,8 +82,8 @@ def test_collide_edge_polygon_matches_box2d(name, impl):
         xf = np.stack([s, c, poses[:, 0], poses[:, 1]], -1).astype(np.float32)
         ours = jax.device_get(native.collide_edge_polygon(name, edges, xf))
     else:
-        collide = jax.jit(jax.vmap(lambda *a: G.collide_edge_polygon(shape, *a)))
-        ours = jax.device_get(collide(edges, s, c, poses[:, 0], poses[:, 1]))
+        collide = jax.jit(jax.vmap(lambda b, *a: G.collide_edge_polygon(G.body_shape(b), *a)))
+        ours = jax.device_get(collide(np.full(N, BODY[name], np.int32), edges, s, c, poses[:, 0], poses[:, 1]))
 
     poly = _b2_polygon(shape)
     xf_a = B2.b2Transform()
@@ -124,16 +127,16 @@ def test_time_of_impact_matches_box2d(name, impl):
         sweeps.append(np.float32([*edge, *c0, a0, *c1, a0 + rng.uniform(-0.6, 0.6)]))
     sweeps = np.stack(sweeps)
 
-    def impact(row):
+    def impact(b, row):
         sweep = bodies.Sweep(jnp.asarray(local_center), row[4:6], row[6], row[7:9], row[9], jnp.float32(0.0))
-        return toi.time_of_impact(shape, row[:4], sweep)
+        return toi.time_of_impact(G.body_shape(b), row[:4], sweep)
 
     if impl == "native":
         # (local centre, c0, a0, c, a, alpha0) per row
         rows = np.concatenate([np.broadcast_to(local_center, (N, 2)), sweeps[:, 4:10], np.zeros((N, 1))], -1)
         state, t = jax.device_get(native.time_of_impact(name, sweeps[:, :4], rows.astype(np.float32)))
     else:
-        state, t = jax.device_get(jax.jit(jax.vmap(impact))(sweeps))
+        state, t = jax.device_get(jax.jit(jax.vmap(impact))(np.full(N, BODY[name], np.int32), sweeps))
 
     poly = _b2_polygon(shape)
     fixed = B2.b2Sweep(localCenter=(0, 0), c0=(0, 0), c=(0, 0), a0=0, a=0, alpha0=0)

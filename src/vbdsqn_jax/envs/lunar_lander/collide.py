@@ -7,8 +7,14 @@ All terrain edges are lone two-sided segments (gymnasium creates them with
 to the `else` branch: the normal faces the polygon's centroid and no polygon axis is
 ever rejected by the normal-range test.
 
-A polygon is a `Shape`: its local vertices `[n, 2]`, normals `[n, 2]` and centroid
-`[2]`, numpy float32 (static, so `n` fixes shapes). Functions work on one pair and
+A polygon is a `Shape`: its local vertices `[n, 2]`, normals `[n, 2]`, centroid `[2]`
+and vertex count. `HULL` and `LEG` are Box2D's polygons as numpy float32; the step
+collides every body through `body_shape(b)`, either polygon padded to `MAX_VERTICES`
+rows with copies of vertex 0 and selected by the (traced) body index, so that one
+compiled collision serves the hull and the legs (half the narrow phase's and the time
+of impact's code in the step's program, which XLA compiles once per batch shape). A
+copy of vertex 0 changes no minimum, maximum or first-index scan of Box2D's, so the
+padded polygon collides exactly as the polygon does. Functions work on one pair and
 return scalars or small fixed-shape arrays; callers vmap them over pairs and worlds.
 tests/envs/test_lunar_narrow_phase.py compares them with pybox2d pair by pair.
 """
@@ -31,15 +37,34 @@ TOTAL_RADIUS = np.float32(2.0) * C.POLYGON_RADIUS  # b2EPCollider's m_radius
 
 
 class Shape(NamedTuple):
-    verts: np.ndarray  # [n, 2]
-    normals: np.ndarray  # [n, 2]
-    centroid: np.ndarray  # [2]
+    verts: np.ndarray | jax.Array  # f32 [n, 2]
+    normals: np.ndarray | jax.Array  # f32 [n, 2]
+    centroid: np.ndarray | jax.Array  # f32 [2]
+    count: int | jax.Array  # the polygon's vertices: the first `count` rows (int32 [] if traced)
 
 
-HULL = Shape(C.HULL_VERTS, C.HULL_NORMALS, C.HULL_CENTROID)
-LEG = Shape(C.LEG_VERTS, C.LEG_NORMALS, C.LEG_CENTROID)
+HULL = Shape(C.HULL_VERTS, C.HULL_NORMALS, C.HULL_CENTROID, len(C.HULL_VERTS))
+LEG = Shape(C.LEG_VERTS, C.LEG_NORMALS, C.LEG_CENTROID, len(C.LEG_VERTS))
 BODY_SHAPES = (HULL, LEG, LEG)  # by body index (bodies.HULL, LEG0, LEG1)
-_SHAPE_BODIES = ((HULL, (0,)), (LEG, (1, 2)))  # each shape and the bodies that have it
+MAX_VERTICES = max(HULL.count, LEG.count)
+
+
+def padded(shape: Shape) -> Shape:
+    """`shape` with MAX_VERTICES rows, the extra ones copies of vertex 0 and its normal."""
+    extra = MAX_VERTICES - shape.count
+    pad = lambda x: np.concatenate([x, np.repeat(x[:1], extra, axis=0)])  # noqa: E731
+    return Shape(pad(shape.verts), pad(shape.normals), shape.centroid, shape.count)
+
+
+_PADDED = (padded(HULL), padded(LEG))
+
+
+def body_shape(b) -> Shape:
+    """The padded polygon of body b (an index, static or traced): leaves [MAX_VERTICES, 2],
+    [MAX_VERTICES, 2], [2] and an int32 [] count."""
+    hull, leg = _PADDED
+    is_hull = jnp.asarray(b) == 0
+    return Shape(*(jnp.where(is_hull, jnp.asarray(h), jnp.asarray(g)) for h, g in zip(hull, leg)))
 
 MANIFOLD_FACE_A = 1
 MANIFOLD_FACE_B = 2
@@ -108,13 +133,13 @@ def collide_edge_polygon(shape: Shape, edge, s, c, px, py) -> Manifold:
     """b2CollideEdgeAndPolygon for a lone edge at the world origin.
 
     Args:
-      shape: the polygon (static numpy data).
+      shape: the polygon (`HULL`, `LEG`, or a padded `body_shape`).
       edge: f32 [4] (x1, y1, x2, y2) in world coordinates.
       s, c, px, py: f32 [] the polygon body's transform (sin, cos, origin).
     Returns:
       The Manifold (A = edge, B = polygon), exactly as Box2D's collider builds it.
     """
-    n = shape.verts.shape[0]
+    n = shape.count  # a padded polygon's next vertex after its last is vertex 0
     lv = jnp.asarray(shape.verts)
     ln = jnp.asarray(shape.normals)
     v1x, v1y, v2x, v2y = edge[0], edge[1], edge[2], edge[3]
@@ -245,9 +270,9 @@ def world_points(m: Manifold, s, c, px, py):
 
 
 def slot_pools(fn, pred, args, default):
-    """fn(shape, *args) for the (world, body, slot) entries where pred holds, each
-    shape's entries pooled into one batch of lanes (`lanes.where_lanes`), so the two
-    legs share the leg's compiled code and idle entries cost nothing.
+    """fn(body's shape, *args) for the (world, body, slot) entries where pred holds, all
+    pooled into one batch of lanes (`lanes.where_lanes`), so that the hull and the legs
+    share one compiled fn (on their `body_shape`) and idle entries cost nothing.
 
     Args:
       fn: (Shape, *per-entry args) -> per-entry pytree.
@@ -257,13 +282,11 @@ def slot_pools(fn, pred, args, default):
     Returns:
       fn's pytree with leaves [N, N_BODIES, 2, ...].
     """
-    n = pred.shape[0]
-    out = []
-    for shape, bodies in _SHAPE_BODIES:
-        m = n * len(bodies) * 2
-        flat = lambda x, bodies=bodies, m=m: x[:, list(bodies)].reshape((m,) + x.shape[3:])  # noqa: E731
-        res = lanes.where_lanes(
-            flat(pred), lambda *a, shape=shape: fn(shape, *a), jax.tree.map(flat, args), default(m)
-        )
-        out.append(jax.tree.map(lambda x, k=len(bodies): x.reshape((n, k, 2) + x.shape[1:]), res))
-    return jax.tree.map(lambda *x: jnp.concatenate(x, axis=1), *out)
+    n, nb, k = pred.shape
+    m = n * nb * k
+    body = jnp.broadcast_to(jnp.arange(nb, dtype=jnp.int32)[None, :, None], pred.shape)
+    flat = lambda x: x.reshape((m,) + x.shape[3:])  # noqa: E731
+    res = lanes.where_lanes(
+        flat(pred), lambda b, *a: fn(body_shape(b), *a), (flat(body), *jax.tree.map(flat, args)), default(m)
+    )
+    return jax.tree.map(lambda x: x.reshape((n, nb, k) + x.shape[1:]), res)

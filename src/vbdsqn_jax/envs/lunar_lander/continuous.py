@@ -20,8 +20,8 @@ import numpy as np
 
 from vbdsqn_jax import lanes
 from vbdsqn_jax.envs.lunar_lander import constants as C
-from vbdsqn_jax.envs.lunar_lander.bodies import HULL, LEG0, LOCAL_CENTER, N_BODIES, Sweep, Sweeps, body_sweep, origin
-from vbdsqn_jax.envs.lunar_lander.collide import BODY_SHAPES, HULL as HULL_SHAPE, LEG as LEG_SHAPE, collide_edge_polygon, slot_pools
+from vbdsqn_jax.envs.lunar_lander.bodies import LOCAL_CENTER, N_BODIES, Sweep, Sweeps, body_sweep, origin
+from vbdsqn_jax.envs.lunar_lander.collide import body_shape, collide_edge_polygon, slot_pools
 from vbdsqn_jax.envs.lunar_lander.contact import Slots
 from vbdsqn_jax.envs.lunar_lander.island import solve_toi
 from vbdsqn_jax.envs.lunar_lander.pairs import (
@@ -127,17 +127,13 @@ def toi_candidates(st: ToiLoop):
 
 def _all_tois(st: ToiLoop, idx):
     """Times of impact of all slots: (state int32 [NB, 2], t f32 [NB, 2])."""
-    # The legs share one shape: one vmapped call covers both.
+    # One vmapped call covers every body's slots, each on its body's padded shape.
     sws = [body_sweep(st.sweep, b) for b in range(NB)]
-    legs_sw = jax.tree.map(lambda *x: jnp.repeat(jnp.stack(x), 2, axis=0), sws[1], sws[2])
-    edges = st.edges
-    hull_st, hull_t = jax.vmap(lambda ed: time_of_impact(HULL_SHAPE, ed, sws[0]))(edges[idx[0]])
-    legs_st, legs_t = jax.vmap(lambda ed, sw: time_of_impact(LEG_SHAPE, ed, sw))(
-        edges[idx[1:].reshape(-1)], legs_sw
+    slot_sw = jax.tree.map(lambda *x: jnp.repeat(jnp.stack(x), 2, axis=0), *sws)
+    state, t = jax.vmap(lambda b, ed, sw: time_of_impact(body_shape(b), ed, sw))(
+        jnp.repeat(jnp.arange(NB), 2), st.edges[idx.reshape(-1)], slot_sw
     )
-    state = jnp.concatenate([hull_st[None], legs_st.reshape(2, 2)])
-    t = jnp.concatenate([hull_t[None], legs_t.reshape(2, 2)])
-    return state, t
+    return state.reshape(NB, 2), t.reshape(NB, 2)
 
 
 def toi_event(st: ToiLoop, velocity_iterations: int) -> ToiLoop:
@@ -145,6 +141,11 @@ def toi_event(st: ToiLoop, velocity_iterations: int) -> ToiLoop:
     idx, ok, need = toi_candidates(st)
     toi_state, toi_t = _all_tois(st, idx)
     return toi_resolve(st, idx, ok, need, toi_state, toi_t, velocity_iterations)
+
+
+def _unstack2(tree):
+    """A pytree with leading axis 2 -> its two entries."""
+    return jax.tree.map(lambda x: x[0], tree), jax.tree.map(lambda x: x[1], tree)
 
 
 def toi_resolve(st: ToiLoop, idx, ok, need, toi_state, toi_t, velocity_iterations: int) -> ToiLoop:
@@ -181,16 +182,13 @@ def toi_resolve(st: ToiLoop, idx, ok, need, toi_state, toi_t, velocity_iteration
     ca = (1.0 - beta) * c0 + beta * c1
     aa = (1.0 - beta) * a0 + beta * a1
 
-    # Update the TOI contact at the advanced pose.
-    def manifold_at(e, cx, cy, ang):
-        # The legs share a shape and mass data: two collisions cover the three bodies.
-        ms = [
-            collide_edge_polygon(BODY_SHAPES[bb], edges[e], *origin(bb, cx, cy, ang))
-            for bb in (HULL, LEG0)
-        ]
-        return jax.tree.map(lambda *x: jnp.stack(x)[jnp.minimum(eb, 1)], *ms)
+    # The TOI contact and the body's other slot at the advanced pose (one collision
+    # call for both; the other is used only if the contact touches).
+    other = jnp.where(idx[eb, 0] == ee, idx[eb, 1], idx[eb, 0])
+    xf = origin(eb, ca[0], ca[1], aa)
+    m, mo = _unstack2(jax.vmap(lambda e: collide_edge_polygon(body_shape(eb), edges[e], *xf))(jnp.stack([ee, other])))
 
-    m = manifold_at(ee, ca[0], ca[1], aa)
+    # Update the TOI contact.
     one = jnp.zeros((NB, NE), bool).at[eb, ee].set(True)
     m_full = jax.tree.map(lambda x: jnp.broadcast_to(x, (NB, NE) + x.shape), m)
     pairs2, begin, end = update_pairs(pairs, m_full, one)
@@ -203,9 +201,7 @@ def toi_resolve(st: ToiLoop, idx, ok, need, toi_state, toi_t, velocity_iteration
     enabled = st.enabled.at[eb, ee].set(touching)
 
     # Touching: the island is this body and its other touching contacts.
-    other = jnp.where(idx[eb, 0] == ee, idx[eb, 1], idx[eb, 0])
     has_other = jnp.where(idx[eb, 0] == ee, ok[eb, 1], ok[eb, 0]) & touching
-    mo = manifold_at(other, ca[0], ca[1], aa)
     # Box2D re-enables any contact it updates.
     mo_full = jax.tree.map(lambda x: jnp.broadcast_to(x, (NB, NE) + x.shape), mo)
     one_o = jnp.zeros((NB, NE), bool).at[eb, other].set(has_other)

@@ -44,9 +44,10 @@ def _point_segment(px, py, ax, ay, bx, by):
     return (px - qx) ** 2 + (py - qy) ** 2, u
 
 
-def _distance_features(wvx, wvy, edge):
-    """Core distance between polygon (world vertices) and segment, and the closest
-    features in the form of b2SimplexCache: (dist, count, iA0, iA1, iB0, iB1).
+def _distance_features(wvx, wvy, edge, count):
+    """Core distance between polygon (world vertices, the first `count` real) and
+    segment, and the closest features in the form of b2SimplexCache: (dist, count,
+    iA0, iA1, iB0, iB1).
 
     Replaces GJK (b2Distance) for this pair: it finds the same distance and names the
     same closest features in all non-degenerate cases; where two features tie
@@ -56,11 +57,14 @@ def _distance_features(wvx, wvy, edge):
     ax, ay, bx, by = edge[0], edge[1], edge[2], edge[3]
     # polygon vertex j against the segment
     d1, u1 = _point_segment(wvx, wvy, ax, ay, bx, by)
-    # segment endpoints against polygon edge (j, j+1)
+    # segment endpoints against polygon edge (j, j+1). A padded polygon's row `count`
+    # is a copy of vertex 0, so its last edge closes it; the rows past it (vertex 0
+    # again, zero-length edges) are left out.
     nxt = jnp.asarray(np.roll(np.arange(n), -1))
     d2a, u2a = _point_segment(ax, ay, wvx, wvy, wvx[nxt], wvy[nxt])
     d2b, u2b = _point_segment(bx, by, wvx, wvy, wvx[nxt], wvy[nxt])
-    all_d = jnp.concatenate([d1, d2a, d2b])
+    real = jnp.tile(jnp.arange(n) < count, 3)
+    all_d = jnp.where(real, jnp.concatenate([d1, d2a, d2b]), jnp.inf)
     k, d_min = first_argmin(all_d)
     dist = jnp.sqrt(d_min)
     j = k % n
@@ -95,7 +99,7 @@ def _overlap(wvx, wvy, wnx, wny, edge):
 
 
 class _Pair(NamedTuple):
-    """The pair one time_of_impact works on: the polygon (static numpy), the edge's two
+    """The pair one time_of_impact works on: the polygon (a `Shape`), the edge's two
     vertices ev f32 [2, 2], the edge f32 [4] and the polygon's normalized sweep."""
 
     shape: Shape
@@ -195,7 +199,7 @@ def _separation_function(p: _Pair, t1):
     s, c, px, py, wvx, wvy = _world_poly(p, t1)
     wnx = c * ln[:, 0] - s * ln[:, 1]
     wny = s * ln[:, 0] + c * ln[:, 1]
-    dist, count, iA0, iA1, iB0, iB1 = _distance_features(wvx, wvy, edge)
+    dist, count, iA0, iA1, iB0, iB1 = _distance_features(wvx, wvy, edge, p.shape.count)
     overlapped = _overlap(wvx, wvy, wnx, wny, edge)
     dist = jnp.where(overlapped, 0.0, dist)
     # e_points
@@ -322,7 +326,8 @@ def time_of_impact(shape: Shape, edge, sw: Sweep, max_steps: int = 256):
     """b2TimeOfImpact(edge A fixed at identity, polygon B swept), tMax = 1.
 
     Args:
-      shape: the polygon (static numpy data); edge: f32 [4] (x1, y1, x2, y2);
+      shape: the polygon (`collide.HULL`, `LEG`, or a padded `body_shape`);
+      edge: f32 [4] (x1, y1, x2, y2);
       sw: the polygon body's sweep.
       max_steps: static cap on the state machine's turns; a pair still running then is
         reported as failed (no TOI), which Box2D would only reach after hundreds of

@@ -33,9 +33,8 @@ from vbdsqn_jax import lanes
 from vbdsqn_jax.envs.lunar_lander import constants as C
 from vbdsqn_jax.envs.lunar_lander.bodies import N_BODIES, Bodies, Sweeps, origin
 from vbdsqn_jax.envs.lunar_lander.collide import (
-    HULL as HULL_SHAPE,
-    LEG as LEG_SHAPE,
     Manifold,
+    body_shape,
     collide_edge_polygon,
     empty_manifold,
     slot_pools,
@@ -99,15 +98,12 @@ def terrain_edges(smooth_y):
 
 def _slot_manifolds(bodies: Bodies, edges, idx) -> Manifold:
     """Manifolds of the pairs (b, idx[b, k]): leaves [NB, 2, ...]."""
-    s, c, px, py = jax.vmap(origin)(jnp.arange(NB), bodies.c[:, 0], bodies.c[:, 1], bodies.a)
-    hull = jax.vmap(lambda e: collide_edge_polygon(HULL_SHAPE, e, s[0], c[0], px[0], py[0]))(edges[idx[0]])
-    legs = jax.vmap(
-        lambda e, s_, c_, x_, y_: collide_edge_polygon(LEG_SHAPE, e, s_, c_, x_, y_)
-    )(edges[idx[1:].reshape(-1)], jnp.repeat(s[1:], 2), jnp.repeat(c[1:], 2),
-      jnp.repeat(px[1:], 2), jnp.repeat(py[1:], 2))
-    return jax.tree.map(
-        lambda h, leg: jnp.concatenate([h[None], leg.reshape((2, 2) + leg.shape[1:])]), hull, legs
+    xf = jax.vmap(origin)(jnp.arange(NB), bodies.c[:, 0], bodies.c[:, 1], bodies.a)
+    per_slot = lambda x: jnp.repeat(x, 2, axis=0)  # noqa: E731  [NB] -> [NB * 2], slot-major per body
+    m = jax.vmap(lambda b, e, *x: collide_edge_polygon(body_shape(b), e, *x))(
+        per_slot(jnp.arange(NB)), edges[idx.reshape(-1)], *map(per_slot, xf)
     )
+    return jax.tree.map(lambda x: x.reshape((NB, 2) + x.shape[1:]), m)
 
 
 def _slot_manifolds_batch(bodies: Bodies, edges, idx, ok) -> Manifold:
