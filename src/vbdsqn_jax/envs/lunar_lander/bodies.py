@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 
 from vbdsqn_jax.envs.lunar_lander import constants as C
+from vbdsqn_jax.envs.lunar_lander.math2d import take
 
 N_BODIES = 3
 HULL, LEG0, LEG1 = 0, 1, 2
@@ -51,7 +52,8 @@ def mass_of(b) -> MassData:
     """MassData of body b; b may be a traced index."""
     if isinstance(b, int):
         return MASS[b]
-    return MassData(*(jnp.asarray([getattr(MASS[k], f) for k in range(N_BODIES)])[b] for f in MassData._fields))
+    # A chain of selects rather than a gather, which XLA:CPU does not fuse (math2d.take).
+    return MassData(*(take(jnp.asarray([getattr(MASS[k], f) for k in range(N_BODIES)]), b) for f in MassData._fields))
 
 
 def origin(b, cx, cy, a):

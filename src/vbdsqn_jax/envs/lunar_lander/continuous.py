@@ -31,7 +31,7 @@ from vbdsqn_jax.envs.lunar_lander.pairs import (
     find_new_contacts,
     scatter_slots,
     swept_reach,
-    synchronize,
+    synchronize_all,
     top2,
     update_pairs,
 )
@@ -95,7 +95,7 @@ def any_toi_candidate(pairs: Pairs, sweep: Sweeps, edges) -> jax.Array:
     Without one, the first turn of the TOI loop finds no candidate and ends it; this
     is that turn's answer, without its cost.
     """
-    reach = jnp.stack([swept_reach(b, sweep, edges) for b in range(NB)])
+    reach = swept_reach(sweep, edges)
     return jnp.any(pairs.exists & reach)
 
 
@@ -118,7 +118,7 @@ def toi_candidates(st: ToiLoop):
     # TOI target (0.005 m between cores) lies inside both skins, so the swept AABB must
     # meet the edge's AABB. Box2D also visits existing pairs that fail this test (their
     # result is "separated"); leaving them out keeps at most two per body.
-    reach = jnp.stack([swept_reach(b, st.sweep, st.edges) for b in range(NB)])
+    reach = swept_reach(st.sweep, st.edges)
     idx, ok = top2(pairs.exists & reach, pairs.key)
     rows = jnp.arange(NB)[:, None]
     need = ok & ~st.valid[rows, idx] & eligible[rows, idx]
@@ -234,15 +234,10 @@ def toi_resolve(st: ToiLoop, idx, ok, need, toi_state, toi_t, velocity_iteration
     v = upd(st.v, jnp.stack(v_new[:2]))
     w = upd(st.w, v_new[2])
 
-    fats = []
-    moves = []
-    for b in range(NB):
-        f, mv = synchronize(b, st.fat[b], sweep_n.c0[b], sweep_n.a0[b], sweep_n.c[b], sweep_n.a[b])
-        fats.append(f)
-        moves.append(mv)
+    fats, moves = synchronize_all(st.fat, sweep_n.c0, sweep_n.a0, sweep_n.c, sweep_n.a)
     is_b = jnp.arange(NB) == eb
-    fat = jnp.where((act & is_b)[:, None], jnp.stack(fats), st.fat)
-    moved = act & is_b & jnp.stack(moves)
+    fat = jnp.where((act & is_b)[:, None], fats, st.fat)
+    moved = act & is_b & moves
     pairs_c, counter = find_new_contacts(pairs3, st.counter, fat, edge_fat, moved)
     # The TOI contacts of the displaced body must be recomputed.
     valid_c = jnp.where((act & is_b)[:, None], False, valid)

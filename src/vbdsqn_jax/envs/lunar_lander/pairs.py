@@ -28,7 +28,7 @@ import numpy as np
 
 from vbdsqn_jax.envs.lunar_lander import constants as C
 from vbdsqn_jax.envs.lunar_lander.bodies import HULL, N_BODIES, Sweeps, origin
-from vbdsqn_jax.envs.lunar_lander.collide import BODY_SHAPES, RADIUS, Manifold, empty_manifold
+from vbdsqn_jax.envs.lunar_lander.collide import RADIUS, Manifold, body_shape, empty_manifold
 from vbdsqn_jax.envs.lunar_lander.contact import Slots
 from vbdsqn_jax.envs.lunar_lander.math2d import mul_xf
 
@@ -69,10 +69,10 @@ def edge_fat_aabbs(edges):
     return jnp.concatenate([lo - C.AABB_EXTENSION, hi + C.AABB_EXTENSION], axis=-1)
 
 
-def body_aabb(b: int, s, c, px, py):
-    """b2PolygonShape::ComputeAABB -> f32 [4]."""
-    lv = BODY_SHAPES[b].verts
-    wx, wy = mul_xf(s, c, px, py, jnp.asarray(lv[:, 0]), jnp.asarray(lv[:, 1]))
+def body_aabb(b, s, c, px, py):
+    """b2PolygonShape::ComputeAABB of body b (an index, static or traced) -> f32 [4]."""
+    lv = body_shape(b).verts  # padded with copies of vertex 0: the same min and max
+    wx, wy = mul_xf(s, c, px, py, lv[:, 0], lv[:, 1])
     return jnp.stack(
         [jnp.min(wx) - RADIUS, jnp.min(wy) - RADIUS, jnp.max(wx) + RADIUS, jnp.max(wy) + RADIUS]
     )
@@ -90,8 +90,9 @@ def fat_overlap(fat_b, fat_e):
     return ~(jnp.any(d1 > 0, axis=-1) | jnp.any(d2 > 0, axis=-1))
 
 
-def synchronize(b: int, fat, c0, a0, c1, a1):
-    """b2Body::SynchronizeFixtures -> (new fat AABB [4], moved bool [])."""
+def synchronize(b, fat, c0, a0, c1, a1):
+    """b2Body::SynchronizeFixtures of body b -> (new fat AABB [4], moved bool []).
+    `synchronize_all` does every body in one vmapped call."""
     s0, k0, p0x, p0y = origin(b, c0[0], c0[1], a0)
     s1, k1, p1x, p1y = origin(b, c1[0], c1[1], a1)
     a = body_aabb(b, s0, k0, p0x, p0y)
@@ -111,6 +112,12 @@ def synchronize(b: int, fat, c0, a0, c1, a1):
         ]
     )
     return jnp.where(contained, fat, new), ~contained
+
+
+def synchronize_all(fat, c0, a0, c1, a1):
+    """`synchronize` of every body (leading axis N_BODIES on each argument):
+    (fat f32 [NB, 4], moved bool [NB]). One vmapped call, so the program holds one copy."""
+    return jax.vmap(synchronize)(jnp.arange(NB), fat, c0, a0, c1, a1)
 
 
 def manifold_table(m: Manifold, idx, ok) -> Manifold:
@@ -224,15 +231,19 @@ def find_new_contacts(pairs: Pairs, counter, fat, edge_fat, moved):
     return pairs, counter
 
 
-def swept_reach(b: int, sweep: Sweeps, edges, margin=np.float32(0.05)):
-    """bool [NE]: the body's swept AABB (start of the remaining sweep and its end, with
-    skins, grown by `margin` for rotation between the two) meets edge e's AABB."""
-    s0, k0, p0x, p0y = origin(b, sweep.c0[b, 0], sweep.c0[b, 1], sweep.a0[b])
-    s1, k1, p1x, p1y = origin(b, sweep.c[b, 0], sweep.c[b, 1], sweep.a[b])
-    a = body_aabb(b, s0, k0, p0x, p0y)
-    bb = body_aabb(b, s1, k1, p1x, p1y)
-    lo = jnp.minimum(a[0:2], bb[0:2]) - margin
-    hi = jnp.maximum(a[2:4], bb[2:4]) + margin
+def swept_reach(sweep: Sweeps, edges, margin=np.float32(0.05)):
+    """bool [NB, NE]: body b's swept AABB (start of the remaining sweep and its end,
+    with skins, grown by `margin` for rotation between the two) meets edge e's AABB."""
+
+    def one(b, c0, a0, c, a):
+        s0, k0, p0x, p0y = origin(b, c0[0], c0[1], a0)
+        s1, k1, p1x, p1y = origin(b, c[0], c[1], a)
+        aabb0 = body_aabb(b, s0, k0, p0x, p0y)
+        aabb1 = body_aabb(b, s1, k1, p1x, p1y)
+        lo = jnp.minimum(aabb0[0:2], aabb1[0:2]) - margin
+        hi = jnp.maximum(aabb0[2:4], aabb1[2:4]) + margin
+        return jnp.all(elo <= hi, -1) & jnp.all(lo <= ehi, -1)
+
     elo = jnp.minimum(edges[:, 0:2], edges[:, 2:4]) - RADIUS
     ehi = jnp.maximum(edges[:, 0:2], edges[:, 2:4]) + RADIUS
-    return jnp.all(elo <= hi, -1) & jnp.all(lo <= ehi, -1)
+    return jax.vmap(one)(jnp.arange(NB), sweep.c0, sweep.a0, sweep.c, sweep.a)

@@ -52,7 +52,7 @@ from vbdsqn_jax.envs.lunar_lander.pairs import (
     manifold_table,
     scatter_slots,
     swept_reach,
-    synchronize,
+    synchronize_all,
     top2,
     update_pairs,
 )
@@ -135,7 +135,7 @@ def _collide_begin(world: World, edges):
     # others get Box2D's result for them, an empty manifold.
     b = world.bodies
     here = Sweeps(c0=b.c, a0=b.a, c=b.c, a=b.a, alpha0=jnp.zeros(NB, jnp.float32))
-    reach = jnp.stack([swept_reach(i, here, edges, np.float32(0.01)) for i in range(NB)])
+    reach = swept_reach(here, edges, np.float32(0.01))
     idx, ok = top2(update & reach, pairs.key)
     return idx, ok, (destroy, update)
 
@@ -189,15 +189,9 @@ def _after_island(world: World, edges, pairs: Pairs, leg_contact, game_over, isl
     sleep_time = jnp.where(asleep_now, 0.0, sleep_time)
 
     # Broad-phase: synchronize the moved proxies, then look for new pairs.
-    fat = world.fat
-    moved = []
-    new_fat = []
-    for b in range(NB):
-        f, mv = synchronize(b, fat[b], world.bodies.c[b], world.bodies.a[b], bodies.c[b], bodies.a[b])
-        new_fat.append(jnp.where(awake, f, fat[b]))
-        moved.append(awake & mv)
-    fat = jnp.stack(new_fat)
-    pairs, counter = find_new_contacts(pairs, world.key_counter, fat, edge_fat, jnp.stack(moved))
+    new_fat, moved = synchronize_all(world.fat, world.bodies.c, world.bodies.a, bodies.c, bodies.a)
+    fat = jnp.where(awake, new_fat, world.fat)
+    pairs, counter = find_new_contacts(pairs, world.key_counter, fat, edge_fat, awake & moved)
     awake_after = awake & ~fall_asleep
 
     # Continuous collision (its loop runs between this and `finish_step`).
