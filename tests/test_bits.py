@@ -25,14 +25,20 @@ from vbdsqn_jax.runs import run_specs
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 
 
+# The run trained alone: VBDSQN's on native LunarLander (the native step steps each
+# world alone, so its runs are independent of their batch whatever their algorithm),
+# DQN's on CartPole.
+ALONE = {"lunar": "vbdsqn", "cartpole": "dqn"}
+
+
 @pytest.mark.optimized
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["lunar", pytest.param("cartpole", marks=pytest.mark.xdist_group("cartpole-config-shape"))])
 def test_a_run_has_the_same_bits_alone_and_among_51_runs_of_every_algorithm_at_the_config_shape(name):
-    """DQN's seed 0 trained alone (beside a copy of itself) and among 51 runs (every
-    algorithm × 17 seeds): one program of many runs with runs of the other algorithms
-    beside it, so the two claims (the run count, the other runs' algorithms) share
-    one compile."""
+    """Seed 0 of one algorithm (`ALONE`) trained alone (beside a copy of itself) and
+    among 51 runs (every algorithm × 17 seeds): one program of many runs with runs of
+    the other algorithms beside it, so the two claims (the run count, the other runs'
+    algorithms) share one compile."""
     if name == "lunar" and not native.available():
         pytest.skip("the native LunarLander step does not build here")
     shipped = load(CONFIGS / f"{name}.yaml")
@@ -41,13 +47,13 @@ def test_a_run_has_the_same_bits_alone_and_among_51_runs_of_every_algorithm_at_t
         eval_slots=16, episode_slots=400, tau_sweep=(), devices=1,
     )
     assert (base.hidden, base.batch_size, base.buffer_size) == (shipped.hidden, shipped.batch_size, shipped.buffer_size)
-    alone = base.replace(algorithms=("dqn",), seeds=1)
+    alone = base.replace(algorithms=(ALONE[name],), seeds=1)
     others = base.replace(seeds=17)
     specs = run_specs(others)
     assert len(specs) == 51 and {s.algorithm for s in specs} == {"dqn", "dsn", "vbdsqn"}
     s_one, c_one = run_all(Experiment(alone))
     s_all, c_all = run_all(Experiment(others))
-    i = next(s.index for s in specs if (s.algorithm, s.seed) == ("dqn", 0))
+    i = next(s.index for s in specs if (s.algorithm, s.seed) == (ALONE[name], 0))
     for a, b in zip(jax.tree.leaves(s_all.params), jax.tree.leaves(s_one.params), strict=True):
         np.testing.assert_array_equal(np.asarray(a)[i], np.asarray(b)[0])
     for a, b in zip(jax.tree.leaves(s_all.opt_state), jax.tree.leaves(s_one.opt_state), strict=True):

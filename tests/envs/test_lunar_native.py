@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 import yaml
 
-from vbdsqn_jax import Config, envs
+from vbdsqn_jax import envs
 from vbdsqn_jax.envs.lunar_lander import make_lunar_lander, native, native_constants
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -208,43 +208,9 @@ def test_native_reset_is_the_same_bits_inside_the_evaluation_loop(unrolled_three
     _assert_same_in_every_context(lambda k: env.reset(k, env.default_params), jax.random.split(jax.random.key(5), 200))
 
 
-TINY_LUNAR = dict(
-    env="LunarLander-v3", backend="native", total_steps=300, chunk_steps=150, hidden=(16, 16), buffer_size=256,
-    batch_size=8, learning_starts=50, target_period=20, eval_every_episodes=0, eval_every_steps=150,
-    eval_episodes=3, eval_slots=4, episode_slots=32, devices=1,
-)
-
-
-@pytest.mark.optimized
-@needs_native
-@pytest.mark.slow
-def test_a_native_run_trained_alone_equals_the_run_among_others():
-    """Bit for bit, whatever the number of runs on the device: the native step steps
-    each world alone (the JAX port needs the same runs per device, or multiples of 16)."""
-    from vbdsqn_jax.experiment import Experiment
-    from vbdsqn_jax.runs import run_specs
-
-    def run_all(config):
-        exp = Experiment(config)
-        state, chunks = exp.init(), []
-        while not exp.done(state):
-            state, metrics = exp.run_chunk(state)
-            chunks.append(jax.device_get(metrics))
-        return state, chunks
-
-    together = Config(**{**TINY_LUNAR, "algorithms": ("dqn", "dsn", "vbdsqn"), "seeds": 3})
-    alone = Config(**{**TINY_LUNAR, "algorithms": ("vbdsqn",), "seeds": 2})
-    s_all, c_all = run_all(together)
-    s_one, c_one = run_all(alone)
-    specs = run_specs(together)
-    for j, spec in enumerate(run_specs(alone)):
-        i = next(s.index for s in specs if (s.algorithm, s.tau, s.seed) == (spec.algorithm, spec.tau, spec.seed))
-        for a, b in zip(jax.tree.leaves(s_all.params), jax.tree.leaves(s_one.params)):
-            np.testing.assert_array_equal(np.asarray(a)[i], np.asarray(b)[j])
-        np.testing.assert_array_equal(np.asarray(s_all.obs)[i], np.asarray(s_one.obs)[j])
-        for ca, co in zip(c_all, c_one, strict=True):
-            np.testing.assert_array_equal(ca.evaluations.returns[i], co.evaluations.returns[j])
-            np.testing.assert_array_equal(ca.episodes.returns[i], co.episodes.returns[j])
+# That a native run trained alone equals, bit for bit, the same run among others
+# (every algorithm, many seeds) is tests/test_bits.py's claim at configs/lunar.yaml's
+# shape.
 
 
 def test_the_jax_port_imports_nothing_native():
