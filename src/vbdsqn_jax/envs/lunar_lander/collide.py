@@ -56,15 +56,14 @@ def padded(shape: Shape) -> Shape:
     return Shape(pad(shape.verts), pad(shape.normals), shape.centroid, shape.count)
 
 
-_PADDED = (padded(HULL), padded(LEG))
+# Every body's padded polygon, stacked by body index: leaves [N_BODIES, ...].
+_PADDED = Shape(*(np.stack(leaf) for leaf in zip(*map(padded, BODY_SHAPES))))
 
 
 def body_shape(b) -> Shape:
     """The padded polygon of body b (an index, static or traced): leaves [MAX_VERTICES, 2],
     [MAX_VERTICES, 2], [2] and an int32 [] count."""
-    hull, leg = _PADDED
-    is_hull = jnp.asarray(b) == 0
-    return Shape(*(jnp.where(is_hull, jnp.asarray(h), jnp.asarray(g)) for h, g in zip(hull, leg)))
+    return Shape(*(take(leaf, b) for leaf in _PADDED))
 
 MANIFOLD_FACE_A = 1
 MANIFOLD_FACE_B = 2

@@ -99,7 +99,7 @@ def terrain_edges(smooth_y):
 def _slot_manifolds(bodies: Bodies, edges, idx) -> Manifold:
     """Manifolds of the pairs (b, idx[b, k]): leaves [NB, 2, ...]."""
     xf = jax.vmap(origin)(jnp.arange(NB), bodies.c[:, 0], bodies.c[:, 1], bodies.a)
-    per_slot = lambda x: jnp.repeat(x, 2, axis=0)  # noqa: E731  [NB] -> [NB * 2], slot-major per body
+    per_slot = lambda x: jnp.repeat(x, 2, axis=0)  # noqa: E731  [NB] -> [NB * 2]: each body's value for its two slots
     m = jax.vmap(lambda b, e, *x: collide_edge_polygon(body_shape(b), e, *x))(
         per_slot(jnp.arange(NB)), edges[idx.reshape(-1)], *map(per_slot, xf)
     )
