@@ -41,3 +41,38 @@ def test_accelerator_script_refuses_a_malformed_shape_in_one_sentence(tmp_path):
     assert done.returncode == 2
     assert "pong:10" in done.stderr and "Traceback" not in done.stderr
     assert not (tmp_path / "x.json").exists()
+
+
+def _loop_profile():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("loop_profile", ROOT / "benchmarks" / "loop_profile.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_loop_profile_records_a_test_and_sums_its_kinds(tmp_path, monkeypatch):
+    """The test-loop profiler (benchmarks/loop_profile.py): one recorded test, with the
+    compile events and report time that happened during it and none from before."""
+    lp = _loop_profile()
+    monkeypatch.setenv("LOOP_PROFILE_DIR", str(tmp_path))
+    monkeypatch.setenv("PYTEST_XDIST_WORKER", "gw7")
+    lp._listener("/jax/core/compile/backend_compile_duration", 9.0, fun_name="jit(before)")
+    before = lp._snapshot()
+    lp._listener("/jax/core/compile/backend_compile_duration", 1.5, fun_name="jit(run_chunk)")
+    lp._listener("/jax/core/compile/backend_compile_duration", 0.5, fun_name="jit(run_chunk)")
+    lp._listener("/jax/core/compile/jaxpr_trace_duration", 0.25)
+    lp._reports.append(2.0)
+    sum(i * i for i in range(200_000))  # some CPU time of this process
+    lp._record(type("Item", (), {"nodeid": "tests/test_x.py::test_y"})(), before)
+    rows = lp.load(tmp_path)
+    assert [(r["test"], r["worker"]) for r in rows] == [("tests/test_x.py::test_y", "gw7")]
+    assert rows[0]["xla_compile"] == 2.0 and rows[0]["tracing"] == 0.25 and rows[0]["reports"] == [2.0]
+    assert rows[0]["cpu_own"] > 0 and rows[0]["cpu_children"] == 0
+    s = lp.summarize(rows * 2, top=5)
+    assert s["tests"] == 2 and s["programs_compiled"] == 4
+    assert s["by_program"] == [{"program": "jit(run_chunk)", "compiles": 4, "seconds": 4.0, "mean_s": 1.0}]
+    assert s["by_module"][0]["module"] == "tests/test_x.py" and s["by_module"][0]["reports_s"] == 4.0
+    kinds = {k["what"]: k["seconds"] for k in s["by_kind"]}
+    assert kinds["XLA backend compile (wall)"] == 4.0 and kinds["write_report (CPU)"] == 4.0

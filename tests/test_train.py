@@ -440,7 +440,8 @@ def test_a_flat_discrete_gymnax_env_is_one_register_call(tmp_path, capsys):
                       "hidden: [16]\nbuffer_size: 200\nbatch_size: 8\nlearning_starts: 50\nepisode_cap: 100\n"
                       "eval_every_episodes: 2\neval_episodes: 2\ndevices: 1\n")
     run_dir = tmp_path / "run"
-    assert sweep.main([str(config), "--out", str(run_dir)]) == 0
+    # The report is written once, by `report` below (the sweep's own would be the same call).
+    assert sweep.main([str(config), "--out", str(run_dir), "--no-report"]) == 0
     tables = RunDir(run_dir).tables()
     ev = tables.evaluations
     assert set(ev.schedule) == {"episode", "final"} and np.isfinite(ev.eval_return).all()
