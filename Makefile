@@ -41,7 +41,8 @@ install: $(BIN)/activate
 # The fast tier: lint, unit tests, every public surface as a tiny jitted smoke test,
 # the CLI end to end (a few minutes), on every core (pytest-xdist: one process per core,
 # each test single-core). test-slow is the slow tier (pytest -m slow, also on every
-# core): fidelity, learning, distributed and narrow-phase tests. CI runs both tiers.
+# core): fidelity, learning, distributed and narrow-phase tests, and the ones that run a
+# compiler. CI runs both tiers.
 test: install
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -m "not slow" -n auto --dist loadgroup --durations=10

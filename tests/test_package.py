@@ -112,6 +112,9 @@ def probe(src: Path, env: dict) -> tuple[str, str, str, str]:
     return library, reason, backend, res.stderr
 
 
+# The two tests that run a compiler (g++ on the native step's sources, cc on a planted
+# library) are in the slow tier, which CI runs on the installed wheel like the rest.
+@pytest.mark.slow
 def test_a_source_checkout_rebuilds_a_stale_library_in_place_warnings_clean(tmp_path):
     """A library built from other sources is never loaded: without a compiler the JAX
     port runs after one sentence; with one, the library is rebuilt beside its sources,
@@ -169,6 +172,7 @@ def plant(path: Path, source_hash: str, tmp_path: Path) -> None:
     assert path.stat().st_uid == NOBODY
 
 
+@pytest.mark.slow
 @as_root
 def test_a_library_planted_by_another_user_is_never_loaded(public_tmp):
     """Another user plants a library (i) in a world-writable cache directory, where
