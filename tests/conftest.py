@@ -9,6 +9,7 @@ entry is never used."""
 
 import os
 import shutil
+import sys
 import tempfile
 from pathlib import Path
 
@@ -88,28 +89,19 @@ def public_tmp():
 # `optimized`.
 
 
-# The quick level also compiles fusions with XLA:CPU's older LLVM IR emitters rather
-# than its MLIR fusion emitters: the smoke config's chunk compiles in 1.9 s instead of
-# 3.4 s (Zen 3). In this process that is a debug option of every compile at the quick
-# level, as a jit's compiler_options are; a CLI subprocess gets it in XLA_FLAGS.
-QUICK_OPTION = "xla_cpu_use_fusion_emitters"
-QUICK_FLAG = f"--{QUICK_OPTION}=false"
-_compile_options = _xla_compiler.get_compile_options
+# The quick level also compiles fusions with XLA:CPU's older LLVM IR emitters, in this
+# process and in every Python subprocess a test starts, alike (subprocess_site/
+# quick_level.py says why it is not XLA_FLAGS): its `sitecustomize` goes on their
+# PYTHONPATH. A test that sets a subprocess's PYTHONPATH keeps it with
+# `quick_level.pythonpath(...)`.
+_SITE = str(Path(__file__).resolve().parent / "subprocess_site")
+if _SITE not in sys.path:
+    sys.path.insert(0, _SITE)
+import quick_level  # noqa: E402
 
-
-def _quick_compile_options(*args, **kwargs):
-    options = _compile_options(*args, **kwargs)
-    if jax.config.values["jax_disable_most_optimizations"]:
-        options.env_option_overrides = [*options.env_option_overrides, (QUICK_OPTION, False)]
-    return options
-
-
-_xla_compiler.get_compile_options = _quick_compile_options
-
-
-def _xla_flags(quick: bool) -> str:
-    flags = [f for f in os.environ.get("XLA_FLAGS", "").split() if f != QUICK_FLAG]
-    return " ".join(flags + [QUICK_FLAG] * quick)
+quick_level.install(_xla_compiler)
+os.environ["PYTHONPATH"] = quick_level.pythonpath(
+    *(p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p and p != _SITE))
 
 
 def _optimized(item) -> bool:
@@ -151,4 +143,3 @@ def pytest_runtest_setup(item):
         jax.config.update("jax_disable_most_optimizations", quick)
         jax.clear_caches()  # the in-memory executables were compiled at the other level
     os.environ["JAX_DISABLE_MOST_OPTIMIZATIONS"] = "1" if quick else "0"
-    os.environ["XLA_FLAGS"] = _xla_flags(quick)

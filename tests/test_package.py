@@ -24,6 +24,8 @@ import vbdsqn_jax
 from vbdsqn_jax import shipped
 from vbdsqn_jax.envs.lunar_lander import native
 
+from quick_level import pythonpath
+
 ROOT = Path(__file__).resolve().parents[1]
 CLIENTS = Path(__file__).resolve().parent / "clients"
 CHECKOUT_PACKAGE = ROOT / "src" / "vbdsqn_jax"
@@ -46,8 +48,8 @@ def user_env(tmp_path: Path, **extra) -> dict:
     nothing can be written there (not even by root)."""
     blocker = tmp_path / "not-a-directory"
     blocker.write_text("")
-    env = {k: v for k, v in os.environ.items() if k not in ("XDG_CACHE_HOME", "PYTHONPATH", "VBDSQN_JAX_CACHE")}
-    env.update(HOME=str(blocker / "home"), CXX=str(tmp_path / "no-such-compiler"), **extra)
+    env = {k: v for k, v in os.environ.items() if k not in ("XDG_CACHE_HOME", "VBDSQN_JAX_CACHE")}
+    env.update(HOME=str(blocker / "home"), CXX=str(tmp_path / "no-such-compiler"), PYTHONPATH=pythonpath(), **extra)
     return env
 
 
@@ -106,7 +108,7 @@ PROBE = ("from vbdsqn_jax.envs.lunar_lander import native, make_lunar_lander; "
 
 
 def probe(src: Path, env: dict) -> tuple[str, str, str, str]:
-    res = run_client(["-c", PROBE], cwd=src.parent, env={**env, "PYTHONPATH": str(src)}, timeout=300)
+    res = run_client(["-c", PROBE], cwd=src.parent, env={**env, "PYTHONPATH": pythonpath(src)}, timeout=300)
     assert res.returncode == 0, res.stderr
     library, reason, backend = res.stdout.strip().splitlines()
     return library, reason, backend, res.stderr
@@ -201,7 +203,7 @@ def test_a_library_planted_by_another_user_is_never_loaded(public_tmp):
     lunar = src / "vbdsqn_jax" / "envs" / "lunar_lander"
     lunar.chmod(0o777)
     plant(lunar / native.LIBRARY.name, nb.source_hash(), public_tmp)
-    library, reason, backend, stderr = probe(src, {**env, "PYTHONPATH": str(src)})
+    library, reason, backend, stderr = probe(src, env)
     assert not marker.exists(), "the planted library's load-time code ran"
     assert backend == "jax"
     assert reason.startswith(f"'the native library is not loaded from {lunar}: ") and "writable by its owner only" in reason
@@ -209,7 +211,7 @@ def test_a_library_planted_by_another_user_is_never_loaded(public_tmp):
 
     # (iii) the directory made private again, the planted file still another user's.
     lunar.chmod(0o755)
-    _, reason, backend, _ = probe(src, {**env, "PYTHONPATH": str(src)})
+    _, reason, backend, _ = probe(src, env)
     assert backend == "jax" and f"belongs to another user (uid {NOBODY})" in reason and not marker.exists()
 
 

@@ -31,6 +31,7 @@ from vbdsqn_jax import report
 from vbdsqn_jax.files import EXIT_WRITE_FAILED
 from vbdsqn_jax.rundir import CHECKPOINT, LOCK, POLICIES, RANDOM_CACHE, STATUS, TABLE_FILES
 
+from quick_level import pythonpath
 from smoke_runs import SMOKE
 from test_failure_modes import run_cli
 from test_sweep import assert_same_tables
@@ -324,7 +325,7 @@ def test_a_source_checkout_that_cannot_be_written_is_one_sentence(tmp_path):
         lunar.chmod(0o555)
         reason = "Permission denied"
     p = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp_path, timeout=300,
-                       env={**os.environ, "PYTHONPATH": str(src), "PYTHONDONTWRITEBYTECODE": "1"})
+                       env={**os.environ, "PYTHONPATH": pythonpath(src), "PYTHONDONTWRITEBYTECODE": "1"})
     if p.returncode and p.stderr.startswith(("unshare:", "mount:")):
         pytest.skip(f"no read-only mount to test with: {p.stderr.strip()}")
     assert p.returncode == 0, p.stderr

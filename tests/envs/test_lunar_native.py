@@ -22,6 +22,8 @@ import yaml
 from vbdsqn_jax import envs
 from vbdsqn_jax.envs.lunar_lander import make_lunar_lander, native, native_constants
 
+from quick_level import pythonpath
+
 ROOT = Path(__file__).resolve().parents[2]
 needs_native = pytest.mark.skipif(not native.available(), reason=f"native step unavailable: {native.unavailable_reason()}")
 
@@ -69,7 +71,7 @@ def test_auto_falls_back_to_jax_where_the_library_cannot_be_built(tmp_path):
     from test_package import source_copy
 
     env = {**os.environ, "CXX": str(tmp_path / "no-such-compiler"),
-           "PYTHONPATH": str(source_copy(tmp_path, with_library=False))}
+           "PYTHONPATH": pythonpath(source_copy(tmp_path, with_library=False))}
     res = subprocess.run([sys.executable, "-c", "from vbdsqn_jax.envs.lunar_lander import make_lunar_lander; "
                           "print(make_lunar_lander().backend, make_lunar_lander('auto').backend)"],
                          capture_output=True, text=True, cwd=ROOT, env=env, timeout=600)
