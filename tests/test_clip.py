@@ -47,16 +47,21 @@ def test_the_global_norm_equals_optax_s_at_the_shipped_shapes(hidden, obs_dim, a
     multiple of it; and the clip it drives rescales as optax's does."""
     from vbdsqn_jax.networks import QNetwork
 
-    params = QNetwork(actions, hidden).init(jax.random.key(0), jnp.zeros(obs_dim))
-    grads = jax.tree.map(lambda p: 3.0 * jax.random.normal(jax.random.key(p.size), p.shape), params)
-    np.testing.assert_allclose(squared_global_norm(grads), optax.tree.norm(grads) ** 2, rtol=1e-5)
-    ours, _ = clip_by_global_norm(10.0).update(grads, ())
-    theirs, _ = optax.clip_by_global_norm(10.0).update(grads, optax.EmptyState())
-    for a, b in zip(jax.tree.leaves(ours), jax.tree.leaves(theirs)):
+    @jax.jit  # one program: run op by op, these checks compile a hundred
+    def norms_and_clips(key):
+        params = QNetwork(actions, hidden).init(key, jnp.zeros(obs_dim))
+        grads = jax.tree.map(lambda p: 3.0 * jax.random.normal(jax.random.key(p.size), p.shape), params)
+        return (squared_global_norm(grads), optax.tree.norm(grads) ** 2, clip_by_global_norm(10.0).update(grads, ())[0],
+                optax.clip_by_global_norm(10.0).update(grads, optax.EmptyState())[0], jax.tree.map(lambda g: g * 1e-4, grads))
+
+    ours_norm, optax_norm, ours, theirs, small = norms_and_clips(jax.random.key(0))
+    # Under the threshold, a gradient passed in (not one computed in the same program,
+    # which XLA may fold into the clip's own arithmetic):
+    kept = jax.jit(lambda g: clip_by_global_norm(10.0).update(g, ())[0])(small)
+    np.testing.assert_allclose(ours_norm, optax_norm, rtol=1e-5)
+    for a, b in zip(jax.tree.leaves(ours), jax.tree.leaves(theirs), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
-    small = jax.tree.map(lambda g: g * 1e-4, grads)  # under the threshold: untouched, bit for bit
-    kept, _ = clip_by_global_norm(10.0).update(small, ())
-    assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(kept), jax.tree.leaves(small)))
+    assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(kept), jax.tree.leaves(small), strict=True))  # bit for bit
 
 
 def test_config_default_and_unknown_mode():

@@ -27,34 +27,43 @@ from vbdsqn_jax.update import METRICS
     ],
 )
 def test_online_pair_matches_two_applies_and_their_gradient(matmul_dtype, tol, obs_dim, hidden, actions, batch):
-    """The hand-written backward pass (every matmul a plain GEMM) is jax.grad's."""
+    """The hand-written backward pass (every matmul a plain GEMM) is jax.grad's. (One
+    jitted program per shape: run op by op, the same checks compile hundreds.)"""
     net = QNetwork(num_actions=actions, hidden=hidden, matmul_dtype=jnp.dtype(matmul_dtype))
-    params = net.init(jax.random.key(0), jnp.zeros(obs_dim))
-    k1, k2, k3 = jax.random.split(jax.random.key(1), 3)
-    s, s2 = jax.random.normal(k1, (batch, obs_dim)), jax.random.normal(k2, (batch, obs_dim))
-    a = jax.random.randint(k3, (batch,), 0, actions)
 
-    def loss(p, fused):
-        if fused:
-            q, q2 = online_pair(p, s, s2, matmul_dtype)
-        else:
-            q, q2 = net.apply(p, s), jax.lax.stop_gradient(net.apply(p, s2))
-        chex.assert_shape([q, q2], (batch, actions))
-        return jnp.mean((q[jnp.arange(batch), a] - 0.9 * q2.max(-1)) ** 2)
+    @jax.jit
+    def losses_and_grads(key):
+        k0, k1, k2, k3 = jax.random.split(key, 4)
+        params = net.init(k0, jnp.zeros(obs_dim))
+        s, s2 = jax.random.normal(k1, (batch, obs_dim)), jax.random.normal(k2, (batch, obs_dim))
+        a = jax.random.randint(k3, (batch,), 0, actions)
 
-    np.testing.assert_allclose(loss(params, True), loss(params, False), rtol=tol)
-    g_fused = jax.jit(jax.grad(lambda p: loss(p, True)))(params)
-    g_plain = jax.grad(lambda p: loss(p, False))(params)
-    for x, y in zip(jax.tree.leaves(g_fused), jax.tree.leaves(g_plain)):
+        def loss(p, fused):
+            if fused:
+                q, q2 = online_pair(p, s, s2, matmul_dtype)
+            else:
+                q, q2 = net.apply(p, s), jax.lax.stop_gradient(net.apply(p, s2))
+            chex.assert_shape([q, q2], (batch, actions))
+            return jnp.mean((q[jnp.arange(batch), a] - 0.9 * q2.max(-1)) ** 2)
+
+        return [(loss(params, fused), jax.grad(loss)(params, fused)) for fused in (True, False)]
+
+    (l_fused, g_fused), (l_plain, g_plain) = losses_and_grads(jax.random.key(1))
+    np.testing.assert_allclose(l_fused, l_plain, rtol=tol)
+    for x, y in zip(jax.tree.leaves(g_fused), jax.tree.leaves(g_plain), strict=True):
         np.testing.assert_allclose(x, y, rtol=tol, atol=tol * float(jnp.max(jnp.abs(y))))
 
 
 def test_online_pair_drops_the_selector_gradient():
     net = QNetwork(num_actions=2, hidden=(8,))
-    params = net.init(jax.random.key(0), jnp.zeros(3))
-    s = jax.random.normal(jax.random.key(1), (4, 3))
-    g = jax.grad(lambda p: jnp.sum(online_pair(p, s, s)[1]))(params)
-    assert all(float(jnp.max(jnp.abs(x))) == 0.0 for x in jax.tree.leaves(g))
+
+    @jax.jit
+    def selector_gradient(key):
+        params = net.init(key, jnp.zeros(3))
+        s = jax.random.normal(jax.random.fold_in(key, 1), (4, 3))
+        return jax.grad(lambda p: jnp.sum(online_pair(p, s, s)[1]))(params)
+
+    assert all(float(jnp.max(jnp.abs(x))) == 0.0 for x in jax.tree.leaves(selector_gradient(jax.random.key(0))))
 
 
 def _train():
@@ -103,12 +112,18 @@ class _LayerNormQ(nn.Module):
 
 def test_q_pair_takes_the_generic_path_for_any_flax_module():
     net = _LayerNormQ(3)
-    params = net.init(jax.random.key(0), jnp.zeros(5))
-    s, s2 = jax.random.normal(jax.random.key(1), (2, 7, 5))
-    q, q2 = q_pair(net, params, s, s2)
-    np.testing.assert_array_equal(q, net.apply(params, s))
-    np.testing.assert_array_equal(q2, net.apply(params, s2))
-    g = jax.grad(lambda p: jnp.sum(q_pair(net, p, s, s2)[1]))(params)
+
+    @jax.jit
+    def pair_apply_and_gradient(key):
+        params = net.init(key, jnp.zeros(5))
+        s, s2 = jax.random.normal(jax.random.fold_in(key, 1), (2, 7, 5))
+        q, q2 = q_pair(net, params, s, s2)
+        g = jax.grad(lambda p: jnp.sum(q_pair(net, p, s, s2)[1]))(params)
+        return (q, q2), (net.apply(params, s), net.apply(params, s2)), g
+
+    pair, applied, g = pair_apply_and_gradient(jax.random.key(0))
+    for x, y in zip(pair, applied, strict=True):
+        np.testing.assert_array_equal(x, y)
     assert all(float(jnp.max(jnp.abs(x))) == 0.0 for x in jax.tree.leaves(g))
 
 
