@@ -19,7 +19,6 @@ from typing import TYPE_CHECKING, NamedTuple
 import yaml
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from vbdsqn_jax.config import Config
@@ -201,12 +200,15 @@ def restore(path: str | Path, experiment: "Experiment") -> tuple[TrainState, Rec
             ok = value.shape == want and value.dtype == spec.dtype
         if not ok:
             raise _mismatch(path, arrays, config)
+        # Straight from the host array to where `run_chunk` expects it: a transfer, where
+        # `jnp.asarray` and then a move to the devices would compile one copy and one
+        # split per distinct leaf shape (tens of programs, a second of a resume).
         if processes > 1:  # this process's runs become its part of the global array
             leaf = jax.make_array_from_process_local_data(experiment.sharding, value, (spec.shape[0], *value.shape[1:]))
         else:
-            leaf = jnp.asarray(value)
+            leaf = jax.device_put(value, experiment.sharding)
         leaves.append(jax.random.wrap_key_data(leaf) if is_key(spec) else leaf)
-    state = experiment.place(jax.tree.unflatten(treedef, leaves))
+    state = jax.tree.unflatten(treedef, leaves)
     records = Records.from_dict({k.split("/", 1)[1]: v for k, v in arrays.items() if k.startswith("records/")})
     return state, records
 

@@ -35,10 +35,11 @@ def padded_rows(runs: int, devices: int) -> int:
 
 
 def _padded(hparams: HParams, runs: int) -> HParams:
-    """`hparams` with copies of its last run appended up to `runs` runs."""
+    """`hparams` with copies of its last run appended up to `runs` runs, on the host
+    (numpy leaves: eager jnp would compile a program per leaf shape)."""
     def pad(x):
-        extra = runs - x.shape[0]
-        return x if extra == 0 else jnp.concatenate([x, jnp.repeat(x[-1:], extra, axis=0)])
+        x = np.asarray(x)
+        return np.concatenate([x, np.repeat(x[-1:], runs - x.shape[0], axis=0)])
 
     return jax.tree.map(pad, hparams)
 
@@ -82,12 +83,11 @@ class Experiment:
         if self.num_devices > 1:
             devices = tuple(jax.devices()[: self.num_devices])
             self.init_fn, self.chunk_fn, self.sharding = split_runs(self.program, devices)
-            hparams = jax.device_put(hparams, self.sharding)
         else:
             self.init_fn = functools.partial(compiled_init, self.program)
             self.chunk_fn = functools.partial(compiled_run_chunk, self.program)
             self.sharding = None
-        self.hparams = hparams
+        self.hparams = jax.device_put(hparams, self.sharding)  # from the host: a transfer, not a program
 
     @property
     def num_runs(self) -> int:

@@ -171,4 +171,6 @@ def make_hparams(config: Config, runs: tuple[RunSpec, ...]) -> HParams:
             shared[key] = {f.name: getattr(c, f.name) for f in fields if hasattr(config, f.name)} | _run_values(c, run)
     rows = [shared[key] for key in keys]
     columns = {f.name: [row[f.name] for row in rows] for f in fields} | {"seed": [run.seed for run in runs]}
-    return HParams(**{f.name: jnp.asarray(np.array(columns[f.name]), f.metadata["dtype"]) for f in fields})
+    # Converted on the host and transferred (jnp.asarray with a dtype compiles one
+    # conversion per column).
+    return HParams(**{f.name: jax.device_put(np.asarray(columns[f.name], f.metadata["dtype"])) for f in fields})
