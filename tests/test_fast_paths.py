@@ -51,7 +51,7 @@ def test_online_pair_matches_two_applies_and_their_gradient(matmul_dtype, tol, o
     (l_fused, g_fused), (l_plain, g_plain) = losses_and_grads(jax.random.key(1))
     np.testing.assert_allclose(l_fused, l_plain, rtol=tol)
     for x, y in zip(jax.tree.leaves(g_fused), jax.tree.leaves(g_plain), strict=True):
-        np.testing.assert_allclose(x, y, rtol=tol, atol=tol * float(jnp.max(jnp.abs(y))))
+        np.testing.assert_allclose(x, y, rtol=tol, atol=tol * float(np.max(np.abs(y))))
 
 
 def test_online_pair_drops_the_selector_gradient():
@@ -63,7 +63,7 @@ def test_online_pair_drops_the_selector_gradient():
         s = jax.random.normal(jax.random.fold_in(key, 1), (4, 3))
         return jax.grad(lambda p: jnp.sum(online_pair(p, s, s)[1]))(params)
 
-    assert all(float(jnp.max(jnp.abs(x))) == 0.0 for x in jax.tree.leaves(selector_gradient(jax.random.key(0))))
+    assert all(float(np.max(np.abs(x))) == 0.0 for x in jax.tree.leaves(selector_gradient(jax.random.key(0))))
 
 
 def _train():
@@ -124,7 +124,7 @@ def test_q_pair_takes_the_generic_path_for_any_flax_module():
     pair, applied, g = pair_apply_and_gradient(jax.random.key(0))
     for x, y in zip(pair, applied, strict=True):
         np.testing.assert_array_equal(x, y)
-    assert all(float(jnp.max(jnp.abs(x))) == 0.0 for x in jax.tree.leaves(g))
+    assert all(float(np.max(np.abs(x))) == 0.0 for x in jax.tree.leaves(g))
 
 
 def test_an_agent_around_another_network_updates_and_reports_its_metrics():
